@@ -1,0 +1,1 @@
+"""Collector-based evaluation, statistics, reports and analyses."""

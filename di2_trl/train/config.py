@@ -1,0 +1,44 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from di2_trl.config import Config
+
+
+@dataclass
+class OptimConfig(Config):
+    name: Literal["adamw", "adam"] = "adamw"
+    lr: float = 1e-4
+    weight_decay: float = 0.1
+    betas: tuple[float, float] = (0.9, 0.999)
+    # the release uses a constant schedule with linear warm-up
+    schedule: Literal["constant", "cosine"] = "constant"
+    warmup_steps: int = 50
+    grad_clip: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"optim.warmup_steps must be >= 0, got {self.warmup_steps}")
+
+
+@dataclass
+class TrainConfig(Config):
+    steps: int = 1000
+    batch_size: int = 32
+    ckpt_every: int = 250
+    keep_checkpoints: int = 2
+    val_every: int = 250
+    val_batches: int = 4
+    log_every: int = 10
+    logger: Literal["csv", "tensorboard", "none"] = "csv"
+    seed: int = 0
+    num_threads: int = 0  # 0 leaves torch's default
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "keep_checkpoints"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")

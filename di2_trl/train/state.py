@@ -1,0 +1,122 @@
+"""Training state (optimizer, scheduler, RNG streams, step) as safetensors + JSON: no pickle on load."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from di2_trl.io import atomic_write_json, read_json
+
+STATE_TENSORS = "train_state.safetensors"
+STATE_JSON = "train_state.json"
+STATE_FORMAT = "di2-train-state/1"
+
+
+def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    tensors = {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64))}
+    meta = {
+        "numpy": [np_state[0], int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": _jsonable(py_state),
+    }
+    return tensors, meta
+
+
+def set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["torch"])
+    name, pos, has_gauss, cached = meta["numpy"]
+    np.random.set_state((name, tensors["numpy"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    version, internal, gauss = meta["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, tuple | list):
+        return [_jsonable(o) for o in obj]
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    return None  # callables (e.g. a scheduler's lr_lambdas) are rebuilt from the config
+
+
+def save_train_state(
+    directory: Path,
+    *,
+    step: int,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    rng_per_rank: list[tuple[dict[str, torch.Tensor], dict[str, Any]]],
+    extra: dict[str, Any] | None = None,
+) -> None:
+    opt = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, per_param in opt["state"].items():
+        for name, value in per_param.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"optim/{idx}/{name}"] = value.detach().contiguous().clone()
+            else:
+                scalars.setdefault(str(idx), {})[name] = value
+    for rank, (rt, _) in enumerate(rng_per_rank):
+        for name, t in rt.items():
+            tensors[f"rng/{rank}/{name}"] = t.contiguous()
+    sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
+    meta = {
+        "format": STATE_FORMAT,
+        "step": step,
+        "optim_param_groups": _jsonable(opt["param_groups"]),
+        "optim_scalars": scalars,
+        "scheduler": _jsonable(sched),
+        "rng_meta": [m for _, m in rng_per_rank],
+        "extra": extra or {},
+    }
+    # written inside a checkpoint directory that is itself renamed into place atomically
+    save_file(tensors, str(directory / STATE_TENSORS))
+    atomic_write_json(directory / STATE_JSON, meta)
+
+
+def load_train_state(
+    directory: Path,
+    *,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    rank: int,
+) -> dict[str, Any]:
+    meta = read_json(directory / STATE_JSON, "training state")
+    if meta.get("format") != STATE_FORMAT:
+        raise ValueError(
+            f"{directory / STATE_JSON}: training state of format {meta.get('format')!r}, expected {STATE_FORMAT!r}"
+        )
+    tensors = load_file(str(directory / STATE_TENSORS))
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optim/"):
+            _, idx, name = key.split("/", 2)
+            state.setdefault(int(idx), {})[name] = value
+    for idx, values in meta["optim_scalars"].items():
+        state.setdefault(int(idx), {}).update(values)
+    groups = meta["optim_param_groups"]
+    if len(groups) != len(optimizer.param_groups) or any(
+        len(g["params"]) != len(cur["params"]) for g, cur in zip(groups, optimizer.param_groups, strict=True)
+    ):
+        raise ValueError(f"{directory}: the optimizer state does not match the trainable parameters of this run")
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+    scheduler.load_state_dict({**scheduler.state_dict(), **meta["scheduler"], "lr_lambdas": [None]})
+    ranks = len(meta["rng_meta"])
+    if rank >= ranks:
+        raise ValueError(f"{directory}: saved by {ranks} ranks, cannot resume rank {rank}")
+    rng = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"rng/{rank}/")}
+    set_rng_state(rng, meta["rng_meta"][rank])
+    return meta

@@ -1,0 +1,61 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from di2_trl.train import TrainConfig
+from tests.helpers.tiny_regression import make_trainer
+
+CFG = TrainConfig(steps=12, ckpt_every=4, val_every=6, log_every=1, batch_size=16)
+
+
+def test_loss_decreases_and_files_written(tmp_path):
+    summary = make_trainer(tmp_path, CFG.replace(steps=60, optim={"lr": 1e-2, "warmup_steps": 0})).fit()
+    assert summary["final_loss"] < 0.5 * 14.25  # variance of y = |W|^2 at the start
+    assert (tmp_path / "checkpoints" / "latest.json").is_file()
+    assert (tmp_path / "logs" / "train" / "scalars" / "loss_mse.csv").is_file()
+    assert "val/loss" in summary
+
+
+def test_resume_after_kill_continues_identically(tmp_path):
+    full = make_trainer(tmp_path / "full", CFG)
+    full.fit()
+    reference = [h["loss"] for h in full.history]
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_10(step, _):
+        if step == 10:  # two steps past the checkpoint at step 8: their work is lost
+            raise Killed
+
+    with pytest.raises(Killed):
+        make_trainer(tmp_path / "cut", CFG, on_step=kill_at_10).fit()
+    resumed = make_trainer(tmp_path / "cut", CFG)
+    resumed.fit(resume=True)
+    assert [h["loss"] for h in resumed.history] == pytest.approx(reference[8:], rel=1e-6, abs=1e-7)
+    rows = (tmp_path / "cut" / "logs" / "train" / "scalars" / "loss_mse.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, 13))  # no step logged twice
+
+
+def test_resume_refuses_corrupt_pointer(tmp_path):
+    make_trainer(tmp_path, CFG.replace(steps=4)).fit()
+    (tmp_path / "checkpoints" / "latest.json").write_text('{"path": "step_0000999", "step": 999}')
+    with pytest.raises(FileNotFoundError, match="missing checkpoint"):
+        make_trainer(tmp_path, CFG).fit(resume=True)
+
+
+def test_ddp_two_processes_average_gradients(tmp_path):
+    script = Path(__file__).parent / "helpers" / "tiny_regression.py"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1]), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+           str(script), str(tmp_path)]
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=240)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    # each rank saw different data, yet after averaging the gradients they stay in lockstep
+    assert torch.equal(r0["params"], r1["params"]) and torch.equal(r0["grads"], r1["grads"])
+    assert (tmp_path / "checkpoints" / "latest.json").is_file()
+    assert not list(tmp_path.glob("logs/*/scalars/*.csv.tmp"))
