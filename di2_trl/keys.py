@@ -95,3 +95,18 @@ VISUAL_TOKENS = (TOKENS, "visual")  # [M, D]: the tokens the fusion attends to
 FUSED = (FEATURES, "fused")  # [D]: pooled fusion output per frame
 POSE = (PRED, "pose")  # [6] in [-1, 1]
 GRIPPER_LOGIT = (PRED, "gripper_logit")  # [1]
+
+# --- appended by the modules/policies issue ---------------------------------------------------
+VISUAL_MASK = (TOKENS, "visual_mask")  # bool [M]: False on tokens a modality dropout removed
+MODALITY = (TOKENS, "modality")  # int64 []: 0 RGB only, 1 depth only, 2 RGB-D (modality dropout)
+LM_HIDDEN = (FEATURES, "lm_hidden")  # [L, D]: the fusion's last hidden states over the text tokens
+HEAD_IN = (FEATURES, "head_in")  # [D_in]: per-frame input of the LSTM head (fused [+ proprio])
+HISTORY = "history"
+HISTORY_FEATURES = (HISTORY, "head_in")  # [T, D_in]: rolling window of head inputs, oldest first
+HISTORY_LEN = (HISTORY, "len")  # int64 [1]: number of valid entries in the window
+IS_INIT = "is_init"  # bool [1]: written by torchrl's InitTracker on reset
+
+
+def codebook_index(cam: str) -> tuple[str, str, str]:
+    """Index of the codeword chosen for each depth token, int64 [K]."""
+    return (TOKENS, "code_index", cam)

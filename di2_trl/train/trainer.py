@@ -95,6 +95,8 @@ class Trainer:
         dist_info: DistInfo | None = None,
         name: str = "train",
         on_step: Callable[[int, dict[str, float]], None] | None = None,
+        sampler_state: Callable[[], dict[str, Any]] | None = None,
+        load_sampler_state: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.loss_module = loss_module
         self.params = params
@@ -107,6 +109,9 @@ class Trainer:
         self.dist = dist_info or DistInfo()
         self.name = name
         self.on_step = on_step
+        # the data sampler's own RNG/cursor (JSON-able, one per rank): saved so a resume draws the same batches
+        self.sampler_state = sampler_state
+        self.load_sampler_state = load_sampler_state
         self.optimizer = make_optimizer(params, cfg)
         self.scheduler = make_scheduler(self.optimizer, cfg)
         self.step = 0
@@ -128,6 +133,7 @@ class Trainer:
 
     def save_checkpoint(self) -> Path:
         rngs = gather_objects(rng_state(), self.dist)
+        samplers = gather_objects(self.sampler_state(), self.dist) if self.sampler_state is not None else None
         final = self.ckpt_root / f"step_{self.step:07d}"
         if self.dist.is_main:
             if final.exists():  # re-saving the same step after a resume
@@ -140,7 +146,8 @@ class Trainer:
                     optimizer=self.optimizer,
                     scheduler=self.scheduler,
                     rng_per_rank=rngs,  # type: ignore[arg-type]
-                    extra={"world_size": self.dist.world_size, "history_len": len(self.history)},
+                    extra={"world_size": self.dist.world_size, "history_len": len(self.history),
+                           **({"sampler": samplers} if samplers is not None else {})},
                 )
             atomic_write_json(self.ckpt_root / LATEST, {"path": final.name, "step": self.step})
             kept = sorted(self.ckpt_root.glob("step_*"))
@@ -159,6 +166,11 @@ class Trainer:
         if saved_world != self.dist.world_size:
             raise ValueError(f"{path}: saved with {saved_world} processes, resumed with {self.dist.world_size}")
         self.step = int(meta["step"])
+        if self.load_sampler_state is not None:
+            saved = meta.get("extra", {}).get("sampler")
+            if saved is None:
+                raise ValueError(f"{path}: no sampler state in the checkpoint; cannot resume the data stream exactly")
+            self.load_sampler_state(saved[self.dist.rank])
         if self.dist.is_main:
             truncate_csv_logs(self.out_dir / "logs", self.step)
         return True

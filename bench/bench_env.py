@@ -1,0 +1,90 @@
+"""Env speed: steps/s of one process (both cameras, RGB + depth at 128x128, expert acting) and
+ParallelEnv scaling with 2 workers.
+
+    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 400] [--size 128]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def make(task: str, size: int, render: bool = True):
+    import envs
+
+    return envs.make_env(task, envs.EnvConfig(height=size, width=size, render=render), expert=True)
+
+
+class _Factory:
+    """Picklable env constructor for spawned ParallelEnv workers."""
+
+    def __init__(self, task: str, size: int) -> None:
+        self.task, self.size = task, size
+
+    def __call__(self):
+        import torch
+
+        torch.set_num_threads(1)
+        return make(self.task, self.size)
+
+
+def run(env, steps: int) -> float:
+    """Seconds for ``steps`` steps of the expert, resetting finished episodes (excluding warm-up)."""
+    from torchrl.envs.utils import step_mdp
+
+    td = env.reset()
+    for _ in range(5):  # warm-up: GL context, first renders
+        td["action"] = td["expert_action"]
+        td = step_mdp(env.step(td))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        td["action"] = td["expert_action"]
+        out = env.step(td)
+        td = step_mdp(out)
+        done = out["next", "done"]
+        if done.any():
+            td = env.reset(td) if done.ndim > 1 else env.reset()
+    return time.perf_counter() - t0
+
+
+def main() -> int:
+    import torch
+    from torchrl.envs import ParallelEnv
+
+    torch.set_num_threads(1)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="goal/red_cube_on_plate")
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--size", type=int, default=128)
+    a = p.parse_args()
+
+    env = make(a.task, a.size)
+    dt = run(env, a.steps)
+    single = a.steps / dt
+    env.close()
+    phys = make(a.task, a.size, render=False)
+    physics_only = a.steps / run(phys, a.steps)
+
+    penv = ParallelEnv(2, _Factory(a.task, a.size), mp_start_method="spawn")
+    penv.set_seed(0)
+    dt2 = run(penv, a.steps // 2)
+    par = 2 * (a.steps // 2) / dt2
+    penv.close()
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
+          f"{os.environ.get('MUJOCO_GL')}")
+    print(f"task {a.task}, cameras front+wrist, RGB+depth {a.size}x{a.size}, expert acting")
+    print(f"one process:          {single:7.1f} env steps/s")
+    print(f"one process, no render: {physics_only:5.1f} env steps/s")
+    print(f"ParallelEnv 2 workers: {par:7.1f} env steps/s ({par / single:.2f}x one process)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

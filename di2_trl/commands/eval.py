@@ -1,0 +1,38 @@
+"""``di2 eval``: evaluate a checkpoint on the fixed evaluation initial states (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "evaluate a checkpoint on a suite's fixed evaluation initial states (rerun the same command to resume)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="checkpoint directory (checkpoint.json + weights.safetensors)")
+    p.add_argument("--suite", required=True, help="task suite (see `di2 tasks`)")
+    p.add_argument("--task", action="append", default=[], help="task of the suite (repeatable; default: all)")
+    p.add_argument("--modality", choices=["rgb", "rgbd"], default="rgb",
+                   help="rgb: depth removed from the env output; rgbd: the checkpoint's RGB-D chain")
+    p.add_argument("--trials", type=int, default=50, help="initial states per task (the first N of the fixed 50)")
+    p.add_argument("--out", required=True, help="run directory (new, or the same run to resume)")
+    p.add_argument("--workers", type=int, default=1, help="env worker processes (results do not depend on it)")
+    p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")
+    p.add_argument("--video", type=int, default=0, metavar="K", help="write K episodes as MP4")
+    p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step limit")
+    p.add_argument("--seed", type=int, default=0, help="seeds the depth noise")
+    p.add_argument("--label", default="", help="the method's name in reports")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from di2_trl.evaluation.runner import EvalConfig, evaluate, resolve_tasks
+    from di2_trl.evaluation.summary import results_markdown
+
+    cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, depth_noise=args.depth_noise,
+                     video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label,
+                     progress=not args.no_progress)
+    tasks = resolve_tasks(args.task, args.suite)
+    res = evaluate(args.checkpoint, tasks, args.out, cfg)
+    print(results_markdown(res))
+    print(f"wrote {args.out}/results.json and results.md")
+    return 0

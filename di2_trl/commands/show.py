@@ -1,0 +1,97 @@
+"""``di2 show SUITE/TASK --out DIR``: first frame of each camera (RGB beside depth) and an expert video."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+HELP = "write the initial camera frames (PNG) and an MP4 of the expert solving a task"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", help="suite/task (see `di2 tasks`)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--seed-index", type=int, default=0, help="which of the task's 50 evaluation initial states")
+    parser.add_argument("--size", type=int, default=128, help="image height and width")
+    parser.add_argument("--fps", type=int, default=20)
+    parser.add_argument("--no-video", action="store_true", help="only the PNGs")
+
+
+def depth_colormap(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """[H,W] metres -> [H,W,3] uint8 RGB (turbo), scaled to the frame's own range for contrast."""
+    import cv2  # noqa: PLC0415
+
+    lo, hi = float(depth.min()), float(min(depth.max(), far))
+    norm = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
+    bgr = cv2.applyColorMap((255 - norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    return bgr[..., ::-1]
+
+
+def side_by_side(td, cams) -> np.ndarray:
+    """RGB beside depth per camera, cameras stacked horizontally: [H, 2*W*len(cams), 3] RGB."""
+    tiles = []
+    for c in cams:
+        rgb = td["rgb", c].numpy().transpose(1, 2, 0)
+        dep = td["depth", c].numpy()[0]
+        tiles += [rgb, depth_colormap(dep, 0, float(dep.max()))]
+    return np.concatenate(tiles, axis=1)
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2  # noqa: PLC0415
+    from tqdm import tqdm  # noqa: PLC0415
+
+    import envs  # noqa: PLC0415
+    from di2_trl.io import atomic_write_bytes, atomic_write_json  # noqa: PLC0415
+
+    task = envs.get_task(args.task)
+    if not 0 <= args.seed_index < len(task.eval_seeds):
+        raise ValueError(f"--seed-index must be in [0, {len(task.eval_seeds)}), got {args.seed_index}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = envs.EnvConfig(height=args.size, width=args.size)
+    env = envs.make_env(task.name, cfg, init_seeds=[task.eval_seeds[args.seed_index]], expert=True)
+    td = env.reset()
+    stem = task.name.replace("/", "__")
+    written = []
+    for c in cfg.cameras:
+        rgb = td["rgb", c].numpy().transpose(1, 2, 0)
+        dep = td["depth", c].numpy()[0]
+        img = np.concatenate([rgb, depth_colormap(dep, 0, float(dep.max()))], axis=1)
+        ok, buf = cv2.imencode(".png", img[..., ::-1])
+        if not ok:  # pragma: no cover
+            raise ValueError(f"could not encode the {c} frame as PNG")
+        path = out / f"{stem}__{c}.png"
+        atomic_write_bytes(path, buf.tobytes())
+        written.append(str(path))
+    success = None
+    steps = 0
+    if not args.no_video:
+        frame = side_by_side(td, cfg.cameras)
+        path = out / f"{stem}__expert.mp4"
+        tmp = out / f".{stem}__expert.tmp.mp4"
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), args.fps, frame.shape[1::-1])
+        writer.write(frame[..., ::-1].copy())
+        for _ in tqdm(range(env.max_steps), desc=task.name, leave=False):
+            td["action"] = td["expert_action"]
+            td = env.step(td)["next"]
+            steps += 1
+            writer.write(side_by_side(td, cfg.cameras)[..., ::-1].copy())
+            if td["done"].item():
+                break
+        writer.release()
+        tmp.replace(path)
+        written.append(str(path))
+        success = bool(td["success"].item())
+    atomic_write_json(out / f"{stem}__show.json", {
+        "task": task.name, "instruction": task.instruction, "init_seed": task.eval_seeds[args.seed_index],
+        "expert_success": success, "steps": steps, "files": written,
+    })
+    env.close()
+    for w in written:
+        print(w)
+    if success is not None:
+        print(f"expert {'succeeded' if success else 'FAILED'} in {steps} steps")
+    return 0

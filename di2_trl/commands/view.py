@@ -1,0 +1,28 @@
+"""``di2 view``: an episode as MP4 (or one frame as PNG): RGB beside depth per camera, actions below."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "write an episode video (MP4) or one frame (PNG) of a dataset"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", help="dataset directory")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--frame", type=int, default=None, help="write this step as a PNG instead of a video")
+    p.add_argument("--out", required=True, help="output file (.mp4, or .png with --frame)")
+    p.add_argument("--fps", type=int, default=20)
+
+
+def run(args: argparse.Namespace) -> int:
+    from di2_trl.data.storage import open_dataset
+    from di2_trl.data.viewer import write_episode_video, write_frame_png
+
+    ds = open_dataset(args.dir, verify="size")
+    if args.frame is not None:
+        path = write_frame_png(ds, args.episode, args.frame, args.out)
+    else:
+        path = write_episode_video(ds, args.episode, args.out, fps=args.fps)
+    print(path)
+    return 0

@@ -1,0 +1,154 @@
+"""Frozen-feature cache: a frozen encoder's outputs for every frame of a dataset, computed once and
+stored beside it (memory-mapped, fp16) under ``DIR/cache/<key>/``. The key hashes the encoder's
+class, keys, structure (repr), every parameter and buffer, and the input preprocessing, so a changed
+encoder never reads a stale cache."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from di2_trl.data import manifest as mf
+from di2_trl.data.storage import Dataset
+from di2_trl.data.transforms import DecodeFrames
+from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
+
+CACHE_DIR = "cache"
+CACHE_INFO = "cache.json"
+CACHE_VERSION = 1
+Preprocess = Callable[[TensorDictBase], TensorDictBase]
+
+
+class FeatureCacheMissing(FileNotFoundError):
+    """No cache for this encoder beside the dataset (or it was made for another encoder)."""
+
+
+def encoder_key(encoder: TensorDictModuleBase, preprocess: Any = None) -> str:
+    """sha256 over what determines the encoder's outputs: class, in/out keys, repr, weights, buffers."""
+    h = hashlib.sha256()
+    h.update(f"v{CACHE_VERSION}|{type(encoder).__module__}.{type(encoder).__qualname__}".encode())
+    h.update(repr([list(map(str, encoder.in_keys)), list(map(str, encoder.out_keys))]).encode())
+    h.update(repr(encoder).encode())
+    h.update(repr(preprocess).encode())
+    for name, t in sorted(encoder.state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{list(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def cache_dir(ds: Dataset, key: str) -> Path:
+    return ds.root / CACHE_DIR / key[:16]
+
+
+def dataset_id(ds: Dataset) -> str:
+    return sha256_file(ds.root / mf.MANIFEST)
+
+
+@torch.no_grad()
+def build_feature_cache(
+    ds: Dataset,
+    encoder: TensorDictModuleBase,
+    *,
+    batch_size: int = 64,
+    preprocess: Preprocess | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float16,
+    progress: bool = True,
+) -> Path:
+    """Run ``encoder`` over every frame (``preprocess`` defaults to :class:`DecodeFrames`: RGB float
+    [0, 1], depth metres) and store its ``out_keys`` as ``dtype``. Returns the cache directory;
+    an existing valid cache for the same encoder is reused."""
+    preprocess = preprocess if preprocess is not None else DecodeFrames(ds.cameras)
+    key = encoder_key(encoder, preprocess)
+    path = cache_dir(ds, key)
+    if (path / CACHE_INFO).is_file():
+        load_feature_cache(ds, encoder, preprocess=preprocess)  # validates
+        return path
+    encoder = encoder.to(device).eval()
+    n = ds.num_steps
+    in_keys = list(encoder.in_keys)
+    out_keys = list(encoder.out_keys)
+    with atomic_dir(path) as tmp:
+        out: TensorDict | None = None
+        for start in tqdm(range(0, n, batch_size), desc="feature cache", unit="batch", disable=not progress):
+            end = min(start + batch_size, n)
+            frames = ds.data[start:end].select(*in_keys, strict=False).clone()
+            frames = preprocess(frames).to(device)
+            res = encoder(frames).select(*out_keys)
+            missing = [k for k in out_keys if k not in res.keys(True)]
+            if missing:
+                raise ValueError(f"encoder {type(encoder).__name__} did not write its out_keys {missing}")
+            res = res.apply(lambda t: t.to("cpu", dtype) if t.is_floating_point() else t.cpu())
+            if out is None:
+                out = res[0].expand(n).memmap_like(prefix=tmp / "features")
+            out[start:end] = res
+        assert out is not None
+        del out
+        feats = TensorDict.load_memmap(tmp / "features", allow_pickle=False)
+        arrays = mf.array_entries(tmp, "features", feats)
+        info = {
+            "version": CACHE_VERSION,
+            "key": key,
+            "dataset": dataset_id(ds),
+            "encoder": type(encoder).__qualname__,
+            "encoder_repr": repr(encoder)[:2000],
+            "preprocess": repr(preprocess),
+            "in_keys": [list(k) if isinstance(k, tuple) else k for k in in_keys],
+            "out_keys": [list(k) if isinstance(k, tuple) else k for k in out_keys],
+            "dtype": str(dtype).removeprefix("torch."),
+            "num_frames": n,
+            "arrays": arrays,
+        }
+        atomic_write_json(tmp / CACHE_INFO, info)  # written last inside the temp dir: marks completion
+    return path
+
+
+def load_feature_cache(
+    ds: Dataset, encoder: TensorDictModuleBase | str, *, preprocess: Any = None, verify: bool = False
+) -> TensorDict:
+    """The cached features ``[N]`` for ``encoder`` (or a cache key). Raises
+    :class:`FeatureCacheMissing` when there is none for this exact encoder."""
+    if isinstance(encoder, str):
+        key = encoder
+    else:
+        preprocess = preprocess if preprocess is not None else DecodeFrames(ds.cameras)
+        key = encoder_key(encoder, preprocess)
+    path = cache_dir(ds, key)
+    info_path = path / CACHE_INFO
+    if not info_path.is_file():
+        have = sorted(p.name for p in (ds.root / CACHE_DIR).glob("*") if (p / CACHE_INFO).is_file())
+        raise FeatureCacheMissing(
+            f"{ds.root}: no feature cache for this encoder (key {key[:16]}; caches present: {have or 'none'}); "
+            "build it with build_feature_cache / `di2 cache`"
+        )
+    info = read_json(info_path, "feature cache info")
+    if info.get("version") != CACHE_VERSION or info.get("key") != key:
+        raise mf.DatasetError(f"{info_path}: cache version/key mismatch (stale or foreign cache); delete {path}")
+    if info.get("dataset") != dataset_id(ds):
+        raise mf.DatasetError(f"{info_path}: cache was built for another dataset manifest; delete {path}")
+    mf.check_arrays(path, info["arrays"], checksums=verify)
+    try:
+        feats = TensorDict.load_memmap(path / "features", allow_pickle=False)
+    except Exception as err:
+        raise mf.DatasetError(f"{path / 'features'}: cannot be loaded ({type(err).__name__}: {err})") from err
+    if feats.shape[0] != ds.num_steps:
+        raise mf.DatasetError(f"{path}: cache has {feats.shape[0]} frames, dataset has {ds.num_steps}")
+    return feats
+
+
+def list_caches(ds: Dataset) -> list[dict[str, Any]]:
+    out = []
+    for p in sorted((ds.root / CACHE_DIR).glob("*")):
+        if (p / CACHE_INFO).is_file():
+            info = read_json(p / CACHE_INFO, "feature cache info")
+            fields = ("key", "encoder", "out_keys", "dtype", "num_frames")
+            out.append({k: info.get(k) for k in fields} | {"dir": str(p)})
+    return out

@@ -1,0 +1,295 @@
+"""Collecting demonstrations: scripted experts in TorchRL ``ParallelEnv`` workers, one chunk per
+episode on disk (atomic), resumable, and deterministic in (seed, task, attempt index).
+
+Determinism: attempt k of task T starts from init seed ``episode_seed(seed, T, k)``; the env and its
+expert are a pure function of that seed, so results do not depend on the worker count or on how
+often the run was interrupted. The dataset keeps, per task, the first ``demos`` successful attempts
+in attempt order (or the first ``demos`` attempts with ``keep_failed``); the failed attempts before
+them are counted as discarded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import math
+import shutil
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from di2_trl import keys
+from di2_trl.config import Config, save_yaml
+from di2_trl.data import manifest as mf
+from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, finalize, read_chunk_info, write_chunk
+from di2_trl.io import atomic_write_json, read_json
+
+COLLECT_INFO = "collect.json"
+DEMO_SEED_LIMIT = 1_000_000_000  # envs.tasks.spec.EVAL_SEED_BASE: evaluation seeds start here
+
+
+@dataclasses.dataclass
+class CollectConfig(Config):
+    suite: str = ""
+    tasks: list[str] = dataclasses.field(default_factory=list)  # empty: every task of the suite
+    demos: int = 50  # episodes kept per task
+    seed: int = 0
+    size: int = 128  # image height = width
+    keep_failed: bool = False
+    expert_noise: float = 0.0  # std of Gaussian noise on the expert's 6 pose dims (per-episode RNG)
+    max_attempts_factor: int = 10  # give up on a task after demos * factor + 10 attempts
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra EnvConfig fields
+
+    def __post_init__(self) -> None:
+        if self.demos < 1:
+            raise ValueError(f"demos must be >= 1, got {self.demos}")
+        if self.size < 8:
+            raise ValueError(f"size must be >= 8, got {self.size}")
+        if self.expert_noise < 0:
+            raise ValueError(f"expert_noise must be >= 0, got {self.expert_noise}")
+
+
+def episode_seed(seed: int, task: str, attempt: int, forbidden: Sequence[int] = ()) -> int:
+    """Initial-state seed of attempt ``attempt`` of ``task``: a pure function of its arguments, below
+    the evaluation seed range and never one of ``forbidden`` (the task's evaluation seeds)."""
+    bad = set(forbidden)
+    salt = 0
+    while True:
+        h = hashlib.sha256(f"di2-demo|{seed}|{task}|{attempt}|{salt}".encode()).digest()
+        s = int.from_bytes(h[:8], "little") % DEMO_SEED_LIMIT
+        if s not in bad:
+            return s
+        salt += 1
+
+
+def _fingerprint(cfg: CollectConfig) -> dict[str, Any]:
+    return {"format": "di2-trl-collect", "version": mf.FORMAT_VERSION, "config": cfg.to_dict()}
+
+
+def prepare_output(out: Path, cfg: CollectConfig) -> bool:
+    """Create or validate the output directory. Returns True when the dataset is already complete.
+    Never touches a directory holding anything but this same collection."""
+    fp = _fingerprint(cfg)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        info_path = out / COLLECT_INFO
+        if not info_path.is_file():
+            raise FileExistsError(f"{out}: directory is not empty and is not a di2 collection; refusing to overwrite")
+        old = read_json(info_path, "collection info")
+        if old != fp:
+            prev = CollectConfig.from_dict(old.get("config", {}), source=str(info_path))
+            diff = "; ".join(prev.diff(cfg)) or "format version"
+            raise FileExistsError(
+                f"{out}: holds another dataset/collection (differs in: {diff}); refusing to overwrite — "
+                "choose another --out"
+            )
+        return (out / mf.MANIFEST).is_file()
+    out.mkdir(parents=True, exist_ok=True)
+    save_yaml(cfg, out / mf.CONFIG)
+    atomic_write_json(out / COLLECT_INFO, fp)
+    return False
+
+
+def _done_attempts(chunks: Path, task_index: int) -> dict[int, dict[str, Any]]:
+    out = {}
+    for p in chunks.glob(f"t{task_index:03d}_a*"):
+        if p.name.startswith(".") or not (p / "episode.json").is_file():
+            continue  # a temp dir from an interrupted write
+        out[int(p.name.split("_a", 1)[1])] = read_chunk_info(p)
+    return out
+
+
+def _selection(done: dict[int, dict[str, Any]], demos: int, keep_failed: bool) -> tuple[list[int], int, int]:
+    """(kept attempts, discarded count, first missing attempt) over the contiguous prefix of done attempts."""
+    kept, discarded, k = [], 0, 0
+    while k in done and len(kept) < demos:
+        if keep_failed or done[k]["success"]:
+            kept.append(k)
+        else:
+            discarded += 1
+        k += 1
+    return kept, discarded, k
+
+
+def collect(
+    cfg: CollectConfig,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    progress: bool = True,
+    env_fn: Callable[..., Any] | None = None,
+) -> Path:
+    """Run the collection (or resume it) and finalise the dataset at ``out``."""
+    import envs  # the simulator is needed only here
+
+    out = Path(out)
+    if prepare_output(out, cfg):
+        shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
+        return out
+    tasks = list(cfg.tasks) or envs.list_tasks(cfg.suite)
+    tasks = [t if "/" in t else f"{cfg.suite}/{t}" for t in tasks]
+    specs = [envs.get_task(t) for t in tasks]  # raises listing the valid names
+    env_cfg = envs.EnvConfig(**{"height": cfg.size, "width": cfg.size, **cfg.env})
+    chunks = out / CHUNKS_DIR
+    chunks.mkdir(exist_ok=True)
+    make = env_fn or envs.make_env
+    total = len(tasks) * cfg.demos
+    with tqdm(total=total, desc="collect", unit="ep", disable=not progress) as bar:
+        for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
+            cap = cfg.demos * cfg.max_attempts_factor + 10
+            while True:
+                done = _done_attempts(chunks, ti)
+                kept, _, first_missing = _selection(done, cfg.demos, cfg.keep_failed)
+                bar.n = sum(min(cfg.demos, len(_selection(_done_attempts(chunks, j), cfg.demos,
+                                                           cfg.keep_failed)[0])) for j in range(ti + 1))
+                bar.refresh()
+                if len(kept) >= cfg.demos:
+                    break
+                ok = sum(bool(d["success"]) for d in done.values())
+                rate = 1.0 if cfg.keep_failed or not done else max(ok / len(done), 0.2)
+                count = max(1, math.ceil((cfg.demos - len(kept)) / rate * 1.1))
+                attempts = [k for k in range(first_missing, first_missing + 10 * count + len(done) + 1)
+                            if k not in done][:count]
+                if attempts[-1] >= cap:
+                    raise RuntimeError(
+                        f"{task}: only {len(kept)} of {cfg.demos} demonstrations succeeded in {len(done)} attempts; "
+                        "the scripted expert fails too often (check the task or use --keep-failed)"
+                    )
+                _run_attempts(make, task, spec, ti, env_cfg, cfg, attempts, chunks, workers)
+    # every task complete: assemble in task order, attempts ascending
+    paths, table = [], []
+    for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
+        done = _done_attempts(chunks, ti)
+        kept, discarded, _ = _selection(done, cfg.demos, cfg.keep_failed)
+        paths += [chunks / chunk_name(ti, k) for k in kept]
+        table.append({"index": ti, "name": task, "instruction": spec.instruction, "max_steps": spec.max_steps,
+                      "discarded": discarded, "attempts": kept[-1] + 1})
+    probe = make(tasks[0], env_cfg, expert=False)
+    try:
+        cameras = probe.camera_info()
+    finally:
+        probe.close()
+    cameras = {c: _plain(v) for c, v in cameras.items()}
+    extra = {
+        "suite": cfg.suite,
+        "seed": cfg.seed,
+        "collect": cfg.to_dict(),
+        "env": _plain(env_cfg.to_dict()),
+        "episode_seeds": "sha256('di2-demo|seed|task|attempt|salt') mod 1e9 (di2_trl.data.collect.episode_seed)",
+        "extrinsics_note": "camera-to-world at the initial arm pose; the wrist camera moves with the hand",
+    }
+    finalize(out, paths, tasks=table, cameras=cameras, extra=extra)
+    shutil.rmtree(chunks, ignore_errors=True)
+    return out
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, torch.Tensor):
+        return v.tolist()
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def _run_attempts(
+    make: Callable[..., Any],
+    task: str,
+    spec: Any,
+    task_index: int,
+    env_cfg: Any,
+    cfg: CollectConfig,
+    attempts: list[int],
+    chunks: Path,
+    workers: int,
+) -> None:
+    """Roll out ``attempts`` of one task in ``min(workers, len(attempts))`` ParallelEnv workers,
+    writing each finished episode as a chunk as soon as it ends."""
+    from torchrl.envs import ParallelEnv
+    from torchrl.envs.utils import step_mdp
+
+    import envs
+
+    w = max(1, min(workers, len(attempts)))
+    seeds = {k: episode_seed(cfg.seed, task, k, spec.eval_seeds) for k in attempts}
+    queues = [attempts[i::w] for i in range(w)]
+    fns = [functools.partial(make, task, env_cfg, init_seeds=[seeds[k] for k in q], expert=True) for q in queues]
+    penv = ParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
+    policy = envs.ExpertPolicy(noise_std=0.0)
+    try:
+        td = penv.reset()
+        cur = [0] * w  # position in each worker's queue
+        bufs: list[list[TensorDictBase]] = [[] for _ in range(w)]
+        gens = [_noise_gen(seeds[q[0]]) for q in queues]
+        while any(cur[i] < len(queues[i]) for i in range(w)):
+            td = policy(td)
+            if cfg.expert_noise > 0:
+                act = td.get(keys.ACTION).clone()
+                for i in range(w):
+                    noise = torch.randn(keys.POSE_DIM, generator=gens[i]) * cfg.expert_noise
+                    act[i, : keys.POSE_DIM] = (act[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
+                td.set(keys.ACTION, act)
+            td = penv.step(td)
+            done = td.get(("next", keys.DONE)).reshape(w)
+            for i in range(w):
+                if cur[i] >= len(queues[i]):
+                    continue  # finished its queue: stepped along with the others, not recorded
+                bufs[i].append(td[i].exclude(keys.INSTRUCTION, keys.TASK_NAME, ("next", keys.INSTRUCTION),
+                                              ("next", keys.TASK_NAME)).clone())
+                if bool(done[i]):
+                    k = queues[i][cur[i]]
+                    _write_episode(chunks, task_index, k, seeds[k], bufs[i], env_cfg.cameras, cfg.keep_failed)
+                    bufs[i] = []
+                    cur[i] += 1
+                    if cur[i] < len(queues[i]):
+                        gens[i] = _noise_gen(seeds[queues[i][cur[i]]])
+            td = step_mdp(td)
+            # reset only the workers with attempts left: their init-seed queues hold exactly those
+            need = torch.tensor([bool(done[i]) and cur[i] < len(queues[i]) for i in range(w)])
+            if need.any():
+                td.set("_reset", need.unsqueeze(-1))
+                td = penv.reset(td)
+    finally:
+        penv.close()
+
+
+def _noise_gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed ^ 0x5EED)
+
+
+def _write_episode(
+    chunks: Path, task_index: int, attempt: int, seed: int, steps: list[TensorDictBase], cams: Sequence[str],
+    keep_failed: bool,
+) -> None:
+    ro = torch.stack(steps)
+    got = int(ro.get(keys.INIT_SEED)[0])
+    if got != seed:
+        raise RuntimeError(f"attempt {attempt}: the env started from init seed {got}, expected {seed}")
+    nxt = ro.get("next")
+    success = bool(nxt.get(keys.SUCCESS)[-1].item())
+    info = {
+        "task_index": task_index,
+        "attempt": attempt,
+        "init_seed": seed,
+        "success": success,
+        "diverged": bool(nxt.get(keys.DIVERGED)[-1].item()),
+        "truncated": bool(nxt.get(keys.TRUNCATED)[-1].item()),
+        "steps": ro.shape[0],
+    }
+    path = chunks / chunk_name(task_index, attempt)
+    if path.exists():  # written by an earlier run: results are identical by construction
+        return
+    if success or keep_failed:
+        s, f = episode_to_steps(ro, cams, task_index=task_index)
+        write_chunk(path, info, s, f)
+    else:
+        write_chunk(path, info, None, None)

@@ -1,0 +1,59 @@
+"""Several datasets (suites) as one, for multi-task training: a new dataset whose task table is the
+union (by task name, in order of first appearance) and whose episodes are renumbered."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from di2_trl.data.manifest import DatasetError
+from di2_trl.data.storage import Dataset, open_dataset, write_dataset
+
+
+def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -> Dataset:
+    """Concatenate datasets with the same cameras, image sizes and keys into ``out`` (new directory)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite")
+    dss = [s if isinstance(s, Dataset) else open_dataset(s) for s in sources]
+    if not dss:
+        raise ValueError("combine_datasets: no source datasets")
+    ref = dss[0]
+    for ds in dss[1:]:
+        for cam in set(ref.cameras) | set(ds.cameras):
+            a, b = ref.manifest["cameras"].get(cam), ds.manifest["cameras"].get(cam)
+            if a is None or b is None or (a.get("height"), a.get("width")) != (b.get("height"), b.get("width")):
+                raise DatasetError(f"cannot combine {ref.root} and {ds.root}: camera '{cam}' differs ({a} vs {b})")
+    tasks: list[dict[str, Any]] = []
+    by_name: dict[str, int] = {}
+    episodes = []
+    for ds in dss:
+        remap = {}
+        for t in ds.manifest["tasks"]:
+            if t["name"] not in by_name:
+                by_name[t["name"]] = len(tasks)
+                tasks.append({**t, "index": len(tasks), "source": str(ds.root)})
+            elif tasks[by_name[t["name"]]]["instruction"] != t["instruction"]:
+                raise DatasetError(f"{ds.root}: task '{t['name']}' has another instruction than in an earlier dataset")
+            else:
+                tasks[by_name[t["name"]]]["discarded"] = tasks[by_name[t["name"]]].get("discarded", 0) + t.get(
+                    "discarded", 0
+                )
+            remap[t["index"]] = by_name[t["name"]]
+        for ep in ds.manifest["episodes"]:
+            steps = ds.data[ep["start"] : ep["start"] + ep["length"]]
+            final = ds.final[ep["index"] : ep["index"] + 1]
+            info = {k: v for k, v in ep.items() if k not in ("index", "start", "length")}
+            info |= {"task_index": remap[ep["task_index"]], "source": str(ds.root), "source_episode": ep["index"]}
+            episodes.append((steps, final, info))
+    out.mkdir(parents=True, exist_ok=True)
+    extra = {
+        "suite": "+".join(str(d.manifest.get("suite")) for d in dss),
+        "seed": [d.manifest.get("seed") for d in dss],
+        "sources": [{"dir": str(d.root), "suite": d.manifest.get("suite"), "env": d.manifest.get("env")} for d in dss],
+        "env": ref.manifest.get("env"),
+    }
+    write_dataset(out, episodes, tasks=tasks, cameras=ref.manifest["cameras"], extra=extra,
+                  where=[f"{i[2]['source']} episode {i[2]['source_episode']}" for i in episodes])
+    return open_dataset(out)

@@ -1,0 +1,343 @@
+"""Dataset directories on disk: per-episode chunks (collection), the final TED memmap, and reading.
+
+Layout of a finished dataset ``DIR``::
+
+    manifest.json   written last, atomically: a dataset is valid only if it exists and matches
+    config.yaml     the collection config
+    data/           TensorDict memmap [N steps], TED layout: root = step t, "next" = step t+1 flags
+    final/          TensorDict memmap [E episodes]: the observation after each episode's last step
+
+Observations are stored once: ``next`` holds the step-t+1 reward/done/terminated/truncated/success
+flags, not a second copy of the images (the t+1 observation of a step is the root of row t+1 of the
+same episode, or the episode's ``final`` row). This keeps a stored frame at the size of its raw
+uint8 RGB + uint16 depth.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from di2_trl import keys
+from di2_trl.data import manifest as mf
+from di2_trl.data.depth_codec import DEPTH_DTYPE, decode_depth, encode_depth
+from di2_trl.io import atomic_dir, atomic_write_json, read_json
+
+CHUNKS_DIR = "chunks"
+CHUNK_INFO = "episode.json"
+NEXT_FLAGS = (keys.REWARD, keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS, keys.DIVERGED)
+STEP_KEYS = (keys.PROPRIO, keys.ACTION, keys.STEP, keys.INIT_SEED)
+
+
+def episode_to_steps(
+    rollout: TensorDictBase, cams: Sequence[str], *, task_index: int, episode: int = 0
+) -> tuple[TensorDict, TensorDict]:
+    """Env rollout ``[L]`` (TED, float depth in metres) -> stored steps ``[L]`` and final obs ``[1]``."""
+    if rollout.ndim != 1:
+        raise ValueError(f"episode_to_steps expects a rollout with batch [L], got {list(rollout.batch_size)}")
+    length = rollout.shape[0]
+    steps = TensorDict({}, [length])
+    final = TensorDict({}, [1])
+    nxt = rollout.get("next")
+    for cam in cams:
+        steps.set(keys.rgb(cam), rollout.get(keys.rgb(cam)).to(torch.uint8).contiguous())
+        steps.set(keys.depth(cam), encode_depth(rollout.get(keys.depth(cam))))
+        final.set(keys.rgb(cam), nxt.get(keys.rgb(cam))[-1:].to(torch.uint8).contiguous())
+        final.set(keys.depth(cam), encode_depth(nxt.get(keys.depth(cam))[-1:]))
+    for key in STEP_KEYS:
+        if key in rollout.keys():
+            steps.set(key, rollout.get(key).clone())
+    if keys.STEP not in steps.keys():
+        steps.set(keys.STEP, torch.arange(length, dtype=torch.int64).unsqueeze(-1))
+    final.set(keys.PROPRIO, nxt.get(keys.PROPRIO)[-1:].clone())
+    steps.set(keys.EPISODE, torch.full((length,), episode, dtype=torch.int64))
+    steps.set(keys.TASK_INDEX, torch.full((length,), task_index, dtype=torch.int64))
+    for key in NEXT_FLAGS:
+        if key in nxt.keys():
+            steps.set(("next", key), nxt.get(key).clone())
+    return steps, final
+
+
+# ---------------------------------------------------------------------------------------- chunks
+def chunk_name(task_index: int, attempt: int) -> str:
+    return f"t{task_index:03d}_a{attempt:06d}"
+
+
+def write_chunk(path: Path, info: dict[str, Any], steps: TensorDict | None, final: TensorDict | None) -> None:
+    """One episode, atomically (temp dir + rename): a chunk either exists complete or not at all.
+    Discarded (failed) episodes are written without arrays so that a resumed run skips them too."""
+    with atomic_dir(path) as tmp:
+        if steps is not None and final is not None:
+            steps.memmap(prefix=tmp / "steps")
+            final.memmap(prefix=tmp / "final")
+        atomic_write_json(tmp / CHUNK_INFO, info)
+
+
+def read_chunk_info(path: Path) -> dict[str, Any]:
+    return read_json(path / CHUNK_INFO, "episode chunk info")
+
+
+def load_chunk(path: Path) -> tuple[TensorDict, TensorDict]:
+    try:
+        steps = TensorDict.load_memmap(path / "steps", allow_pickle=False)
+        final = TensorDict.load_memmap(path / "final", allow_pickle=False)
+    except Exception as err:  # tensordict raises assorted errors on damaged chunks
+        raise mf.DatasetError(f"{path}: episode chunk cannot be read ({type(err).__name__}: {err})") from err
+    return steps, final
+
+
+# ------------------------------------------------------------------------------------ finalising
+def finalize(
+    root: Path,
+    chunk_paths: Sequence[Path],
+    *,
+    tasks: list[dict[str, Any]],
+    cameras: dict[str, Any],
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """Concatenate episode chunks (in the given order) into the dataset; the manifest comes last."""
+    episodes = [(*load_chunk(p), read_chunk_info(p)) for p in chunk_paths]
+    return write_dataset(root, episodes, tasks=tasks, cameras=cameras, extra=extra, where=list(chunk_paths))
+
+
+def write_dataset(
+    root: Path,
+    episodes: Sequence[tuple[TensorDictBase, TensorDictBase, dict[str, Any]]],
+    *,
+    tasks: list[dict[str, Any]],
+    cameras: dict[str, Any],
+    extra: dict[str, Any],
+    where: Sequence[Any] | None = None,
+) -> dict[str, Any]:
+    """Write ``(steps [L], final [1], info)`` episodes as one dataset. ``info["task_index"]`` is
+    authoritative for the task column; episodes are renumbered in order. Stale ``data``/``final``
+    left by an interrupted run are rebuilt; a directory holding a manifest is never overwritten."""
+    root = Path(root)
+    if (root / mf.MANIFEST).exists():
+        raise FileExistsError(f"{root}: already holds a dataset ({mf.MANIFEST} exists); refusing to overwrite")
+    if not episodes:
+        raise ValueError(f"{root}: no episodes to write")
+    _check_writable(root)
+    where = list(where) if where is not None else [f"episode {i}" for i in range(len(episodes))]
+    ref_steps, ref_final, _ = episodes[0]
+    for w, (s, f, info) in zip(where, episodes, strict=True):
+        _check_same_schema(ref_steps[:1], s[:1], f"{w} (steps)")
+        _check_same_schema(ref_final[:1], f[:1], f"{w} (final)")
+        if not 0 <= int(info["task_index"]) < len(tasks):
+            raise ValueError(f"{w}: task_index {info['task_index']} outside the task table of {len(tasks)}")
+    n = sum(s.shape[0] for s, _, _ in episodes)
+    for sub in (mf.DATA_DIR, mf.FINAL_DIR):
+        shutil.rmtree(root / sub, ignore_errors=True)
+    table = []
+    with atomic_dir(root / mf.DATA_DIR) as tmp:
+        data = ref_steps[0].expand(n).memmap_like(prefix=tmp)
+        start = 0
+        for i, (s, _, info) in enumerate(episodes):
+            end = start + s.shape[0]
+            data[start:end] = s
+            data[keys.EPISODE][start:end] = i
+            data[keys.TASK_INDEX][start:end] = int(info["task_index"])
+            table.append({**info, "index": i, "start": start, "length": s.shape[0]})
+            start = end
+        del data
+    with atomic_dir(root / mf.FINAL_DIR) as tmp:
+        fin = ref_final[0].expand(len(episodes)).memmap_like(prefix=tmp)
+        for i, (_, f, _) in enumerate(episodes):
+            fin[i : i + 1] = f
+        del fin
+    data = TensorDict.load_memmap(root / mf.DATA_DIR, allow_pickle=False)
+    fin = TensorDict.load_memmap(root / mf.FINAL_DIR, allow_pickle=False)
+    arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin)
+    man = {
+        "format": mf.FORMAT,
+        "format_version": mf.FORMAT_VERSION,
+        **extra,
+        "packages": mf.package_versions(),
+        "cameras": cameras,
+        "depth": {"dtype": "uint16", "units": "mm", "scale_m": 0.001, "missing_value": 0},
+        "image_orientation": mf.IMAGE_ORIENTATION,
+        "layout": "TED: root = step t; next = step t+1 flags (observations stored once; see final/)",
+        "tasks": tasks,
+        "num_steps": n,
+        "num_episodes": len(episodes),
+        "episodes": table,
+        "arrays": arrays,
+    }
+    atomic_write_json(root / mf.MANIFEST, man)
+    return man
+
+
+_OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR}
+
+
+def _check_writable(root: Path) -> None:
+    """Only an empty/new directory or our own unfinished collection may receive a dataset."""
+    if not root.is_dir():
+        return
+    names = {p.name for p in root.iterdir() if not p.name.startswith(".")}
+    foreign = sorted(names - _OWN_ENTRIES)
+    if foreign:
+        raise FileExistsError(f"{root}: holds other files ({foreign[:5]}); refusing to write a dataset there")
+    if names & {mf.DATA_DIR, mf.FINAL_DIR} and "collect.json" not in names:
+        raise FileExistsError(f"{root}: holds data/ or final/ not from a di2 collection; refusing to overwrite")
+
+
+def _check_same_schema(ref: TensorDictBase, other: TensorDictBase, where: Any) -> None:
+    rk = set(ref.keys(True, True))
+    ok = set(other.keys(True, True))
+    if rk != ok:
+        raise mf.DatasetError(f"{where}: keys differ from the first episode: {sorted(map(str, rk ^ ok))}")
+    for k in rk:
+        a, b = ref.get(k), other.get(k)
+        if a.shape != b.shape or a.dtype != b.dtype:
+            raise mf.DatasetError(
+                f"{where}: key {k} is {b.dtype}{list(b.shape[1:])}, the first episode has {a.dtype}{list(a.shape[1:])}"
+            )
+
+
+# --------------------------------------------------------------------------------------- reading
+@dataclass
+class Dataset:
+    """A finished dataset: memory-mapped steps (``data``, TED, [N]) and final observations ([E])."""
+
+    root: Path
+    manifest: dict[str, Any]
+    data: TensorDict
+    final: TensorDict
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.manifest["num_steps"])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.manifest["episodes"])
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.manifest["cameras"])
+
+    @property
+    def instructions(self) -> list[str]:
+        return [t["instruction"] for t in self.manifest["tasks"]]
+
+    @property
+    def task_names(self) -> list[str]:
+        return [t["name"] for t in self.manifest["tasks"]]
+
+    def episode_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        eps = self.manifest["episodes"]
+        return (
+            torch.tensor([ep["start"] for ep in eps], dtype=torch.int64),
+            torch.tensor([ep["length"] for ep in eps], dtype=torch.int64),
+        )
+
+    def episode_tasks(self) -> torch.Tensor:
+        return torch.tensor([ep["task_index"] for ep in self.manifest["episodes"]], dtype=torch.int64)
+
+    def episode(self, index: int, *, decode: bool = True) -> TensorDict:
+        """Steps of one episode ``[L]`` (copied out of the memmap); depth decoded to float metres."""
+        if not 0 <= index < self.num_episodes:
+            raise ValueError(f"{self.root}: episode {index} out of range (dataset has {self.num_episodes})")
+        ep = self.manifest["episodes"][index]
+        td = self.data[ep["start"] : ep["start"] + ep["length"]].clone()
+        if decode:
+            for cam in self.cameras:
+                td.set(keys.depth(cam), decode_depth(td.get(keys.depth(cam))))
+        return td
+
+
+def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
+    """Open and check a dataset. ``verify``: ``"size"`` (files exist with the manifest's sizes, shapes,
+    dtypes, episode table), ``"full"`` (also every sha256), ``"auto"`` (full below 1 GiB)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset directory not found: {root}")
+    if verify not in ("auto", "size", "full"):
+        raise ValueError(f"verify must be 'auto', 'size' or 'full', got {verify!r}")
+    man = mf.read_manifest(root)
+    arrays = man["arrays"]
+    total = sum(int(a["bytes"]) for a in arrays.values())
+    mf.check_arrays(root, arrays, checksums=verify == "full" or (verify == "auto" and total < (1 << 30)))
+    tds = {}
+    for sub in (mf.DATA_DIR, mf.FINAL_DIR):
+        try:
+            tds[sub] = TensorDict.load_memmap(root / sub, allow_pickle=False)
+        except Exception as err:  # tensordict raises assorted errors on damaged metadata
+            raise mf.DatasetError(f"{root / sub}: cannot be loaded ({type(err).__name__}: {err})") from err
+        _check_against_manifest(root, sub, tds[sub], arrays)
+    ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR])
+    _check_episode_table(ds)
+    return ds
+
+
+def _check_against_manifest(root: Path, sub: str, td: TensorDictBase, arrays: dict[str, Any]) -> None:
+    want = {k.split(":", 1)[1]: v for k, v in arrays.items() if k.startswith(sub + ":")}
+    have = {mf.key_name(k): td.get(k) for k in td.keys(True, True)}
+    if set(want) != set(have):
+        missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+        raise mf.DatasetError(f"{root / sub}: arrays do not match the manifest (missing {missing}, unexpected {extra})")
+    for name, t in have.items():
+        exp = want[name]
+        dtype = str(t.dtype).removeprefix("torch.")
+        if list(t.shape) != exp["shape"] or dtype != exp["dtype"]:
+            raise mf.DatasetError(
+                f"{root / exp['file']}: key '{name}' is {dtype}{list(t.shape)}, "
+                f"the manifest says {exp['dtype']}{exp['shape']}"
+            )
+
+
+def _check_episode_table(ds: Dataset) -> None:
+    starts, lengths = ds.episode_bounds()
+    n = ds.data.shape[0]
+    if int(lengths.sum()) != n or ds.num_steps != n:
+        raise mf.DatasetError(
+            f"{ds.root / mf.MANIFEST}: episode lengths sum to {int(lengths.sum())} and num_steps is "
+            f"{ds.num_steps}, but {ds.root / mf.DATA_DIR} holds {n} steps"
+        )
+    ep = ds.data.get(keys.EPISODE)
+    want = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+    if not torch.equal(torch.as_tensor(ep), want):
+        raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: the 'episode' column does not match the manifest's episodes")
+    ti = ds.data.get(keys.TASK_INDEX)
+    if ti.numel() and (int(ti.min()) < 0 or int(ti.max()) >= len(ds.manifest["tasks"])):
+        raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: task_index outside the manifest's task table")
+    for cam in ds.cameras:
+        d = ds.data.get(keys.depth(cam), None)
+        if d is None or d.dtype != DEPTH_DTYPE:
+            raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: depth of camera '{cam}' missing or not uint16")
+
+
+def describe(man: dict[str, Any]) -> str:
+    """Human summary of a manifest (for ``di2 info``)."""
+    eps = man["episodes"]
+    lines = [
+        f"format      {man['format']} v{man['format_version']}  (di2-trl {man['packages'].get('di2-trl', '?')})",
+        f"steps       {man['num_steps']} in {len(eps)} episodes",
+        "cameras     " + ", ".join(f"{c} {v.get('height')}x{v.get('width')}" for c, v in man["cameras"].items()),
+        f"depth       {man['depth']['dtype']} {man['depth']['units']} (0 = missing)",
+        f"seed        {man.get('seed')}",
+    ]
+    for t in man["tasks"]:
+        te = [e for e in eps if e["task_index"] == t["index"]]
+        ln = [e["length"] for e in te]
+        succ = sum(bool(e.get("success")) for e in te)
+        mean = sum(ln) / len(ln) if ln else 0.0
+        lines.append(
+            f"task {t['index']:>3}    {t['name']}: {len(te)} episodes ({succ} successful), mean length {mean:.1f}, "
+            f"discarded {t.get('discarded', 0)} — \"{t['instruction']}\""
+        )
+    total = sum(int(a["bytes"]) for a in man["arrays"].values())
+    lines.append(f"stored      {total / 2**20:.1f} MiB, {total / max(man['num_steps'], 1):.0f} bytes/step")
+    return "\n".join(lines)
+
+
+def dumps_manifest(man: dict[str, Any]) -> str:
+    return json.dumps(man, indent=2)

@@ -1,0 +1,229 @@
+"""History windows over a dataset: a TorchRL replay buffer whose sampler draws whole windows of
+T steps (default 12, window starts every 6 steps, as in the authors' release) and returns ``[B, T]``
+batches with episode-start padding marked by ``"mask"``."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.envs.transforms import Compose, Transform
+
+from di2_trl import keys
+from di2_trl.config import Config
+from di2_trl.data.storage import Dataset
+from di2_trl.data.transforms import DecodeFrames, DepthPreprocess
+
+
+@dataclasses.dataclass
+class WindowConfig(Config):
+    window: int = 12  # T: steps per window
+    stride: int = 6  # steps between successive window ends inside an episode
+    pad: int = 11  # at most this many padded steps before an episode's first frame (T-1: every frame ends a window)
+    frame_skip: int = 1  # spacing of the steps inside a window
+    batch_size: int = 32  # windows per batch
+    val_fraction: float = 0.1  # episodes held out per task
+    split_seed: int = 0
+    sample_seed: int = 0
+    depth_preprocess: bool = False  # add keys.depth_in(cam) (ViT-ready depth) on the buffer side
+    depth_noise: float = 0.0  # severity of the simulated sensor noise (0 = exact depth)
+    instruction: bool = True  # attach the instruction strings (NonTensor [B, T])
+    rgb_float: bool = True  # False: RGB stays uint8 (convert on the accelerator; 4x less host traffic)
+    prefetch: int = 0  # batches sampled ahead in background threads (torchrl ReplayBuffer prefetch)
+
+    def __post_init__(self) -> None:
+        for name in ("window", "stride", "frame_skip", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.pad < 0:
+            raise ValueError(f"pad must be >= 0, got {self.pad}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+
+def window_table(
+    starts: torch.Tensor, lengths: torch.Tensor, episodes: Sequence[int], cfg: WindowConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat row indices ``[W, T]`` and validity mask ``[W, T]`` of every window of ``episodes``.
+    Window ends run every ``stride`` steps from ``(T-1)*skip - pad`` and always include the last step;
+    positions before the episode start repeat its first frame with mask False."""
+    t, skip = cfg.window, cfg.frame_skip
+    offsets = torch.arange(-(t - 1), 1, dtype=torch.int64) * skip
+    idx, mask = [], []
+    for e in episodes:
+        s0, n = int(starts[e]), int(lengths[e])
+        first = min(max((t - 1) * skip - cfg.pad, 0), n - 1)
+        ends = torch.arange(first, n, cfg.stride, dtype=torch.int64)
+        if int(ends[-1]) != n - 1:
+            ends = torch.cat([ends, torch.tensor([n - 1])])
+        pos = ends[:, None] + offsets[None, :]
+        mask.append(pos >= 0)
+        idx.append(pos.clamp_min(0) + s0)
+    if not idx:
+        return torch.empty(0, t, dtype=torch.int64), torch.empty(0, t, dtype=torch.bool)
+    return torch.cat(idx), torch.cat(mask)
+
+
+class WindowSampler(Sampler):
+    """Samples windows (uniformly with replacement, or in order for evaluation passes) and returns
+    their ``B*T`` flat row indices; ``info["mask"]`` flags the padded rows."""
+
+    def __init__(self, index: torch.Tensor, mask: torch.Tensor, *, shuffle: bool = True, seed: int = 0):
+        if index.numel() == 0:
+            raise ValueError("WindowSampler: no windows (empty episode selection)")
+        self.index, self.mask, self.shuffle, self.seed = index, mask, shuffle, seed
+        self._gen = torch.Generator().manual_seed(seed)
+        self._cursor = 0
+
+    @property
+    def window(self) -> int:
+        return self.index.shape[1]
+
+    @property
+    def num_windows(self) -> int:
+        return self.index.shape[0]
+
+    def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
+        if batch_size % self.window:
+            raise ValueError(f"batch_size {batch_size} is not a multiple of the window length {self.window}")
+        b = batch_size // self.window
+        if self.shuffle:
+            w = torch.randint(self.num_windows, (b,), generator=self._gen)
+        else:
+            w = (torch.arange(b) + self._cursor) % self.num_windows
+            self._cursor = (self._cursor + b) % self.num_windows
+        return self.index[w].reshape(-1), {keys.MASK: self.mask[w].reshape(-1)}
+
+    def _empty(self) -> None:
+        self._cursor = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"rng": self._gen.get_state(), "cursor": self._cursor}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._gen.set_state(state_dict["rng"])
+        self._cursor = int(state_dict["cursor"])
+
+    def dumps(self, path: Any) -> None:  # the window table is rebuilt from the dataset
+        ...
+
+    def loads(self, path: Any) -> None:
+        ...
+
+    def __repr__(self) -> str:
+        return f"WindowSampler(windows={self.num_windows}, T={self.window}, shuffle={self.shuffle})"
+
+
+class WindowReplayBuffer(TensorDictReplayBuffer):
+    """``sample(B)`` -> ``[B, T]`` windows. Keys: the stored ones (RGB float32 [0,1] ``[B,T,3,H,W]``,
+    depth float32 metres ``[B,T,1,H,W]``, or cached features), ``"action"`` ``[B,T,7]``,
+    ``"proprio"``, ``"mask"`` bool ``[B,T]``, ``"instruction"`` NonTensor ``[B,T]``, ``("next", flags)``."""
+
+    def __init__(
+        self,
+        *,
+        storage: TensorStorage,
+        sampler: WindowSampler,
+        batch_size: int,
+        transform: Transform,
+        prefetch: int = 0,
+        instructions: Sequence[str] | None = None,
+    ):
+        self.window = sampler.window
+        self.windows_per_batch = batch_size
+        self.instructions = list(instructions) if instructions is not None else None
+        super().__init__(storage=storage, sampler=sampler, transform=transform, batch_size=batch_size * self.window,
+                         prefetch=prefetch or None)
+
+    def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs: Any) -> Any:
+        b = batch_size if batch_size is not None else self.windows_per_batch
+        data, info = super().sample(b * self.window, return_info=True, **kwargs)
+        data = data.reshape(b, self.window)
+        if self.instructions is not None:
+            # a window never leaves its episode, so one string object per window (not per frame)
+            tasks = data.get(keys.TASK_INDEX)[:, -1].tolist()
+            per_window = [NonTensorData(self.instructions[t], batch_size=[self.window]) for t in tasks]
+            data.set(keys.INSTRUCTION, NonTensorStack(*per_window, stack_dim=0))
+        return (data, info) if return_info else data
+
+    def __len__(self) -> int:
+        return self._sampler.num_windows
+
+    @property
+    def num_windows(self) -> int:
+        return self._sampler.num_windows
+
+
+def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Train / validation episode indices, split per task (deterministic in ``seed``). A task with a
+    single episode keeps it in training."""
+    tasks = ds.episode_tasks()
+    gen = torch.Generator().manual_seed(seed)
+    train, val = [], []
+    for t in sorted(set(tasks.tolist())):
+        eps = torch.nonzero(tasks == t).flatten()
+        eps = eps[torch.randperm(len(eps), generator=gen)].tolist()
+        k = round(val_fraction * len(eps)) if len(eps) > 1 else 0
+        k = max(k, 1) if val_fraction > 0 and len(eps) > 1 else k
+        val += eps[:k]
+        train += eps[k:]
+    return sorted(train), sorted(val)
+
+
+def make_window_buffer(
+    ds: Dataset,
+    episodes: Sequence[int] | None = None,
+    cfg: WindowConfig | None = None,
+    *,
+    features: TensorDictBase | None = None,
+    images: bool | None = None,
+    shuffle: bool = True,
+    extra_transforms: Sequence[Transform] = (),
+) -> WindowReplayBuffer:
+    """A window buffer over ``episodes`` of ``ds`` (all by default). With ``features`` (a feature
+    cache, [N] rows aligned with the dataset) the batches carry the cached keys; images are then
+    left out unless ``images=True``."""
+    cfg = cfg or WindowConfig()
+    episodes = list(range(ds.num_episodes)) if episodes is None else list(episodes)
+    starts, lengths = ds.episode_bounds()
+    index, mask = window_table(starts, lengths, episodes, cfg)
+    data: TensorDictBase = ds.data
+    if features is not None:
+        if features.shape[0] != ds.num_steps:
+            raise ValueError(f"feature cache has {features.shape[0]} rows, dataset {ds.root} has {ds.num_steps}")
+        if not (images if images is not None else False):
+            data = data.exclude(*[k for cam in ds.cameras for k in (keys.rgb(cam), keys.depth(cam))])
+        data = TensorDict({}, data.batch_size).update(data).update(features)
+    with_images = keys.rgb(ds.cameras[0]) in data.keys(True)
+    tfs: list[Transform] = []
+    if with_images:
+        tfs.append(DecodeFrames(ds.cameras, rgb=cfg.rgb_float))
+        if cfg.depth_noise > 0:
+            from di2_trl.data.noise import DepthNoise
+
+            tfs.append(DepthNoise([keys.depth(c) for c in ds.cameras], severity=cfg.depth_noise, seed=cfg.sample_seed))
+        if cfg.depth_preprocess:
+            tfs.append(DepthPreprocess(ds.cameras))
+    tfs += list(extra_transforms)
+    sampler = WindowSampler(index, mask, shuffle=shuffle, seed=cfg.sample_seed)
+    return WindowReplayBuffer(
+        storage=TensorStorage(data), sampler=sampler, batch_size=cfg.batch_size, transform=Compose(*tfs),
+        prefetch=cfg.prefetch,
+        instructions=ds.instructions if cfg.instruction else None,
+    )
+
+
+def make_window_buffers(
+    ds: Dataset, cfg: WindowConfig | None = None, *, features: TensorDictBase | None = None
+) -> tuple[WindowReplayBuffer, WindowReplayBuffer | None]:
+    """(train, validation) window buffers split by episode; validation is sequential (None if empty)."""
+    cfg = cfg or WindowConfig()
+    train, val = split_episodes(ds, cfg.val_fraction, cfg.split_seed)
+    tr = make_window_buffer(ds, train, cfg, features=features)
+    va = make_window_buffer(ds, val, cfg, features=features, shuffle=False) if val else None
+    return tr, va

@@ -1,0 +1,121 @@
+"""Action-prediction error (the paper's Fig. 4): on held-out demonstration episodes, the per-timestep
+Euclidean distance between the actions a model predicts from *predicted* depth (DCM alone; DCM + DAC)
+and those it predicts from *real* depth, as a plot over the episode timeline and one number each.
+
+Actions are the 7-D policy output with the gripper as its continuous value ``2·sigmoid(logit) − 1``
+(the executed ±1 gripper would make the distance jump by 2 on a single flip).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from di2_trl import keys
+from di2_trl.evaluation.analysis_replay import (
+    check_dataset_env,
+    codebook_bypass_chain,
+    episode_frames,
+    heldout_episodes,
+    load_completion_checkpoint,
+    replay,
+)
+from di2_trl.io import atomic_write_json, atomic_write_text
+
+_ACT = [keys.POSE, keys.GRIPPER_LOGIT]
+
+
+def continuous_action(td: Any) -> torch.Tensor:
+    return torch.cat([td.get(keys.POSE), 2 * torch.sigmoid(td.get(keys.GRIPPER_LOGIT)) - 1], -1).float()
+
+
+def _label(variant: str, kind: str) -> str:
+    if kind == "bypass":
+        return f"{variant}: DCM alone (codebook bypassed)"
+    return {"di2": "di2: DCM + DAC", "di2_mlp": "di2_mlp: MLP + DAC", "di2_no_dac": "di2_no_dac: DCM alone"}.get(
+        variant, variant)
+
+
+def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir: str | Path, *,
+                 episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True
+                 ) -> dict[str, Any]:
+    """Write ``action_error.json``, ``action_error.md`` and ``action_error.png`` into ``out_dir``."""
+    from di2_trl.data.storage import open_dataset
+
+    ds = open_dataset(dataset, verify="size")
+    models = []
+    for ck in checkpoints:  # every input is checked before anything is computed or written
+        chains, header = load_completion_checkpoint(ck, "the action-prediction error")
+        check_dataset_env(ds, header, Path(ck))
+        models.append((Path(ck), chains))
+    idx = heldout_episodes(ds, episodes, max_episodes)
+    curves: dict[str, list[torch.Tensor]] = {}
+    for ck, chains in models:
+        runs = {"real": chains.deploy_rgbd, "pred": chains.deploy}
+        bypass = codebook_bypass_chain(chains)
+        if bypass is not None:
+            runs["bypass"] = bypass
+        for e in tqdm(idx, desc=f"actions {chains.variant}", unit="ep", disable=not progress):
+            ep, instruction = episode_frames(ds, e)
+            out = replay(runs, ep, instruction, {k: _ACT for k in runs})
+            real = continuous_action(out["real"])
+            for kind in runs.keys() - {"real"}:
+                err = (continuous_action(out[kind]) - real).norm(dim=-1)
+                curves.setdefault(_label(chains.variant, kind), []).append(err)
+    summary = {
+        name: {"mean": float(torch.cat(v).mean()), "median": float(torch.cat(v).median()),
+               "final_step_mean": float(torch.stack([c[-1] for c in v]).mean()), "steps": int(sum(map(len, v)))}
+        for name, v in curves.items()
+    }
+    result = {
+        "dataset": str(dataset),
+        "checkpoints": [str(c) for c, _ in models],
+        "episodes": idx,
+        "metric": "Euclidean distance between 7-D actions (gripper 2*sigmoid-1) from predicted vs real depth",
+        "summary": summary,
+        "per_step": {name: [c.tolist() for c in v] for name, v in curves.items()},
+    }
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot(curves, out / "action_error.png")
+    atomic_write_json(out / "action_error.json", result)
+    lines = ["# Action-prediction error: predicted depth vs real depth", "",
+             f"Held-out demonstration episodes {idx} of `{dataset}`; lower is better.", "",
+             "| model | mean | median | at the last step | steps |", "|---|---|---|---|---|"]
+    lines += [f"| {n} | {s['mean']:.4f} | {s['median']:.4f} | {s['final_step_mean']:.4f} | {s['steps']} |"
+              for n, s in summary.items()]
+    lines += ["", "![action error](action_error.png)", ""]
+    atomic_write_text(out / "action_error.md", "\n".join(lines))
+    return result
+
+
+def _plot(curves: dict[str, list[torch.Tensor]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for name, v in curves.items():
+        length = max(len(c) for c in v)
+        padded = np.full((len(v), length), np.nan)
+        for i, c in enumerate(v):
+            padded[i, : len(c)] = c.numpy()
+        mean, std = np.nanmean(padded, 0), np.nanstd(padded, 0)
+        t = np.arange(length)
+        ax.plot(t, mean, label=f"{name} (mean {np.nanmean(padded):.3f})")
+        ax.fill_between(t, mean - std, mean + std, alpha=0.2)
+    ax.set_xlabel("step of the episode")
+    ax.set_ylabel("‖a(pred. depth) − a(real depth)‖")
+    ax.set_title("Action-prediction error on held-out demonstrations")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,119 @@
+"""Replaying held-out demonstration episodes through deployment chains (open loop: every chain sees
+the recorded frames, each keeps its own rolling history), and the checks that the data fit the model."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+
+from di2_trl import keys
+from di2_trl.checkpoint import load_checkpoint
+from di2_trl.evaluation.loading import check_checkpoint
+from di2_trl.policies import PolicyChains
+
+COMPLETION_VARIANTS = ("di2", "di2_no_dac", "di2_mlp")
+_HISTORY = [keys.HISTORY_FEATURES, keys.HISTORY_LEN]
+
+
+def _env_norm(env: Mapping[str, Any], source: str) -> dict[str, Any]:
+    from envs import EnvConfig
+
+    try:
+        d = EnvConfig.from_dict(dict(env), source=source).to_dict()
+    except ValueError as err:
+        raise ValueError(f"{source}: unreadable env config: {err}") from err
+    d.pop("max_steps", None)  # an evaluation-time limit, not a property of the frames
+    return d
+
+
+def check_dataset_env(ds: Any, header: Mapping[str, Any], ckpt: Path) -> None:
+    """The dataset's frames must come from the env config the checkpoint was trained on."""
+    man_env = ds.manifest.get("env")
+    if not isinstance(man_env, dict):
+        raise ValueError(f"{ds.root}: the dataset records no env config (manifest 'env'); cannot check that it "
+                         f"matches the checkpoint {ckpt}")
+    ck_env = (header.get("extra") or {}).get("env")
+    if not isinstance(ck_env, dict):
+        warnings.warn(f"{ckpt}: the checkpoint records no env config (extra['env']); not checking the dataset "
+                      f"{ds.root} against it", stacklevel=2)
+        return
+    a = _env_norm(man_env, f"{ds.root} manifest")
+    b = _env_norm(ck_env, f"{ckpt} extra['env']")
+    diff = [f"{k}: dataset {a.get(k)!r} != checkpoint {b.get(k)!r}" for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k)]
+    if diff:
+        raise ValueError(f"{ds.root}: the dataset comes from another env config than the checkpoint {ckpt}:\n  "
+                         + "\n  ".join(diff))
+
+
+def load_completion_checkpoint(path: str | Path, what: str) -> tuple[PolicyChains, dict[str, Any]]:
+    """A checkpoint with a depth-completion module (DI² and its ablations), loaded for analysis."""
+    path = Path(path)
+    header = check_checkpoint(path, "rgbd")
+    if header["variant"] not in COMPLETION_VARIANTS:
+        raise ValueError(f"{path}: variant '{header['variant']}' predicts no depth; {what} needs one of "
+                         f"{list(COMPLETION_VARIANTS)}")
+    chains = load_checkpoint(path, from_cache=False)
+    chains.modules.eval()
+    return chains, header
+
+
+def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
+    """DCM alone: the RGB-only chain fusing the DCM's tokens without the codebook (None without one)."""
+    if not (chains.spec.codebook and chains.spec.completion):
+        return None
+    from di2_trl.modules.fusion import RGB_ONLY
+    from di2_trl.policies import _chain  # the same builder as every other chain of the variant
+
+    return _chain(chains.modules, chains.cfg, chains.spec, False, "pred", training=False, modality=RGB_ONLY)
+
+
+def heldout_episodes(ds: Any, episodes: Sequence[int] | None, max_episodes: int, val_fraction: float = 0.1,
+                     split_seed: int = 0) -> list[int]:
+    if episodes:
+        bad = [e for e in episodes if not 0 <= e < ds.num_episodes]
+        if bad:
+            raise ValueError(f"{ds.root}: episodes {bad} out of range (dataset has {ds.num_episodes})")
+        return list(episodes)[:max_episodes] if max_episodes else list(episodes)
+    from di2_trl.data.windows import split_episodes
+
+    _, val = split_episodes(ds, val_fraction, split_seed)
+    if not val:
+        raise ValueError(f"{ds.root}: no held-out episodes (validation split of {val_fraction} is empty); "
+                         "pass episode indices")
+    return val[:max_episodes] if max_episodes else val
+
+
+def episode_frames(ds: Any, index: int) -> tuple[TensorDict, str]:
+    ep = ds.episode(index)
+    task_index = int(ep.get(keys.TASK_INDEX)[0])
+    return ep, ds.instructions[task_index]
+
+
+@torch.no_grad()
+def replay(chains: Mapping[str, TensorDictSequential], ep: TensorDictBase, instruction: str,
+           record: Mapping[str, Sequence[Any]]) -> dict[str, TensorDict]:
+    """Run every chain over the episode's frames; returns per chain the ``record`` keys stacked ``[L]``."""
+    obs_keys = [k for k in ep.keys(True, True) if isinstance(k, tuple) and k[0] in (keys.RGB, keys.DEPTH)]
+    obs_keys.append(keys.PROPRIO)
+    n = ep.shape[0]
+    out: dict[str, list[TensorDict]] = {name: [] for name in chains}
+    state: dict[str, TensorDict | None] = {name: None for name in chains}
+    for t in range(n):
+        frame = ep[t : t + 1].select(*obs_keys, strict=False)
+        frame.set_non_tensor(keys.INSTRUCTION, instruction)
+        for name, chain in chains.items():
+            td = frame.copy()
+            td.set(keys.IS_INIT, torch.tensor([[t == 0]]))
+            if state[name] is not None:
+                td.update(state[name])
+            td = chain(td)
+            state[name] = td.get("next").select(*_HISTORY)
+            out[name].append(td.select(*record[name], strict=False))
+    return {name: torch.cat(v, 0) for name, v in out.items()}

@@ -1,0 +1,102 @@
+"""Load a checkpoint for evaluation: the deployment chain of the requested input modality and the env
+config of the data it was trained on, with clear errors for what cannot be evaluated."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tensordict.nn import TensorDictSequential
+
+from di2_trl import keys
+from di2_trl.checkpoint import load_checkpoint, read_header
+from di2_trl.policies import PolicyChains
+
+MODALITIES = ("rgb", "rgbd")
+
+
+def is_depth_key(key: Any) -> bool:
+    """Whether a chain input is depth: raw depth images or the cached ViT features of depth."""
+    k = (key,) if isinstance(key, str) else tuple(key)
+    return k[0] == keys.DEPTH or (len(k) >= 2 and k[0] == keys.FEATURES and k[1] in ("vit_depth", "depth_in"))
+
+
+@dataclass
+class LoadedPolicy:
+    path: Path
+    header: dict[str, Any]
+    chains: PolicyChains
+    chain: TensorDictSequential  # the deployment chain of ``modality``
+    modality: str
+    env: dict[str, Any]  # EnvConfig fields of the training data (checkpoint extra["env"])
+    env_recorded: bool
+
+    @property
+    def variant(self) -> str:
+        return self.chains.variant
+
+
+def check_checkpoint(path: str | Path, modality: str, variant: str | None = None) -> dict[str, Any]:
+    """Validate the header (format version, variant) and the modality without building the model."""
+    path = Path(path)
+    if modality not in MODALITIES:
+        raise ValueError(f"modality must be one of {list(MODALITIES)}, got {modality!r}")
+    if not path.is_dir():
+        raise FileNotFoundError(f"checkpoint directory not found: {path}")
+    header = read_header(path)  # CheckpointError (a ValueError) names the file and the version
+    if variant is not None and header["variant"] != variant:
+        raise ValueError(f"{path}: checkpoint is of variant '{header['variant']}', expected '{variant}'")
+    return header
+
+
+def load_for_eval(path: str | Path, modality: str, variant: str | None = None) -> LoadedPolicy:
+    path = Path(path)
+    header = check_checkpoint(path, modality, variant)
+    # an image-fed model: a checkpoint trained on the feature cache gets the same seeded frozen ViT
+    chains = load_checkpoint(path, from_cache=False)
+    if modality == "rgb":
+        chain = chains.deploy
+        depth_in = [k for k in chain.in_keys if is_depth_key(k)]
+        if depth_in:
+            raise ValueError(
+                f"{path}: variant '{chains.variant}' needs depth at deployment (its chain reads {depth_in}); "
+                "it cannot be evaluated with --modality rgb — use --modality rgbd"
+            )
+    else:
+        if chains.deploy_rgbd is None:
+            raise ValueError(
+                f"{path}: variant '{chains.variant}' has no RGB-D deployment chain (it never uses depth at "
+                "test time); evaluate it with --modality rgb"
+            )
+        chain = chains.deploy_rgbd
+    chains.modules.eval()
+    extra = header.get("extra") or {}
+    env = extra.get("env")
+    recorded = isinstance(env, dict)
+    if not recorded:
+        warnings.warn(
+            f"{path}: the checkpoint does not record the env config of its training data (extra['env']); "
+            f"evaluating with the default EnvConfig at the model's image size {chains.cfg.vit.image_size}",
+            stacklevel=2,
+        )
+        env = {"height": chains.cfg.vit.image_size, "width": chains.cfg.vit.image_size}
+    return LoadedPolicy(path, header, chains, chain, modality, dict(env), recorded)
+
+
+def make_env_config(env: dict[str, Any], *, max_steps: int | None, cameras: tuple[str, ...], source: str):
+    """The EnvConfig to evaluate in: the training data's, with the step limit overridden."""
+    from envs import EnvConfig
+
+    data = dict(env)
+    if max_steps is not None:
+        data["max_steps"] = int(max_steps)
+    try:
+        cfg = EnvConfig.from_dict(data, source=f"{source} extra['env']")
+    except ValueError as err:
+        raise ValueError(f"{source}: cannot build the env config recorded in the checkpoint: {err}") from err
+    missing = [c for c in cameras if c not in cfg.cameras]
+    if missing:
+        raise ValueError(f"{source}: the model uses cameras {list(cameras)} but the env config has {list(cfg.cameras)}")
+    return cfg

@@ -1,0 +1,235 @@
+"""``evaluate(checkpoint, tasks, out_dir, cfg)``: collector-based evaluation on the tasks' fixed
+evaluation initial states, resumable, written as ``results.json`` + ``results.md`` (+ MP4 videos).
+
+Run directory layout::
+
+    out_dir/run.json               what is evaluated (checkpoint hash, modality, noise, env config)
+    out_dir/episodes/<task>__NN.json   one finished episode each, written atomically as it completes
+    out_dir/results.json|.md       the aggregate (rebuilt from episodes/ at the end of every run)
+    out_dir/videos/<task>__NN_{success|fail}.mp4
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from tqdm import tqdm
+
+from di2_trl.config import Config
+from di2_trl.evaluation.loading import check_checkpoint, load_for_eval, make_env_config
+from di2_trl.evaluation.results import Episode, EvalResults
+from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, video_token_keys
+from di2_trl.evaluation.summary import results_markdown
+from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+
+RUN_FILE = "run.json"
+RUN_FORMAT = "di2-eval-run/1"
+EPISODES_DIR = "episodes"
+VIDEOS_DIR = "videos"
+MAX_TRIALS = 50
+
+
+@dataclasses.dataclass
+class EvalConfig(Config):
+    modality: Literal["rgb", "rgbd"] = "rgb"
+    trials: int = MAX_TRIALS  # initial states per task: the first `trials` of the task's fixed 50
+    workers: int = 1  # env processes (ParallelEnv); 1 = in-process
+    depth_noise: float = 0.0  # severity of di2_trl.data.noise.DepthNoise on the env's depth (rgbd only)
+    video: int = 0  # episodes written as MP4
+    seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
+    max_steps: int | None = None  # None: each task's own step limit
+    label: str = ""  # the method's name in reports (default: the variant's paper name)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.trials <= MAX_TRIALS:
+            raise ValueError(f"trials must be in [1, {MAX_TRIALS}] (the fixed evaluation initial states), "
+                             f"got {self.trials}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.depth_noise < 0:
+            raise ValueError(f"depth_noise must be >= 0, got {self.depth_noise}")
+        if self.depth_noise > 0 and self.modality == "rgb":
+            raise ValueError("depth_noise has no effect with modality 'rgb' (the policy sees no depth); "
+                             "evaluate once without noise — that result holds at every severity")
+        if self.video < 0:
+            raise ValueError(f"video must be >= 0, got {self.video}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+
+
+def episode_name(task: str, index: int) -> str:
+    return f"{task.replace('/', '__')}__{index:02d}"
+
+
+def resolve_tasks(tasks: Sequence[str], suite: str | None = None) -> list[str]:
+    """Full task names: ``tasks`` (``suite/task`` or bare names within ``suite``), else all of ``suite``.
+    Raises listing the valid names before anything is written."""
+    import envs
+
+    if suite is not None:
+        valid = envs.list_tasks(suite)  # ValueError listing the suites
+    if not tasks:
+        if suite is None:
+            raise ValueError("give a suite or at least one task")
+        return valid
+    out = []
+    for t in tasks:
+        name = t if "/" in t or suite is None else f"{suite}/{t}"
+        envs.get_task(name)  # ValueError listing the valid tasks
+        if name not in out:
+            out.append(name)
+    return out
+
+
+def _fingerprint(loaded_header: dict[str, Any], ckpt: Path, cfg: EvalConfig, env: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "format": RUN_FORMAT,
+        "checkpoint": str(ckpt.resolve()),
+        "weights_sha256": loaded_header.get("weights_sha256", ""),
+        "variant": loaded_header["variant"],
+        "modality": cfg.modality,
+        "depth_noise": cfg.depth_noise,
+        "seed": cfg.seed,
+        "max_steps": cfg.max_steps,
+        "env": env,
+    }
+
+
+def _prepare_run_dir(out: Path, fp: dict[str, Any]) -> None:
+    """Create the run directory, or accept it when it holds this same evaluation (resume)."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a directory")
+    run_file = out / RUN_FILE
+    if out.is_dir() and any(out.iterdir()):
+        if not run_file.is_file():
+            raise FileExistsError(f"{out}: directory is not empty and holds no {RUN_FILE}; refusing to write there")
+        old = read_json(run_file, "eval run description")
+        # the checkpoint may have been moved: its weights' hash decides
+        diff = [k for k in fp if k != "checkpoint" and old.get(k) != fp[k]]
+        if diff:
+            details = "; ".join(f"{k}: {old.get(k)!r} != {fp[k]!r}" for k in diff)
+            raise FileExistsError(f"{out}: holds another evaluation (differs in {details}); choose another --out")
+        return
+    (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_file, fp)
+
+
+def _episode_from_traj(traj: Any, task: str, eval_seeds: Sequence[int]) -> Episode:
+    from di2_trl import keys
+
+    seed = int(traj.get(keys.INIT_SEED)[0])
+    nxt = traj.get("next")
+    return Episode(
+        task=task,
+        init_index=list(eval_seeds).index(seed),
+        init_seed=seed,
+        success=bool(nxt.get(keys.SUCCESS)[-1].item()),
+        steps=int(traj.shape[0]),
+        ret=float(nxt.get(keys.REWARD).sum().item()),
+        diverged=bool(nxt.get(keys.DIVERGED)[-1].item()),
+    )
+
+
+def _load_episodes(out: Path, wanted: dict[str, tuple[str, int]]) -> dict[str, Episode]:
+    done = {}
+    for name in wanted:
+        p = out / EPISODES_DIR / f"{name}.json"
+        if p.is_file():
+            try:
+                done[name] = Episode(**read_json(p, "episode record"))
+            except TypeError as err:
+                raise ValueError(f"{p}: malformed episode record ({err})") from err
+    return done
+
+
+def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
+    # spread over tasks: initial state 0 of every task first, then 1, ...
+    order = [(t, i) for i in range(trials) for t in tasks]
+    return set(order[:k])
+
+
+def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
+             cfg: EvalConfig | None = None) -> EvalResults:
+    """Evaluate ``checkpoint`` on ``tasks`` (full ``suite/task`` names); see the module docstring."""
+    import envs
+
+    cfg = cfg or EvalConfig()
+    ckpt, out = Path(checkpoint), Path(out_dir)
+    tasks = resolve_tasks(tasks)
+    specs = {t: envs.get_task(t) for t in tasks}
+    check_checkpoint(ckpt, cfg.modality)
+    loaded = load_for_eval(ckpt, cfg.modality)
+    env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
+                              source=str(ckpt))
+    env_dict = env_cfg.to_dict()
+    fp = _fingerprint(loaded.header, ckpt, cfg, loaded.env)
+    _prepare_run_dir(out, fp)  # only now is anything written
+
+    wanted = {episode_name(t, i): (t, i) for t in tasks for i in range(cfg.trials)}
+    done = _load_episodes(out, wanted)
+    videos = _video_set(tasks, cfg.trials, cfg.video)
+    token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
+    policy = DeployedPolicy(loaded.chain, keep=token_keys)
+    primer = loaded.chains.make_tensordict_primer()
+    bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
+    try:
+        for ti, task in enumerate(tasks):
+            spec = specs[task]
+            todo = [i for i in range(cfg.trials) if episode_name(task, i) not in done]
+            if not todo:
+                continue
+            max_steps = env_cfg.max_steps or spec.max_steps
+            for traj in collect_episodes(
+                task, [spec.eval_seeds[i] for i in todo], primer, policy, env_cfg=env_dict, max_steps=max_steps,
+                modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003 + 1009 * ti,
+                workers=cfg.workers,
+            ):
+                ep = _episode_from_traj(traj, task, spec.eval_seeds)
+                name = episode_name(task, ep.init_index)
+                if (task, ep.init_index) in videos:
+                    from di2_trl.evaluation.video import write_rollout_video
+
+                    tag = "success" if ep.success else "fail"
+                    write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
+                                        cams=list(env_cfg.cameras), depth_range=(env_cfg.depth_near, env_cfg.depth_far))
+                atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
+                done[name] = ep
+                bar.update(1)
+                bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
+    finally:
+        bar.close()
+        results = _write_results(out, loaded, cfg, tasks, done, wanted, env_dict)
+    return results
+
+
+def _write_results(out: Path, loaded: Any, cfg: EvalConfig, tasks: list[str], done: dict[str, Episode],
+                   wanted: dict[str, tuple[str, int]], env: dict[str, Any]) -> EvalResults:
+    eps = [done[n] for n in wanted if n in done]
+    eps.sort(key=lambda e: (tasks.index(e.task), e.init_index))
+    res = EvalResults(
+        variant=loaded.variant,
+        modality=cfg.modality,
+        checkpoint=str(loaded.path),
+        depth_noise=cfg.depth_noise,
+        label=cfg.label,
+        episodes=eps,
+        meta={
+            "tasks": tasks,
+            "trials": cfg.trials,
+            "complete": len(eps) == len(wanted),
+            "env": env,
+            "env_recorded_in_checkpoint": loaded.env_recorded,
+            "max_steps": cfg.max_steps,
+            "seed": cfg.seed,
+            "weights_sha256": loaded.header.get("weights_sha256", ""),
+            "exploration": "deterministic",
+            "mean_steps": (sum(e.steps for e in eps) / len(eps)) if eps else None,
+        },
+    )
+    res.save(out)
+    atomic_write_text(out / "results.md", results_markdown(res))
+    return res

@@ -1,0 +1,121 @@
+"""Rollout videos: per camera RGB | depth (when the policy saw it) | the depth tokens it fused, shown as
+an image through a PCA of the tokens (3 components → RGB, one cell per token), with the outcome marked."""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from di2_trl import keys
+
+
+def tokens_pca_images(tokens: Sequence[torch.Tensor], size: int) -> list[np.ndarray]:
+    """``tokens``: per camera ``[L, K, D]``. One PCA over the episode (all cameras) so colours are
+    comparable across frames and cameras; returns per camera uint8 ``[L, size, size, 3]`` (BGR)."""
+    flat = torch.cat([t.reshape(-1, t.shape[-1]).float() for t in tokens])
+    centred = flat - flat.mean(0)
+    q = min(3, centred.shape[0], centred.shape[1])
+    _, _, v = torch.linalg.svd(centred, full_matrices=False)
+    proj = centred @ v[:q].T
+    if q < 3:
+        proj = torch.cat([proj, proj.new_zeros(proj.shape[0], 3 - q)], 1)
+    lo, hi = proj.amin(0), proj.amax(0)
+    proj = (proj - lo) / (hi - lo).clamp_min(1e-6)
+    out, start = [], 0
+    for t in tokens:
+        n_frames, k = t.shape[0], t.shape[1]
+        p = proj[start:start + n_frames * k].reshape(n_frames, k, 3)
+        start += n_frames * k
+        side = math.ceil(math.sqrt(k))
+        grid = torch.zeros(n_frames, side * side, 3)
+        grid[:, :k] = p
+        img = (255 * grid.reshape(n_frames, side, side, 3)).to(torch.uint8).numpy()
+        out.append(np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_NEAREST) for f in img]))
+    return out
+
+
+def _depth_bgr(d: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    valid = d > 0
+    norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+    img = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)  # near = warm
+    img[~valid] = 0
+    return img
+
+
+def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: Sequence[Any] = (),
+                   depth_range: tuple[float, float] = (0.01, 3.0), min_size: int = 160) -> list[np.ndarray]:
+    n = traj.shape[0]
+    h = traj.get(keys.rgb(cams[0])).shape[-2]
+    scale = max(1, math.ceil(min_size / h))
+    size = h * scale
+    has_depth = keys.depth(cams[0]) in traj.keys(True)
+    pcas = tokens_pca_images([traj.get(k) for k in token_keys], size) if token_keys else []
+    # depth colour range fixed over the episode (5th-95th percentile of valid depth), clipped to near/far
+    ranges = {}
+    for c in cams if has_depth else ():
+        d = traj.get(keys.depth(c)).float()
+        v = d[d > 0]
+        lo, hi = (torch.quantile(v[:: max(1, v.numel() // 100_000)], torch.tensor([0.05, 0.95])).tolist()
+                  if v.numel() else depth_range)
+        ranges[c] = (max(lo, depth_range[0]), min(hi, depth_range[1]))
+    colour = (60, 180, 60) if episode.success else (40, 40, 220)
+    frames = []
+    for t in range(n):
+        rows = []
+        for ci, c in enumerate(cams):
+            rgb = traj.get(keys.rgb(c))[t].permute(1, 2, 0).numpy()
+            cells = [cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
+            if has_depth:
+                cells.append(_depth_bgr(traj.get(keys.depth(c))[t, 0].numpy(), *ranges[c]))
+            cells = [cv2.resize(x, (size, size), interpolation=cv2.INTER_NEAREST) for x in cells]
+            if pcas:
+                cells.append(pcas[ci][t])
+            row = np.concatenate(cells, axis=1)
+            cv2.putText(row, c, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            rows.append(row)
+        body = np.concatenate(rows, axis=0)
+        banner = np.full((22, body.shape[1], 3), 30, np.uint8)
+        last = t == n - 1
+        text = f"{episode.task}  #{episode.init_index}  step {t + 1}/{n}"
+        if last:
+            text += "  SUCCESS" if episode.success else "  FAIL"
+            banner[:] = colour
+        cv2.putText(banner, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        frame = np.concatenate([banner, body], axis=0)
+        if last:
+            cv2.rectangle(frame, (0, 0), (frame.shape[1] - 1, frame.shape[0] - 1), colour, 3)
+        frames.append(frame[: frame.shape[0] - frame.shape[0] % 2, : frame.shape[1] - frame.shape[1] % 2])
+    return frames + [frames[-1]] * 10  # hold the outcome for half a second
+
+
+def write_mp4(frames: Sequence[np.ndarray], out: str | Path, fps: int = 20) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
+    os.close(fd)
+    try:
+        h, w = frames[0].shape[:2]
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV cannot write MP4 to {out} (no mp4v encoder)")
+        for f in frames:
+            writer.write(np.ascontiguousarray(f))
+        writer.release()
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def write_rollout_video(traj: Any, out: str | Path, episode: Any, *, cams: Sequence[str],
+                        token_keys: Sequence[Any] = (), depth_range: tuple[float, float] = (0.01, 3.0)) -> Path:
+    return write_mp4(rollout_frames(traj, episode, cams=cams, token_keys=token_keys, depth_range=depth_range), out)

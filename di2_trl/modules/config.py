@@ -1,0 +1,146 @@
+"""Model configuration: one nested :class:`ModelConfig` builds every component and variant.
+
+The defaults are the CPU size (trains on 2 cores in minutes); :func:`release_config` gives the
+sizes of the authors' release (OpenCLIP ViT-L/14 at 224², 6-layer perceivers with 64 latents, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from di2_trl.config import Config
+from di2_trl.keys import CAMERAS
+
+
+@dataclasses.dataclass
+class ViTConfig(Config):
+    image_size: int = 128
+    patch: int = 16
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    freeze: bool = True
+    weights: str | None = None  # local safetensors file with the ViT's weights
+    # without a weights file the frozen ViT is a seeded random init, so the data layer's feature
+    # cache and a later image-fed policy get the same encoder
+    init_seed: int = 0
+
+
+@dataclasses.dataclass
+class PreprocessConfig(Config):
+    # OpenCLIP's RGB normalisation (release); depth gets the same one after being made 3-channel
+    mean: tuple[float, float, float] = (0.48145466, 0.4578275, 0.40821073)
+    std: tuple[float, float, float] = (0.26862954, 0.26130258, 0.27577711)
+    depth_min: float = 0.01
+    depth_max: float = 5.0
+
+
+@dataclasses.dataclass
+class TextConfig(Config):
+    kind: Literal["hashed", "minilm"] = "hashed"
+    max_len: int = 16
+    vocab_size: int = 4096  # hashed fallback: number of word buckets
+    minilm_device: str = "cpu"
+
+
+@dataclasses.dataclass
+class PerceiverConfig(Config):
+    layers: int = 2
+    latents: int = 16
+    heads: int = 4
+    dim_head: int = 32
+    ff_mult: int = 4
+
+
+@dataclasses.dataclass
+class DCMConfig(Config):
+    kind: Literal["dcm", "mlp"] = "dcm"
+    tokens: int | None = None  # k; None = the perceiver's latent count
+    layers: int = 2
+    heads: int = 4
+    dim_head: int = 32
+    ff_mult: int = 4
+    input: Literal["proj_rgb", "vit"] = "proj_rgb"  # release: Proj_rgb output; paper: ViT patches
+    detach_input: bool = True  # DCM(P, sg(f_rgb)) as in the align objective
+
+
+@dataclasses.dataclass
+class CodebookConfig(Config):
+    num_codes: int = 512
+    distance: Literal["cosine", "l2"] = "cosine"
+    decay: float = 0.99  # λ of the usage running average
+    anchor: Literal["probrandom", "closest", "random"] = "probrandom"
+    beta: float = 0.25
+    reinit: bool = True  # the CVQ-style re-initialisation of unused codes
+    dead_threshold: float = 1e-3  # a code is dead when p_k < dead_threshold / N
+
+
+@dataclasses.dataclass
+class FusionConfig(Config):
+    layers: int = 2
+    heads: int = 4
+    dim_head: int = 32
+    ff_mult: int = 4
+
+
+@dataclasses.dataclass
+class HeadConfig(Config):
+    hidden: int = 256
+    layers: int = 2
+    dropout: float = 0.1
+    use_proprio: bool = False
+    proprio_dim: int = 15
+    window: int = 12
+
+
+@dataclasses.dataclass
+class ModelConfig(Config):
+    cameras: tuple[str, ...] = CAMERAS
+    width: int = 128  # the shared token width (perceivers, DCM, codebook, fusion)
+    vit: ViTConfig = dataclasses.field(default_factory=ViTConfig)
+    preprocess: PreprocessConfig = dataclasses.field(default_factory=PreprocessConfig)
+    text: TextConfig = dataclasses.field(default_factory=TextConfig)
+    perceiver: PerceiverConfig = dataclasses.field(default_factory=PerceiverConfig)
+    dcm: DCMConfig = dataclasses.field(default_factory=DCMConfig)
+    codebook: CodebookConfig = dataclasses.field(default_factory=CodebookConfig)
+    fusion: FusionConfig = dataclasses.field(default_factory=FusionConfig)
+    head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
+    # modality dropout (Data Aug / MM Prompt): u < p_rgb → RGB only, u < p_rgb + p_depth → depth only
+    dropout_p_rgb: float = 0.3
+    dropout_p_depth: float = 0.3
+    # stage 1: the release trains the RGB perceiver too; the paper freezes the RGB model
+    warmup_train_rgb_perceiver: bool = True
+    # depth the di2 fusion sees in training: the release fine-tunes on real depth through the codebook
+    di2_train_depth: Literal["real", "pred"] = "real"
+    # component overrides: {"dcm": "my_pkg.my_mod:MyDCM"} or a registry name (see docs/MODULES.md)
+    components: dict[str, str] = dataclasses.field(default_factory=dict)
+
+
+def tiny_config() -> ModelConfig:
+    """A very small model for tests."""
+    return ModelConfig(
+        width=32,
+        vit=ViTConfig(image_size=32, patch=8, width=32, depth=1, heads=2),
+        text=TextConfig(max_len=8, vocab_size=256),
+        perceiver=PerceiverConfig(layers=1, latents=4, heads=2, dim_head=16),
+        dcm=DCMConfig(layers=1, heads=2, dim_head=16),
+        codebook=CodebookConfig(num_codes=16),
+        fusion=FusionConfig(layers=1, heads=2, dim_head=16),
+        head=HeadConfig(hidden=32, layers=1, window=4),
+    )
+
+
+def release_config() -> ModelConfig:
+    """The sizes of the authors' release (RoboFlamingo + DI²); too large to train on a CPU."""
+    return ModelConfig(
+        width=1024,
+        vit=ViTConfig(image_size=224, patch=14, width=1024, depth=24, heads=16),
+        text=TextConfig(kind="minilm", max_len=32),
+        perceiver=PerceiverConfig(layers=6, latents=64, heads=8, dim_head=64),
+        dcm=DCMConfig(tokens=64, layers=6, heads=8, dim_head=64),
+        codebook=CodebookConfig(num_codes=512),
+        fusion=FusionConfig(layers=4, heads=8, dim_head=64),
+        head=HeadConfig(hidden=1024, layers=4, dropout=0.1, window=12),
+    )

@@ -1,0 +1,161 @@
+"""Policy head: max-pool over the fusion states → LSTM over the history window → pose (tanh) + gripper.
+
+Training runs the LSTM over ``[B, T]`` windows. Deployment keeps a rolling window of the last T head
+inputs in the tensordict (TorchRL recurrent convention: read from the root, written under ``"next"``,
+reset where ``"is_init"`` is set) and re-runs the LSTM over it every step, as RoboFlamingo does.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
+
+from di2_trl import keys
+from di2_trl.modules.config import HeadConfig
+
+
+class MaskedMaxPool(nn.Module):
+    """Max over the valid text positions: [..., L, D], [..., L] → [..., D]."""
+
+    def forward(self, hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return hidden.masked_fill(~mask.unsqueeze(-1), float("-inf")).amax(-2)
+
+
+class HeadInput(nn.Module):
+    """The per-frame LSTM input: the pooled fused feature, optionally with the proprioception."""
+
+    def forward(self, fused: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        return fused if proprio is None else torch.cat([fused, proprio.float()], -1)
+
+
+class ActionHead(nn.Module):
+    """LSTM over the window → MLPs → 6-D delta pose (tanh) and the gripper logit."""
+
+    def __init__(self, cfg: HeadConfig, in_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.in_dim = in_dim
+        self.lstm = nn.LSTM(in_dim, cfg.hidden, cfg.layers, batch_first=True,
+                            dropout=cfg.dropout if cfg.layers > 1 else 0.0)
+        self.pose = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden // 2), nn.ReLU(),
+                                  nn.Linear(cfg.hidden // 2, keys.POSE_DIM), nn.Tanh())
+        self.gripper = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden // 2), nn.ReLU(),
+                                     nn.Linear(cfg.hidden // 2, 1))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [B, T, D] (or [..., B, T, D]); mask [B, T] False on episode-start padding."""
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"action head: input feature dim {x.shape[-1]} != expected {self.in_dim} "
+                             f"(head.use_proprio={self.cfg.use_proprio}); got shape {list(x.shape)}")
+        if x.dim() == 2:  # one frame per sample
+            pose, grip = self.forward(x.unsqueeze(1))
+            return pose.squeeze(1), grip.squeeze(1)
+        lead = x.shape[:-2]
+        x = x.reshape(-1, *x.shape[-2:])
+        if mask is not None:
+            # the window starts with padding at episode starts; left-align the valid frames so the
+            # LSTM starts on the first real frame, as the deployment window does
+            shift = (~mask.reshape(-1, x.shape[1])).long().cumprod(-1).sum(-1, keepdim=True)
+            t = torch.arange(x.shape[1], device=x.device).unsqueeze(0)
+            x = x.gather(1, (t + shift).clamp(max=x.shape[1] - 1).unsqueeze(-1).expand_as(x))
+        h, _ = self.lstm(x)
+        if mask is not None:
+            h = h.gather(1, (t - shift).clamp(min=0).unsqueeze(-1).expand_as(h))
+        pose, grip = self.pose(h), self.gripper(h)
+        return pose.reshape(*lead, *pose.shape[1:]), grip.reshape(*lead, *grip.shape[1:])
+
+
+class RecurrentActionHead(TensorDictModuleBase):
+    """Deployment head: append this frame to the rolling window, run the LSTM over it, act.
+
+    ``[B]`` (or unbatched) frames. The window lives in ``("history", "head_in")`` [T, D] (oldest
+    first, valid entries at the front) and ``("history", "len")``; the updated window is written
+    under ``"next"`` so that ``step_mdp`` carries it to the next step.
+    """
+
+    def __init__(self, core: ActionHead, window: int) -> None:
+        super().__init__()
+        self.core = core
+        self.window = window
+        self.in_keys = [keys.HEAD_IN, keys.HISTORY_FEATURES, keys.HISTORY_LEN, keys.IS_INIT]
+        self.out_keys = [keys.POSE, keys.GRIPPER_LOGIT, keys.ACTION,
+                         ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
+
+    def make_tensordict_primer(self):  # noqa: ANN201 - torchrl type
+        """A ``TensorDictPrimer`` that adds the (zero) rolling window to the env's reset output."""
+        from torchrl.data import Composite, Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        spec = Composite({
+            keys.HISTORY: Composite({
+                "head_in": Unbounded(shape=(self.window, self.core.in_dim)),
+                "len": Unbounded(shape=(1,), dtype=torch.int64),
+            })
+        })
+        return TensorDictPrimer(spec, default_value=0.0)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        x = td.get(keys.HEAD_IN)
+        unbatched = x.dim() == 1
+        if unbatched:
+            x = x.unsqueeze(0)
+        b, d, T = x.shape[0], x.shape[-1], self.window
+        hist = td.get(keys.HISTORY_FEATURES, None)
+        n = td.get(keys.HISTORY_LEN, None)
+        hist = x.new_zeros(b, T, d) if hist is None else hist.reshape(b, T, d).to(x.dtype)
+        n = torch.zeros(b, 1, dtype=torch.long, device=x.device) if n is None else n.reshape(b, 1).long()
+        init = td.get(keys.IS_INIT, None)
+        if init is not None:
+            n = torch.where(init.reshape(b, 1), torch.zeros_like(n), n)
+        full = n >= T
+        rolled = torch.cat([hist[:, 1:], x.unsqueeze(1)], 1)
+        pos = n.clamp(max=T - 1)
+        appended = hist.scatter(1, pos.unsqueeze(-1).expand(b, 1, d), x.unsqueeze(1))
+        hist = torch.where(full.unsqueeze(-1), rolled, appended)
+        n = (n + 1).clamp(max=T)
+        # the LSTM is causal: its output at n-1 depends only on the n valid frames at the front
+        h, _ = self.core.lstm(hist)
+        last = h.gather(1, (n - 1).unsqueeze(-1).expand(b, 1, h.shape[-1])).squeeze(1)
+        pose, grip = self.core.pose(last), self.core.gripper(last)
+        action = torch.cat([pose, torch.where(grip > 0, 1.0, -1.0)], -1)
+        if unbatched:
+            pose, grip, action, hist, n = (t.squeeze(0) for t in (pose, grip, action, hist, n))
+        td.set(keys.POSE, pose)
+        td.set(keys.GRIPPER_LOGIT, grip)
+        td.set(keys.ACTION, action)
+        td.set(("next", *keys.HISTORY_FEATURES), hist)
+        td.set(("next", *keys.HISTORY_LEN), n)
+        return td
+
+
+def pool_module() -> TensorDictModule:
+    return TensorDictModule(MaskedMaxPool(), in_keys=[keys.LM_HIDDEN, keys.TEXT_MASK], out_keys=[keys.FUSED])
+
+
+def head_input_module(use_proprio: bool) -> TensorDictModule:
+    in_keys = [keys.FUSED] + ([keys.PROPRIO] if use_proprio else [])
+    return TensorDictModule(HeadInput(), in_keys=in_keys, out_keys=[keys.HEAD_IN])
+
+
+class TrainActionHead(TensorDictModuleBase):
+    """Training head over ``[B, T]`` windows; uses ``"mask"`` (episode-start padding) when present."""
+
+    def __init__(self, core: ActionHead) -> None:
+        super().__init__()
+        self.core = core
+        self.in_keys = [keys.HEAD_IN, keys.MASK]
+        self.out_keys = [keys.POSE, keys.GRIPPER_LOGIT]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        mask = td.get(keys.MASK, None)
+        x = td.get(keys.HEAD_IN)
+        if mask is not None and x.dim() >= 3:
+            mask = mask.reshape(x.shape[:-1]).bool()
+        else:
+            mask = None
+        pose, grip = self.core(x, mask)
+        td.set(keys.POSE, pose)
+        td.set(keys.GRIPPER_LOGIT, grip)
+        return td

@@ -1,0 +1,391 @@
+"""Named policy variants built as ``TensorDictSequential`` chains from one :class:`ModelConfig`.
+
+``build_policy(variant, cfg)`` returns :class:`PolicyChains`: a training chain on ``[B, T]``
+windows, a deployment chain on ``[B]`` frames with the rolling history, and (where the variant can
+use it) an RGB-D deployment chain. All chains share one set of components (``.modules``).
+Components are resolved through a registry or an import path (``cfg.components``), so replacing
+one (e.g. the DCM) is one line of config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from collections.abc import Callable, Iterable
+from typing import Any, Literal
+
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from di2_trl import keys
+from di2_trl.modules.codebook import DepthAwareCodebook, codebook_module
+from di2_trl.modules.config import ModelConfig
+from di2_trl.modules.dcm import DCM, MLPCompletion, dcm_module
+from di2_trl.modules.depth_preprocess import depth_preprocess_module, rgb_preprocess_module
+from di2_trl.modules.fusion import (
+    RGB_ONLY,
+    RGBD,
+    GatedFusion,
+    ModalityDropout,
+    VisualTokens,
+    VisualTokensModule,
+    fusion_module,
+)
+from di2_trl.modules.head import (
+    ActionHead,
+    RecurrentActionHead,
+    TrainActionHead,
+    head_input_module,
+    pool_module,
+)
+from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
+from di2_trl.modules.text import make_text_encoder
+from di2_trl.modules.vit import make_vit, vit_module
+
+DepthSource = Literal["real", "pred", "q_real", "q_pred"] | None
+
+
+@dataclasses.dataclass(frozen=True)
+class VariantSpec:
+    """What a variant computes; ``train_depth``/``deploy_depth`` name the depth tokens fused."""
+
+    depth_branch: bool = False  # Proj_depth on real depth (training)
+    completion: bool = False  # DCM (or its MLP ablation)
+    codebook: bool = False
+    train_depth: DepthSource = None
+    deploy_depth: DepthSource = None  # the RGB-only deployment chain (None: RGB tokens only)
+    rgbd_deploy_depth: DepthSource = None  # the RGB-D deployment chain (None: no such chain)
+    dropout: bool = False
+    prompts: bool = False
+    teacher: bool = False  # depth branch used only as a distillation teacher
+    rgb_only: bool = True  # the deployment chain reads no depth key
+    dcm_kind: str | None = None
+
+
+VARIANTS: dict[str, VariantSpec] = {
+    "rgb": VariantSpec(),
+    "rgbd": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real"),
+    "data_aug": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", dropout=True),
+    "mm_prompt": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", dropout=True,
+                             prompts=True),
+    "cmkd": VariantSpec(depth_branch=True, teacher=True),
+    "crd": VariantSpec(depth_branch=True, teacher=True),
+    "di2_gt": VariantSpec(depth_branch=True, codebook=True, train_depth="q_real", deploy_depth="q_real",
+                          rgbd_deploy_depth="q_real", rgb_only=False),
+    "di2": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
+                       deploy_depth="q_pred", rgbd_deploy_depth="q_real"),
+    "di2_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
+                              rgbd_deploy_depth="real"),
+    "di2_mlp": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
+                           deploy_depth="q_pred", rgbd_deploy_depth="q_real", dcm_kind="mlp"),
+}
+
+# --- component registry ------------------------------------------------------------------------
+Factory = Callable[[ModelConfig], nn.Module]
+REGISTRY: dict[str, dict[str, Factory]] = {
+    "vit": {"vit": lambda c: make_vit(c.vit)},
+    "text": {
+        "hashed": lambda c: make_text_encoder(c.text.replace(kind="hashed"), c.width),
+        "minilm": lambda c: make_text_encoder(c.text.replace(kind="minilm"), c.width),
+    },
+    "proj_rgb": {"perceiver": lambda c: PerceiverResampler(c.perceiver, c.vit.width, c.width)},
+    "proj_depth": {"perceiver": lambda c: PerceiverResampler(c.perceiver, c.vit.width, c.width)},
+    "dcm": {"dcm": lambda c: DCM(c.dcm, _dcm_in(c), c.width, c.dcm.tokens or c.perceiver.latents),
+            "mlp": lambda c: MLPCompletion(c.dcm, _dcm_in(c), c.width, c.perceiver.latents)},
+    "codebook": {"dac": lambda c: DepthAwareCodebook(c.codebook, c.width)},
+    "fusion": {"gated_xattn": lambda c: GatedFusion(c.fusion, c.width)},
+    "head": {"lstm": lambda c: ActionHead(c.head, head_in_dim(c))},
+}
+
+
+def register_component(kind: str, name: str, factory: Factory) -> None:
+    """Make ``cfg.components[kind] = name`` build ``factory(cfg)``."""
+    if kind not in REGISTRY:
+        raise KeyError(f"unknown component kind '{kind}'; kinds: {sorted(REGISTRY)}")
+    REGISTRY[kind][name] = factory
+
+
+def head_in_dim(cfg: ModelConfig) -> int:
+    return cfg.width + (cfg.head.proprio_dim if cfg.head.use_proprio else 0)
+
+
+def _dcm_in(cfg: ModelConfig) -> int:
+    return cfg.width if cfg.dcm.input == "proj_rgb" else cfg.vit.width
+
+
+def _default_name(kind: str, cfg: ModelConfig, spec: VariantSpec) -> str:
+    if kind == "text":
+        return cfg.text.kind
+    if kind == "dcm":
+        return spec.dcm_kind or cfg.dcm.kind
+    return next(iter(REGISTRY[kind]))
+
+
+def _import(path: str) -> Any:
+    mod_name, _, attr = path.partition(":")
+    try:
+        obj: Any = importlib.import_module(mod_name)
+    except ImportError as err:
+        raise ImportError(f"component override '{path}': cannot import module '{mod_name}': {err}") from err
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ImportError(f"component override '{path}': '{mod_name}' has no attribute '{attr}'")
+        obj = getattr(obj, part)
+    return obj
+
+
+def build_component(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec()) -> nn.Module:
+    """The component ``kind``: ``cfg.components[kind]`` (registry name or ``pkg.mod:Obj``) or the default."""
+    if kind not in REGISTRY:
+        raise KeyError(f"unknown component kind '{kind}'; kinds: {sorted(REGISTRY)}")
+    name = cfg.components.get(kind) or _default_name(kind, cfg, spec)
+    if ":" in name:
+        factory = _import(name)
+    elif name in REGISTRY[kind]:
+        factory = REGISTRY[kind][name]
+    else:
+        raise KeyError(f"components.{kind} = '{name}': not a registered name {sorted(REGISTRY[kind])} "
+                       "nor an import path 'pkg.mod:Obj'")
+    module = factory(cfg)
+    if not isinstance(module, nn.Module):
+        raise TypeError(f"components.{kind} = '{name}' built a {type(module).__name__}, not an nn.Module")
+    return module
+
+
+def _wrap(kind: str, core: nn.Module, default: Callable[[nn.Module], TensorDictModuleBase],
+          in_keys: list, out_keys: list) -> TensorDictModuleBase:
+    """A core nn.Module is wrapped with the slot's keys; a TensorDictModule must already have them."""
+    if isinstance(core, TensorDictModuleBase):
+        got_in, got_out = [_k(k) for k in core.in_keys], [_k(k) for k in core.out_keys]
+        want_in, want_out = [_k(k) for k in in_keys], [_k(k) for k in out_keys]
+        if set(got_in) != set(want_in) or not set(want_out) <= set(got_out):
+            raise ValueError(
+                f"component '{kind}' ({type(core).__name__}) has in_keys={got_in} out_keys={got_out}; "
+                f"this chain needs in_keys={want_in} out_keys ⊇ {want_out}"
+            )
+        return core
+    return default(core)
+
+
+def _k(key: Any) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+# --- chains ------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class PolicyChains:
+    variant: str
+    cfg: ModelConfig
+    spec: VariantSpec
+    modules: nn.ModuleDict
+    train: TensorDictSequential
+    deploy: TensorDictSequential
+    deploy_rgbd: TensorDictSequential | None
+    from_cache: bool = False
+
+    def make_tensordict_primer(self):  # noqa: ANN201 - torchrl type
+        """The env transform that adds the deployment chain's (zero) rolling history on reset."""
+        return self.deploy[-1].make_tensordict_primer()
+
+    def parameters(self) -> Iterable[nn.Parameter]:
+        return self.modules.parameters()
+
+
+def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool = False) -> PolicyChains:
+    """Build the training / deployment chains of ``variant`` (see :data:`VARIANTS`)."""
+    if variant not in VARIANTS:
+        raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)}")
+    cfg = cfg or ModelConfig()
+    spec = VARIANTS[variant]
+    if spec.completion and (spec.dcm_kind or cfg.dcm.kind) == "mlp" and cfg.dcm.input == "vit":
+        raise ValueError("dcm.kind='mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
+    mods: dict[str, nn.Module] = {}
+    if not from_cache:
+        mods["vit"] = build_component("vit", cfg, spec)
+    mods["text"] = build_component("text", cfg, spec)
+    mods["proj_rgb"] = build_component("proj_rgb", cfg, spec)
+    if spec.depth_branch:
+        mods["proj_depth"] = build_component("proj_depth", cfg, spec)
+    if spec.completion:
+        mods["dcm"] = build_component("dcm", cfg, spec)
+    if spec.codebook:
+        mods["codebook"] = build_component("codebook", cfg, spec)
+    mods["visual"] = VisualTokens(_slots(cfg, spec), cfg.width, prompts=spec.prompts)
+    mods["fusion"] = build_component("fusion", cfg, spec)
+    mods["head"] = build_component("head", cfg, spec)
+    modules = nn.ModuleDict(mods)
+    if spec.codebook and spec.completion:
+        train_depth: DepthSource = "q_pred" if cfg.di2_train_depth == "pred" else "q_real"
+    elif spec.completion:
+        train_depth = "pred" if cfg.di2_train_depth == "pred" else "real"
+    else:
+        train_depth = spec.train_depth
+    train = _chain(modules, cfg, spec, from_cache, train_depth, training=True, modality=RGBD)
+    deploy = _chain(modules, cfg, spec, from_cache, spec.deploy_depth, training=False, modality=RGB_ONLY)
+    rgbd = None
+    if spec.rgbd_deploy_depth is not None:
+        rgbd = _chain(modules, cfg, spec, from_cache, spec.rgbd_deploy_depth, training=False, modality=RGBD)
+    return PolicyChains(variant, cfg, spec, modules, train, deploy, rgbd, from_cache)
+
+
+def _slots(cfg: ModelConfig, spec: VariantSpec) -> list[str]:
+    slots = [f"rgb/{c}" for c in cfg.cameras]
+    if spec.train_depth or spec.deploy_depth or spec.rgbd_deploy_depth:
+        slots += [f"depth/{c}" for c in cfg.cameras]
+    return slots
+
+
+def _depth_key(source: DepthSource, cam: str) -> tuple:
+    return {"real": keys.depth_tokens, "pred": keys.depth_pred_tokens,
+            "q_real": keys.depth_q_tokens, "q_pred": keys.depth_q_tokens}[source](cam)
+
+
+def _chain(modules: nn.ModuleDict, cfg: ModelConfig, spec: VariantSpec, from_cache: bool,
+           fuse_depth: DepthSource, *, training: bool, modality: int) -> TensorDictSequential:
+    cams = list(cfg.cameras)
+    # which depth tokens this chain computes
+    need_real = training and spec.depth_branch or fuse_depth in ("real", "q_real")
+    need_pred = spec.completion and (training or fuse_depth in ("pred", "q_pred"))
+    q_source = None
+    if spec.codebook:
+        if fuse_depth in ("q_real", "q_pred"):
+            q_source = "real" if fuse_depth == "q_real" else "pred"
+        elif training:
+            q_source = "real"
+    need_real = need_real or q_source == "real"
+    need_pred = need_pred or q_source == "pred"
+    dcm_from_vit = cfg.dcm.input == "vit"
+    steps: list[TensorDictModuleBase] = []
+    size = cfg.vit.image_size
+    if not from_cache:
+        vit = modules["vit"]
+        steps.append(rgb_preprocess_module(cfg.preprocess, size, cams))
+        steps.append(_wrap("vit", vit, lambda m: vit_module(m, [keys.rgb_in(c) for c in cams],
+                                                            [keys.vit_rgb(c) for c in cams]),
+                           [keys.rgb_in(c) for c in cams], [keys.vit_rgb(c) for c in cams]))
+        if need_real:
+            steps.append(depth_preprocess_module(cfg.preprocess, size, cams))
+            steps.append(_wrap("vit", vit, lambda m: vit_module(m, [keys.depth_in(c) for c in cams],
+                                                                [keys.vit_depth(c) for c in cams]),
+                               [keys.depth_in(c) for c in cams], [keys.vit_depth(c) for c in cams]))
+    steps.append(_per_cam("proj_rgb", modules, perceiver_module, keys.vit_rgb, keys.rgb_tokens, cams))
+    if need_real:
+        steps.append(_per_cam("proj_depth", modules, perceiver_module, keys.vit_depth, keys.depth_tokens, cams))
+    if need_pred:
+        src = keys.vit_rgb if dcm_from_vit else keys.rgb_tokens
+        steps.append(_per_cam("dcm", modules, dcm_module, src, keys.depth_pred_tokens, cams))
+    if q_source is not None:
+        src = keys.depth_tokens if q_source == "real" else keys.depth_pred_tokens
+        ins, outs = [src(c) for c in cams], [keys.depth_q_tokens(c) for c in cams]
+        idx = [keys.codebook_index(c) for c in cams]
+        steps.append(_wrap("codebook", modules["codebook"], lambda m: codebook_module(m, ins, outs, idx),
+                           ins, outs + idx))
+    use_modality = training and spec.dropout
+    if use_modality:
+        steps.append(ModalityDropout(cfg.dropout_p_rgb, cfg.dropout_p_depth, like=keys.rgb_tokens(cams[0])))
+    steps.append(modules["text"] if isinstance(modules["text"], TensorDictModuleBase) else
+                 _wrap("text", modules["text"], lambda m: m, [keys.INSTRUCTION], [keys.TEXT_TOKENS, keys.TEXT_MASK]))
+    sources = {f"rgb/{c}": keys.rgb_tokens(c) for c in cams}
+    if fuse_depth is not None:
+        sources.update({f"depth/{c}": _depth_key(fuse_depth, c) for c in cams})
+    steps.append(VisualTokensModule(modules["visual"], sources, use_modality=use_modality,
+                                    default_modality=modality))
+    fin = [keys.TEXT_TOKENS, keys.TEXT_MASK, keys.VISUAL_TOKENS, keys.VISUAL_MASK]
+    steps.append(_wrap("fusion", modules["fusion"], fusion_module, fin, [keys.LM_HIDDEN]))
+    steps.append(pool_module())
+    steps.append(head_input_module(cfg.head.use_proprio))
+    head = modules["head"]
+    if training:
+        steps.append(TrainActionHead(head))
+    else:
+        steps.append(RecurrentActionHead(head, cfg.head.window))
+    return TensorDictSequential(*steps)
+
+
+def _per_cam(kind: str, modules: nn.ModuleDict, wrapper: Callable, src: Callable, dst: Callable,
+             cams: list[str]) -> TensorDictModuleBase:
+    ins, outs = [src(c) for c in cams], [dst(c) for c in cams]
+    return _wrap(kind, modules[kind], lambda m: wrapper(m, ins, outs), ins, outs)
+
+
+def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
+                      vit: nn.Module | None = None) -> TensorDictSequential:
+    """The frozen image → ViT-feature chain (preprocessing + shared ViT) that the feature cache stores.
+
+    Images ``rgb(cam)`` (and ``depth(cam)``) → ``vit_rgb(cam)`` (and ``vit_depth(cam)``); a policy
+    built with ``from_cache=True`` starts from those keys.
+    """
+    cfg = cfg or ModelConfig()
+    cams, size = list(cfg.cameras), cfg.vit.image_size
+    vit = vit if vit is not None else build_component("vit", cfg)
+    steps = [rgb_preprocess_module(cfg.preprocess, size, cams),
+             vit_module(vit, [keys.rgb_in(c) for c in cams], [keys.vit_rgb(c) for c in cams])]
+    if depth:
+        steps += [depth_preprocess_module(cfg.preprocess, size, cams),
+                  vit_module(vit, [keys.depth_in(c) for c in cams], [keys.vit_depth(c) for c in cams])]
+    return TensorDictSequential(*steps)
+
+
+# --- per-stage trainable parameters ---------------------------------------------------------------
+STAGES = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
+_LM_SIDE = {"text", "visual", "fusion", "head"}
+
+
+def stage_modules(chains: PolicyChains, stage: str) -> set[str]:
+    """Names in ``chains.modules`` that ``stage`` trains (METHOD.md's stage table)."""
+    spec, cfg, have = chains.spec, chains.cfg, set(chains.modules)
+    if stage == "pretrain":
+        names = {"proj_rgb"} | _LM_SIDE | ({"vit"} if not cfg.vit.freeze else set())
+    elif stage == "warmup":
+        if not spec.depth_branch:
+            raise ValueError(f"stage 'warmup' trains the depth branch; variant '{chains.variant}' has none")
+        names = {"proj_depth"} | _LM_SIDE | ({"proj_rgb"} if cfg.warmup_train_rgb_perceiver else set())
+    elif stage == "align":
+        if not spec.completion:
+            raise ValueError(f"stage 'align' trains the DCM; variant '{chains.variant}' has none")
+        names = {"dcm"}
+    elif stage == "codebook":
+        if not spec.codebook:
+            raise ValueError(f"stage 'codebook' trains the codebook; variant '{chains.variant}' has none")
+        names = {"codebook"}
+    elif stage == "finetune":
+        names = set(_LM_SIDE)
+    elif stage == "baseline":
+        if spec.completion or spec.codebook:
+            raise ValueError(f"stage 'baseline' is for the baselines; '{chains.variant}' uses the DI² stages")
+        names = {"proj_rgb"} | _LM_SIDE
+        if spec.depth_branch and not spec.teacher:
+            names.add("proj_depth")
+    else:
+        raise ValueError(f"unknown stage '{stage}'; stages: {list(STAGES)}")
+    return names & have
+
+
+def set_trainable(chains: PolicyChains, stage: str) -> list[nn.Parameter]:
+    """Freeze everything but the modules ``stage`` trains; return their parameters for the optimiser.
+
+    Frozen modules are also put in eval mode (no dropout, no codebook re-initialisation); call this
+    after ``chains.train.train()``.
+    """
+    names = stage_modules(chains, stage)
+    params: list[nn.Parameter] = []
+    for name, mod in chains.modules.items():
+        on = name in names
+        mod.requires_grad_(on)
+        if not on:
+            mod.eval()
+        params += [p for p in mod.parameters() if on]
+    if not params:
+        raise ValueError(f"stage '{stage}' of variant '{chains.variant}' has no trainable parameters")
+    return params
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+__all__ = [
+    "VARIANTS", "STAGES", "REGISTRY", "PolicyChains", "VariantSpec", "build_policy", "build_component",
+    "build_vit_encoder",
+    "register_component", "set_trainable", "stage_modules", "count_parameters", "head_in_dim",
+]

@@ -1,0 +1,16 @@
+"""Panda-like tabletop task suites as TorchRL envs, with scripted experts."""
+
+from __future__ import annotations
+
+import os
+
+# EGL renders headless with the machine's Mesa; must be set before mujoco is imported
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
+from envs.experts import ExpertPolicy  # noqa: E402
+from envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
+from envs.tasks.spec import TaskSpec  # noqa: E402
+
+__all__ = ["EnvConfig", "ExpertPolicy", "TabletopEnv", "TaskSpec", "get_task", "list_suites", "list_tasks",
+           "make_env"]

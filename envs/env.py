@@ -1,0 +1,290 @@
+"""The TorchRL env: one tabletop task, RGB + metric depth from two cameras, 20 Hz delta-pose control."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from di2_trl import keys
+from di2_trl.config import Config
+from envs.cameras import CAMERA_NAMES, extrinsics, intrinsics
+from envs.controller import DiffIKController, mat_to_quat
+from envs.experts import TaskExpert
+from envs.render import CameraRenderer
+from envs.state import SceneState
+from envs.tasks import get_task
+from envs.tasks.spec import EVAL_SEED_BASE, PlacementError, TaskSpec, task_success
+from envs.world import build_world
+
+PROPRIO_DIM = 15  # ee pos (3), ee quat wxyz (4), gripper opening (1), joint positions (7)
+
+
+@dataclass
+class EnvConfig(Config):
+    height: int = 128
+    width: int = 128
+    cameras: tuple[str, ...] = CAMERA_NAMES
+    render: bool = True  # False: physics only (expert evaluation); images are zeros
+    use_meshes: bool = False  # draw the real Panda meshes (slow on the CPU rasteriser)
+    control_hz: float = 20.0
+    substeps: int = 10
+    pos_scale: float = 0.05
+    rot_scale: float = 0.5
+    depth_near: float = 0.01
+    depth_far: float = 3.0
+    max_steps: int = 0  # 0: the task's own step limit
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        bad = [c for c in self.cameras if c not in CAMERA_NAMES]
+        if bad or not self.cameras:
+            raise ValueError(f"cameras must be a non-empty subset of {CAMERA_NAMES}, got {self.cameras}")
+        if self.height < 8 or self.width < 8:
+            raise ValueError(f"height/width must be >= 8, got {self.height}x{self.width}")
+        if self.substeps < 1 or self.control_hz <= 0:
+            raise ValueError(f"substeps must be >= 1 and control_hz > 0, got {self.substeps}, {self.control_hz}")
+        if not 0 < self.depth_near < self.depth_far:
+            raise ValueError(f"need 0 < depth_near < depth_far, got {self.depth_near}, {self.depth_far}")
+
+
+class TabletopEnv(EnvBase):
+    """A Panda-like arm on a table solving one task; batch size ``[]``."""
+
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        config: EnvConfig | None = None,
+        *,
+        seed: int | None = None,
+        init_seeds: Sequence[int] | None = None,
+        expert: bool = False,
+    ) -> None:
+        super().__init__(device="cpu", batch_size=torch.Size([]))
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.config = config or EnvConfig()
+        cfg = self.config
+        self.expert_enabled = expert
+        self.max_steps = cfg.max_steps or self.task.max_steps
+        self.world = build_world(self.task.objects, height=cfg.height, width=cfg.width,
+                                 timestep=1.0 / cfg.control_hz / cfg.substeps, use_meshes=cfg.use_meshes,
+                                 depth_near=cfg.depth_near, depth_far=cfg.depth_far)
+        self.model = self.world.model
+        self.data = mujoco.MjData(self.model)
+        self.state = SceneState(self.world, self.data)
+        self.controller = DiffIKController(self.model, self.world.arm, pos_scale=cfg.pos_scale,
+                                           rot_scale=cfg.rot_scale)
+        self._finger_q = [self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                          for j in self.world.arm.finger_joints]
+        self._renderer: CameraRenderer | None = None
+        self._init_queue = [int(s) for s in init_seeds] if init_seeds is not None else None
+        for s in self._init_queue or ():
+            if s < 0:
+                raise ValueError(f"init seeds must be >= 0, got {s}")
+        self._rng = np.random.default_rng(seed)
+        self._expert = TaskExpert(self.task) if expert else None
+        self._steps = 0
+        self._init_seed = -1
+        self._diverged = False
+        self._succeeded = False
+        self._make_specs()
+        if seed is not None:
+            self.set_seed(seed)
+
+    # --- specs ----------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        cfg = self.config
+        h, w = cfg.height, cfg.width
+        near, far = self._near_far()
+        obs = {
+            keys.RGB: Composite({c: Bounded(0, 255, (3, h, w), dtype=torch.uint8) for c in cfg.cameras}),
+            keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras}),
+            keys.PROPRIO: Unbounded((PROPRIO_DIM,), dtype=torch.float32),
+            keys.INSTRUCTION: NonTensor(shape=(), example_data=self.task.instruction),
+            keys.TASK_NAME: NonTensor(shape=(), example_data=self.task.name),
+            keys.INIT_SEED: Unbounded((), dtype=torch.int64),
+            keys.SUCCESS: Categorical(2, (1,), dtype=torch.bool),
+            keys.DIVERGED: Categorical(2, (1,), dtype=torch.bool),
+        }
+        if self.expert_enabled:
+            obs[keys.EXPERT_ACTION] = Bounded(-1.0, 1.0, (keys.ACTION_DIM,), dtype=torch.float32)
+        self.observation_spec = Composite(obs)
+        self.action_spec = Bounded(-1.0, 1.0, (keys.ACTION_DIM,), dtype=torch.float32)
+        self.reward_spec = Unbounded((1,), dtype=torch.float32)
+        self.done_spec = Composite(
+            {k: Categorical(2, (1,), dtype=torch.bool) for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)}
+        )
+
+    def _near_far(self) -> tuple[float, float]:
+        ext = self.model.stat.extent
+        return float(self.model.vis.map.znear * ext), float(self.model.vis.map.zfar * ext)
+
+    # --- public helpers -------------------------------------------------------------------
+    def camera_info(self) -> dict[str, dict]:
+        near, far = self._near_far()
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        out = {}
+        for c in self.config.cameras:
+            cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, c)
+            out[c] = {
+                "intrinsics": intrinsics(float(self.model.cam_fovy[cid]), self.config.height, self.config.width),
+                "extrinsics": extrinsics(self.model, self.data, c),
+                "near": near,
+                "far": far,
+                "height": self.config.height,
+                "width": self.config.width,
+                "depth_units": "m",
+                "convention": "camera looks along -z, +y up; image row 0 is the top",
+            }
+        return out
+
+    @property
+    def scene(self) -> SceneState:
+        """Privileged physics state (for experts, tests and debugging; not an observation)."""
+        return self.state
+
+    # --- EnvBase --------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def _next_init_seed(self) -> int:
+        if self._init_queue is not None:
+            if not self._init_queue:
+                raise ValueError(f"{self.task.name}: the queue of init_seeds is exhausted")
+            return self._init_queue.pop(0)
+        # demonstration seeds: below EVAL_SEED_BASE, so never an evaluation initial state
+        return int(self._rng.integers(0, EVAL_SEED_BASE))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        init_seed = self._next_init_seed()
+        self._init_seed = init_seed
+        rng = np.random.default_rng(init_seed)
+        for _ in range(20):
+            try:
+                layout, drawers = self.task.sampler(rng)
+                break
+            except PlacementError:
+                continue
+        else:  # pragma: no cover - samplers are tested on every task
+            raise RuntimeError(f"{self.task.name}: no collision-free layout for init seed {init_seed}")
+        mujoco.mj_resetData(self.model, self.data)
+        self.controller.reset(self.data)
+        for a in self._finger_q:
+            self.data.qpos[a] = 0.04
+        for name, (x, y, yaw) in layout.items():
+            self.state.place(name, x, y, yaw)
+        for cab, q in drawers.items():
+            self.state.set_drawer(cab, q)
+        mujoco.mj_forward(self.model, self.data)
+        # let objects settle on the table before the first frame
+        for _ in range(10):
+            mujoco.mj_step(self.model, self.data)
+        self._steps = 0
+        self._diverged = False
+        self._succeeded = task_success(self.state, self.task)
+        if self._expert is not None:
+            self._expert.reset()
+        return self._observation()
+
+    def _check_action(self, action: torch.Tensor) -> np.ndarray:
+        if action.shape != (keys.ACTION_DIM,):
+            raise ValueError(f"action must have shape ({keys.ACTION_DIM},), got {tuple(action.shape)}")
+        a = action.detach().to(torch.float64).cpu().numpy()
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN/inf: {a.tolist()}")
+        return np.clip(a, -1.0, 1.0)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        a = self._check_action(tensordict.get(keys.ACTION))
+        if not self._diverged:
+            self.controller.apply(self.data, a)
+            try:
+                for _ in range(self.config.substeps):
+                    mujoco.mj_step(self.model, self.data)
+            except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
+                self._diverged = True
+            if (not self._diverged) and (
+                not np.all(np.isfinite(self.data.qpos))
+                or not np.all(np.isfinite(self.data.qvel))
+                or self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+                or float(np.abs(self.data.qvel).max()) > 1e3
+            ):
+                self._diverged = True
+        self._steps += 1
+        was = self._succeeded
+        self._succeeded = (not self._diverged) and task_success(self.state, self.task)
+        out = self._observation()
+        terminated = self._succeeded or self._diverged
+        truncated = self._steps >= self.max_steps and not terminated
+        out.set(keys.REWARD, torch.tensor([1.0 if (self._succeeded and not was) else 0.0]))
+        out.set(keys.TERMINATED, torch.tensor([terminated]))
+        out.set(keys.TRUNCATED, torch.tensor([truncated]))
+        out.set(keys.DONE, torch.tensor([terminated or truncated]))
+        return out
+
+    def _observation(self) -> TensorDict:
+        cfg = self.config
+        d = self.data
+        if self._diverged:
+            # recover a finite state so that rendering and the next reset work
+            mujoco.mj_resetData(self.model, self.data)
+            self.controller.reset(self.data)
+            mujoco.mj_forward(self.model, self.data)
+        pos, mat = self.controller.ee_pose(d)
+        proprio = np.concatenate([pos, mat_to_quat(mat), [self.state.gripper_opening()], d.qpos[self.controller.qadr]])
+        rgb, depth = {}, {}
+        if cfg.render:
+            if self._renderer is None:
+                self._renderer = CameraRenderer(self.model, cfg.cameras, cfg.height, cfg.width)
+            for c, (im, dp) in self._renderer.render(d).items():
+                rgb[c] = torch.from_numpy(im)
+                depth[c] = torch.from_numpy(dp)
+        else:
+            near, far = self._near_far()
+            for c in cfg.cameras:
+                rgb[c] = torch.zeros(3, cfg.height, cfg.width, dtype=torch.uint8)
+                depth[c] = torch.full((1, cfg.height, cfg.width), far, dtype=torch.float32)
+        out = TensorDict(
+            {
+                keys.RGB: TensorDict(rgb, []),
+                keys.DEPTH: TensorDict(depth, []),
+                keys.PROPRIO: torch.as_tensor(proprio, dtype=torch.float32),
+                keys.INIT_SEED: torch.tensor(self._init_seed, dtype=torch.int64),
+                keys.SUCCESS: torch.tensor([self._succeeded]),
+                keys.DIVERGED: torch.tensor([self._diverged]),
+            },
+            batch_size=[],
+        )
+        out.set_non_tensor(keys.INSTRUCTION, self.task.instruction)
+        out.set_non_tensor(keys.TASK_NAME, self.task.name)
+        if self._expert is not None:
+            act = self._expert.act(self.state) if not self._diverged else np.zeros(7, np.float32)
+            out.set(keys.EXPERT_ACTION, torch.as_tensor(np.clip(act, -1, 1), dtype=torch.float32))
+        return out
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_env(
+    task: str,
+    config: EnvConfig | None = None,
+    *,
+    seed: int | None = None,
+    init_seeds: Sequence[int] | None = None,
+    expert: bool = False,
+) -> TabletopEnv:
+    """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`)."""
+    return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert)
+
+

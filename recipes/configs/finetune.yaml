@@ -1,0 +1,16 @@
+# Stage 4: fusion + head on the frozen codebook fed with real depth (release's last step).
+# di2 train finetune datasets=[DIR] [key=value ...]
+stage: finetune
+variant: di2
+datasets: []
+init_from: runs/di2/codebook
+use_cache: true
+out_dir: runs/di2/finetune
+window: {window: 12, stride: 6, val_fraction: 0.1}
+train:
+  steps: 1000
+  batch_size: 16
+  ckpt_every: 250
+  val_every: 250
+  val_batches: 4
+  optim: {name: adamw, lr: 1.0e-4, weight_decay: 0.1, schedule: constant, warmup_steps: 50}

@@ -1,0 +1,109 @@
+"""The whole DI² sequence from the pre-trained RGB policy: warm-up → align → codebook → fine-tune
+(the stages the variant has), then optionally the baselines on the same data, each from the same
+pre-trained policy. Each stage writes ``<out_dir>/<stage>/`` and starts from the previous one's
+``model/``; with ``--resume`` finished stages are skipped and an interrupted one continues.
+
+    di2 train pipeline datasets=[runs/data/target] out_dir=runs/di2 baselines=[rgb]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from di2_trl.config import Config
+from di2_trl.data.windows import WindowConfig
+from di2_trl.io import read_json
+from di2_trl.policies import VARIANTS
+from di2_trl.train import OptimConfig, TrainConfig
+from recipes.common import BASELINE_VARIANTS, DI2_VARIANTS, MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
+
+
+def _train(steps: int, lr: float = 1e-4, name: str = "adamw") -> TrainConfig:
+    return TrainConfig(steps=steps, optim=OptimConfig(name=name, lr=lr))  # type: ignore[arg-type]
+
+
+@dataclasses.dataclass
+class PipelineConfig(Config):
+    variant: str = "di2"  # di2, or an ablation: di2_mlp (MLP instead of DCM), di2_no_dac, di2_gt
+    datasets: list[str] = dataclasses.field(default_factory=list)
+    window: WindowConfig = dataclasses.field(default_factory=WindowConfig)
+    model_overrides: list[str] = dataclasses.field(default_factory=list)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    init_from: str = SHIPPED
+    use_cache: bool = True
+    out_dir: str = "runs/di2"
+    warmup: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
+    align: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
+    codebook: TrainConfig = dataclasses.field(default_factory=lambda: _train(500, 3e-4, "adam"))
+    finetune: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
+    # baselines fine-tuned on the same data, from the same init; by default with the action-loss
+    # budget of DI² (warm-up + fine-tune steps)
+    baselines: list[str] = dataclasses.field(default_factory=list)
+    baseline: TrainConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.variant not in DI2_VARIANTS:
+            raise ValueError(f"pipeline variant must be one of {list(DI2_VARIANTS)}, got '{self.variant}'")
+        bad = [b for b in self.baselines if b not in BASELINE_VARIANTS]
+        if bad:
+            raise ValueError(f"baselines {bad} are not baseline variants {list(BASELINE_VARIANTS)}")
+
+
+def stages_of(variant: str) -> list[str]:
+    spec = VARIANTS[variant]
+    return ["warmup"] + (["align"] if spec.completion else []) + (["codebook"] if spec.codebook else []) + ["finetune"]
+
+
+def _finished(out: Path, steps: int) -> bool:
+    summary = out / "summary.json"
+    return (out / MODEL_DIR / "checkpoint.json").is_file() and summary.is_file() and \
+        read_json(summary, "summary").get("steps") == steps
+
+
+def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig, init: str, out: Path,
+                 teacher: str = "") -> RunConfig:
+    return RunConfig(stage=stage, variant=variant, datasets=list(p.datasets), window=p.window,  # type: ignore[arg-type]
+                     model_overrides=list(p.model_overrides), train=train, loss=p.loss, init_from=init,
+                     teacher_from=teacher, use_cache=p.use_cache, out_dir=str(out))
+
+
+def main(p: PipelineConfig, resume: bool = False) -> dict[str, Path]:
+    """Returns {stage or baseline name: final checkpoint dir}."""
+    root = Path(p.out_dir)
+    results: dict[str, Path] = {}
+    init = p.init_from
+    for stage in stages_of(p.variant):
+        out = root / stage
+        train = getattr(p, stage)
+        if not (resume and _finished(out, train.steps)):
+            run_stage(stage_config(p, stage, p.variant, train, init, out), resume=resume and out.exists())
+        results[stage] = out / MODEL_DIR
+        init = str(out / MODEL_DIR)
+    budget = p.baseline or p.warmup.replace(steps=p.warmup.steps + p.finetune.steps)
+    for name in p.baselines:
+        out = root / "baselines" / name
+        teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
+        if not (resume and _finished(out, budget.steps)):
+            run_stage(stage_config(p, "baseline", name, budget, p.init_from, out, teacher), resume=resume and out.exists())
+        results[name] = out / MODEL_DIR
+    return results
+
+
+def cli(argv: list[str] | None = None) -> dict[str, Path]:
+    import argparse
+
+    from di2_trl.config import load_yaml
+    from recipes.common import CONFIG_DIR
+
+    ap = argparse.ArgumentParser(prog="recipes/pipeline.py", description="run the whole DI² sequence")
+    ap.add_argument("--config", default=str(CONFIG_DIR / "pipeline.yaml"))
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("overrides", nargs="*")
+    args = ap.parse_args(argv)
+    return main(load_yaml(PipelineConfig, args.config, args.overrides), resume=args.resume)
+
+
+if __name__ == "__main__":
+    for k, v in cli().items():
+        print(f"{k}: {v}")

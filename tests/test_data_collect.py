@@ -1,0 +1,94 @@
+"""Collection on the real env (small: 1 task, 2 demos, 32 px): dataset contents, determinism across
+worker counts, kill -9 + resume, and refusal to overwrite."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from di2_trl import keys
+from di2_trl.data.collect import CollectConfig, collect, episode_seed
+from di2_trl.data.manifest import DatasetError
+from di2_trl.data.storage import open_dataset
+
+TASK = "red_cube_on_plate"
+CFG = CollectConfig(suite="goal", tasks=[TASK], demos=2, seed=7, size=32)
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return collect(CFG, tmp_path_factory.mktemp("collect") / "ref", workers=2, progress=False)
+
+
+def _checksums(root: Path) -> dict[str, str]:
+    man = json.loads((root / "manifest.json").read_text())
+    return {k: v["sha256"] for k, v in man["arrays"].items()}
+
+
+def test_collected_dataset_contents(reference: Path) -> None:
+    ds = open_dataset(reference, verify="full")
+    man = ds.manifest
+    assert ds.num_episodes == 2 and man["tasks"][0]["name"] == f"goal/{TASK}"
+    assert man["tasks"][0]["instruction"] and "discarded" in man["tasks"][0]
+    assert all(e["success"] for e in man["episodes"])
+    for e in man["episodes"]:  # seeds are the pure function of (seed, task, attempt)
+        assert e["init_seed"] == episode_seed(7, f"goal/{TASK}", e["attempt"])
+    assert man["cameras"]["front"]["height"] == 32 and len(man["cameras"]["wrist"]["intrinsics"]) == 3
+    assert man["env"]["height"] == 32 and man["collect"]["demos"] == 2
+    td = ds.data
+    assert td.get(keys.rgb("front")).shape[1:] == (3, 32, 32)
+    assert td.get(keys.depth("wrist")).dtype == torch.uint16
+    assert td.get(keys.ACTION).shape[1:] == (7,) and td.get(keys.PROPRIO).shape[1:] == (15,)
+    ends = td.get(("next", keys.DONE)).squeeze(-1).nonzero().flatten().tolist()
+    assert ends == [e["start"] + e["length"] - 1 for e in man["episodes"]]
+    assert bool(td.get(("next", keys.SUCCESS))[torch.tensor(ends)].all())
+    assert (reference / "config.yaml").is_file()
+
+
+def test_kill_resume_and_worker_count_give_identical_arrays(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    cmd = [sys.executable, "-m", "di2_trl.cli", "collect", "--suite", "goal", "--task", TASK, "--demos", "2",
+           "--seed", "7", "--size", "32", "--workers", "2", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if list((out / "chunks").glob("*/episode.json")):
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the whole group: the CLI and its env workers
+        proc.wait()
+    if not (out / "manifest.json").exists():
+        with pytest.raises(DatasetError, match="incomplete dataset"):
+            open_dataset(out)
+    # resume with another worker count: same stored arrays
+    collect(CFG, out, workers=1, progress=False)
+    assert _checksums(out) == _checksums(reference)
+    assert not (out / "chunks").exists()
+    # rerunning a finished collection is a no-op
+    before = (out / "manifest.json").read_bytes()
+    collect(CFG, out, workers=2, progress=False)
+    assert (out / "manifest.json").read_bytes() == before
+
+
+def test_never_overwrites_another_dataset(reference: Path, tmp_path: Path) -> None:
+    with pytest.raises(FileExistsError, match="holds another dataset"):
+        collect(CFG.replace(demos=3), reference, progress=False)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a di2 collection"):
+        collect(CFG, foreign, progress=False)
+    assert (foreign / "notes.txt").read_text() == "mine"

@@ -1,0 +1,135 @@
+"""Collector-based evaluation on real envs with small, randomly initialised (but real) policies."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from di2_trl import keys
+from di2_trl.checkpoint import HEADER, save_checkpoint
+from di2_trl.evaluation.loading import is_depth_key
+from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.rollout import make_worker_env, split_seeds
+from di2_trl.evaluation.runner import EvalConfig, evaluate
+from di2_trl.modules.config import tiny_config
+from di2_trl.policies import build_policy
+
+TASK = "spatial/bowl_behind_plate"
+ENV = {"height": 32, "width": 32}
+
+
+def _ckpt(root, variant, env=ENV):
+    torch.manual_seed(0)
+    return save_checkpoint(root / f"ckpt_{variant}", build_policy(variant, tiny_config()), extra={"env": env})
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    return {v: _ckpt(root, v) for v in ("di2", "di2_gt", "rgb")}
+
+
+@pytest.fixture(scope="module")
+def serial_run(ckpts, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "run"
+    cfg = EvalConfig(trials=2, max_steps=4, video=1, progress=False)
+    return out, evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], out, cfg)
+
+
+def test_eval_writes_episodes_results_and_video(serial_run):
+    out, res = serial_run
+    assert [(e.task, e.init_index) for e in res.episodes] == [(TASK, 0), (TASK, 1), ("goal/open_drawer", 0),
+                                                               ("goal/open_drawer", 1)]
+    assert all(e.steps == 4 and not e.success for e in res.episodes)
+    back = EvalResults.load(out)
+    assert back.episodes == res.episodes and back.variant == "di2" and back.modality == "rgb"
+    data = json.loads((out / "results.json").read_text())
+    assert data["tasks"][TASK]["trials"] == 2 and len(data["suites"]["spatial"]["ci95"]) == 2
+    md = (out / "results.md").read_text()
+    assert "| spatial/bowl_behind_plate | 0/2 | 0.0 | [0.0, 65.8] |" in md
+    videos = sorted((out / "videos").glob("*.mp4"))
+    assert [v.name for v in videos] == ["spatial__bowl_behind_plate__00_fail.mp4"]
+    assert videos[0].stat().st_size > 1000
+
+
+def test_rgb_modality_hides_depth_from_the_policy(ckpts):
+    env = make_worker_env(TASK, ENV, [1_000_000_000], "rgb", 0.0, 0)
+    try:
+        td = env.reset()
+        assert not any(is_depth_key(k) for k in td.keys(True, True))
+        assert keys.rgb("front") in td.keys(True, True)
+    finally:
+        env.close()
+
+
+def test_eval_resumes_and_extends(serial_run, ckpts):
+    out, res = serial_run
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    res3 = evaluate(ckpts["di2"], [TASK], out, EvalConfig(trials=3, max_steps=4, progress=False))
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert all(after[n] == t for n, t in before.items())  # finished episodes are not rerun
+    assert set(after) - set(before) == {"spatial__bowl_behind_plate__02.json"}
+    assert [e.init_index for e in res3.episodes] == [0, 1, 2] and res3.episodes[:2] == res.episodes[:2]
+
+
+def test_eval_refuses_another_evaluation_in_the_same_dir(serial_run, ckpts):
+    out, _ = serial_run
+    with pytest.raises(FileExistsError, match="max_steps"):
+        evaluate(ckpts["di2"], [TASK], out, EvalConfig(trials=1, max_steps=5, progress=False))
+    with pytest.raises(FileExistsError, match="variant"):
+        evaluate(ckpts["rgb"], [TASK], out, EvalConfig(trials=1, max_steps=4, progress=False))
+
+
+def test_modality_mismatches_are_refused_before_writing(ckpts, tmp_path):
+    with pytest.raises(ValueError, match="needs depth.*--modality rgbd"):
+        evaluate(ckpts["di2_gt"], [TASK], tmp_path / "a", EvalConfig(trials=1, max_steps=2, progress=False))
+    with pytest.raises(ValueError, match="no RGB-D deployment chain"):
+        evaluate(ckpts["rgb"], [TASK], tmp_path / "b", EvalConfig(modality="rgbd", trials=1, progress=False))
+    with pytest.raises(ValueError, match="unknown task"):
+        evaluate(ckpts["di2"], ["spatial/nope"], tmp_path / "c", EvalConfig(trials=1, progress=False))
+    assert not any(tmp_path.iterdir())
+
+
+def test_checkpoint_of_another_version_is_refused(ckpts, tmp_path):
+    import shutil
+
+    bad = tmp_path / "old"
+    shutil.copytree(ckpts["di2"], bad)
+    header = json.loads((bad / HEADER).read_text())
+    header["format_version"] = 99
+    (bad / HEADER).write_text(json.dumps(header))
+    with pytest.raises(ValueError, match="format_version 99"):
+        evaluate(bad, [TASK], tmp_path / "out", EvalConfig(trials=1, progress=False))
+    assert not (tmp_path / "out").exists()
+
+
+def test_rgbd_with_depth_noise(ckpts, tmp_path):
+    res = evaluate(ckpts["di2_gt"], [TASK], tmp_path / "r",
+                   EvalConfig(modality="rgbd", depth_noise=1.0, trials=1, max_steps=3, progress=False))
+    assert res.modality == "rgbd" and res.depth_noise == 1.0 and len(res.episodes) == 1
+
+
+def test_two_workers_give_the_same_episodes(serial_run, ckpts, tmp_path):
+    _, res = serial_run
+    res2 = evaluate(ckpts["di2"], [TASK], tmp_path / "w2", EvalConfig(trials=2, max_steps=4, workers=2,
+                                                                       progress=False))
+    assert res2.episodes == res.episodes[:2]
+
+
+def test_eval_config_validation():
+    with pytest.raises(ValueError, match="trials"):
+        EvalConfig(trials=51)
+    with pytest.raises(ValueError, match="no effect with modality 'rgb'"):
+        EvalConfig(depth_noise=0.5)
+    assert split_seeds([1, 2, 3], 2, pad=2) == [[1, 3, 3, 3], [2, 2, 2]]
+    assert len(split_seeds([1], 4, pad=0)) == 1
+
+
+def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):
+    from di2_trl.cli import main
+
+    assert main(["eval", str(ckpts["di2"]), "--suite", "nope", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown suite 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,127 @@
+"""Loss values on hand-made inputs, masking, stop-gradients and the modality dropout."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from di2_trl import keys
+from di2_trl.modules import VisualTokens, tiny_config
+from di2_trl.modules.fusion import DEPTH_ONLY, RGB_ONLY, RGBD, VisualTokensModule
+from di2_trl.objectives import (
+    ActionLoss,
+    AlignLoss,
+    CMKDLoss,
+    CodebookLoss,
+    CRDLoss,
+    ModalityDropout,
+    total_loss,
+)
+from di2_trl.policies import build_policy
+from tests._di2_batch import window_batch
+
+CFG = tiny_config()
+
+
+def _pred_td(B=2, T=3, mask=None):
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict({}, batch_size=[B, T])
+    td[keys.POSE] = torch.rand(B, T, 6, generator=g) * 2 - 1
+    td[keys.GRIPPER_LOGIT] = torch.randn(B, T, 1, generator=g)
+    td[keys.ACTION] = torch.rand(B, T, 7, generator=g) * 2 - 1
+    if mask is not None:
+        td[keys.MASK] = mask
+    return td
+
+
+def test_action_loss_huber_bce_and_mask():
+    mask = torch.tensor([[False, True, True], [True, True, True]])
+    td = _pred_td(mask=mask)
+    out = ActionLoss()(td)
+    m = mask
+    pose = F.huber_loss(td[keys.POSE][m], td[keys.ACTION][m][:, :6])
+    grip = F.binary_cross_entropy_with_logits(td[keys.GRIPPER_LOGIT][m], (td[keys.ACTION][m][:, 6:] > 0).float())
+    torch.testing.assert_close(out["loss_pose"], pose)
+    torch.testing.assert_close(out["loss_gripper"], 0.01 * grip)
+    mse = ActionLoss(pose_loss="mse")(td)["loss_pose"]
+    torch.testing.assert_close(mse, F.mse_loss(td[keys.POSE][m], td[keys.ACTION][m][:, :6]))
+    torch.testing.assert_close(total_loss(out), pose + 0.01 * grip)
+    with pytest.raises(KeyError, match="pred"):
+        ActionLoss()(TensorDict({}, batch_size=[2]))
+
+
+def _token_td(B=4, T=2, K=3, D=8):
+    td = TensorDict({}, batch_size=[B, T])
+    for c in CFG.cameras:
+        td[keys.rgb_tokens(c)] = torch.randn(B, T, K, D, requires_grad=True)
+        td[keys.depth_tokens(c)] = torch.randn(B, T, K, D, requires_grad=True)
+        td[keys.depth_pred_tokens(c)] = torch.randn(B, T, K, D, requires_grad=True)
+    return td
+
+
+def test_align_loss_value_and_stop_gradient():
+    td = _token_td()
+    out = AlignLoss(CFG.cameras)(td)
+    expect = sum(F.mse_loss(td[keys.depth_pred_tokens(c)], td[keys.depth_tokens(c)]) for c in CFG.cameras) / 2
+    torch.testing.assert_close(out["loss_align"], expect)
+    out["loss_align"].backward()
+    assert td[keys.depth_pred_tokens("front")].grad is not None
+    assert td[keys.depth_tokens("front")].grad is None
+
+
+def test_cmkd_loss_stop_gradient_on_teacher():
+    td = _token_td()
+    td.update(_pred_td(4, 2))
+    out = CMKDLoss(CFG.cameras)(td)
+    expect = sum(F.mse_loss(td[keys.rgb_tokens(c)], td[keys.depth_tokens(c)]) for c in CFG.cameras) / 2
+    torch.testing.assert_close(out["loss_kd"], expect)
+    out["loss_kd"].backward()
+    assert td[keys.rgb_tokens("front")].grad is not None and td[keys.depth_tokens("front")].grad is None
+
+
+def test_crd_infonce():
+    td = _token_td(B=8, T=1, D=CFG.width)
+    td.update(_pred_td(8, 1))
+    crd = CRDLoss(CFG.width, CFG.cameras)
+    assert crd.student_proj.out_features == 128 and crd.temperature == 0.07
+    loss = crd(td)["loss_crd"]
+    assert torch.isfinite(loss) and loss > 0
+    # with student = teacher and identical projections, positives dominate: loss far below log(N)
+    for c in CFG.cameras:
+        td[keys.depth_tokens(c)] = td[keys.rgb_tokens(c)].detach()
+    crd.teacher_proj.load_state_dict(crd.student_proj.state_dict())
+    assert crd(td)["loss_crd"] < 0.5 * math.log(8)
+
+
+def test_codebook_loss_reports_usage():
+    ch = build_policy("di2", CFG)
+    out = CodebookLoss(ch.modules["codebook"], CFG.cameras, network=ch.train)(window_batch(CFG, 2, 4))
+    assert out["loss_vq"] > 0
+    assert {"perplexity", "used_codes", "dead_codes"} <= set(out.keys())
+
+
+def test_modality_dropout_fractions_and_masks():
+    torch.manual_seed(0)
+    drop = ModalityDropout(0.3, 0.3, like=keys.rgb_tokens("front"))
+    td = TensorDict({keys.rgb_tokens("front"): torch.zeros(20000, 3, 1, 1)}, batch_size=[20000, 3])
+    mod = drop(td)[keys.MODALITY]
+    assert (mod == mod[:, :1]).all()  # constant over the window
+    frac = torch.bincount(mod[:, 0], minlength=3).float() / 20000
+    torch.testing.assert_close(frac, torch.tensor([0.3, 0.3, 0.4]), atol=0.015, rtol=0)
+    drop.eval()
+    assert (drop(td)[keys.MODALITY] == RGBD).all()
+    # the masks the fusion sees, and MM Prompt's prompt token per case
+    core = VisualTokens(["rgb/front", "depth/front"], 4, prompts=True)
+    vt = VisualTokensModule(core, {"rgb/front": keys.rgb_tokens("front"), "depth/front": keys.depth_tokens("front")},
+                            use_modality=True)
+    td = TensorDict({keys.rgb_tokens("front"): torch.zeros(3, 2, 4), keys.depth_tokens("front"): torch.zeros(3, 2, 4),
+                     keys.MODALITY: torch.tensor([RGB_ONLY, DEPTH_ONLY, RGBD])}, batch_size=[3])
+    vt(td)
+    assert td[keys.VISUAL_MASK].tolist() == [[True, True, True, False, False], [True, False, False, True, True],
+                                             [True] * 5]
+    for i in range(3):
+        torch.testing.assert_close(td[keys.VISUAL_TOKENS][i, 0], core.prompts[i, 0])
