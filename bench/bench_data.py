@@ -7,6 +7,7 @@ rate from the replay buffer with and without the frozen-feature cache.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -48,13 +49,21 @@ class FrozenEncoder(nn.Module):
         return rgb(rf), rgb(rw), dep(df), dep(dw)
 
 
-def sample_rate(rb, seconds: float) -> float:  # noqa: ANN001
+def sample_rate(rb, seconds: float) -> tuple[float, float]:  # noqa: ANN001
+    """(windows per wall second, windows per process-CPU second): the second one is what the buffer
+    costs, independent of how loaded a shared machine is."""
     rb.sample()
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         rb.sample()
         n += rb.windows_per_batch
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9)
+
+
+def report(name: str, rates: tuple[float, float]) -> None:
+    wall, cpu = rates
+    print(f"windows/s (B=32, T=12) {name}: {wall:.0f} wall ({wall / STEP_WINDOWS_PER_S:.1f}x a training step), "
+          f"{cpu:.0f} per CPU-second")
 
 
 def main() -> None:
@@ -73,6 +82,7 @@ def main() -> None:
         suite, task = args.task.split("/", 1)
         cfg = CollectConfig(suite=suite, tasks=[task], demos=args.demos, size=args.size, seed=0)
         t0 = time.perf_counter()
+        print(f"load average before collection: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
         root = collect(cfg, tmp / "ds", workers=2, progress=False)
         dt = time.perf_counter() - t0
         n = open_dataset(root).num_steps
@@ -89,16 +99,6 @@ def main() -> None:
               or k.startswith("data:depth"))
     print(f"stored: {total / ds.num_steps:.0f} bytes/frame (images {img / ds.num_steps:.0f}); raw uint8 RGB + "
           f"uint16 depth = {raw} bytes/frame -> ratio {total / ds.num_steps / raw:.4f}")
-    cfg = WindowConfig(batch_size=32)
-    variants = {
-        "images, RGB+depth -> float32": cfg,
-        "images, + depth preprocessing": cfg.replace(depth_preprocess=True),
-        "images, RGB left uint8, depth -> float32": cfg.replace(rgb_float=False),
-        "images, RGB left uint8, prefetch 2": cfg.replace(rgb_float=False, prefetch=2),
-    }
-    for name, c in variants.items():
-        r = sample_rate(make_window_buffer(ds, cfg=c), args.seconds)
-        print(f"windows/s (B=32, T=12) {name}: {r:.0f} ({r / STEP_WINDOWS_PER_S:.1f}x a training step)")
     enc = TensorDictModule(
         FrozenEncoder(h),
         in_keys=[keys.rgb(c) for c in ds.cameras] + [keys.depth(c) for c in ds.cameras],
@@ -111,9 +111,21 @@ def main() -> None:
     fb = sum(t.numel() * t.element_size() for t in feats.values(True, True)) / ds.num_steps
     print(f"feature cache: {ds.num_steps} frames in {dt:.1f} s ({ds.num_steps / dt:.1f} frames/s), "
           f"{fb:.0f} bytes/frame fp16")
+    # sampling as a data loader does it: one intra-op thread (on a loaded 2-core machine, OpenMP
+    # threads in the main thread cost more than they bring; prefetch threads overlap the copies)
+    torch.set_num_threads(1)
+    cfg = WindowConfig(batch_size=32)
+    variants = {
+        "images, RGB+depth -> float32": cfg,
+        "images, + depth preprocessing": cfg.replace(depth_preprocess=True),
+        "images, RGB left uint8, depth -> float32": cfg.replace(rgb_float=False),
+        "images, RGB+depth -> float32, prefetch 2": cfg.replace(prefetch=2),
+        "images, RGB left uint8, prefetch 2": cfg.replace(rgb_float=False, prefetch=2),
+    }
+    for name, c in variants.items():
+        report(name, sample_rate(make_window_buffer(ds, cfg=c), args.seconds))
     for name, c in {"cached features": cfg, "cached features, prefetch 2": cfg.replace(prefetch=2)}.items():
-        r = sample_rate(make_window_buffer(ds, cfg=c, features=feats), args.seconds)
-        print(f"windows/s (B=32, T=12) {name}: {r:.0f} ({r / STEP_WINDOWS_PER_S:.1f}x a training step)")
+        report(name, sample_rate(make_window_buffer(ds, cfg=c, features=feats), args.seconds))
 
 
 if __name__ == "__main__":

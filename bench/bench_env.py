@@ -35,15 +35,18 @@ class _Factory:
         return make(self.task, self.size)
 
 
-def run(env, steps: int) -> float:
-    """Seconds for ``steps`` steps of the expert, resetting finished episodes (excluding warm-up)."""
+def run(env, steps: int) -> tuple[float, float]:
+    """(wall, CPU) seconds for ``steps`` expert steps, resetting finished episodes (after a warm-up).
+
+    CPU time counts this process's threads only (for ParallelEnv, the parent): on a shared machine
+    steps / CPU-seconds of one process estimates its speed on an idle core."""
     from torchrl.envs.utils import step_mdp
 
     td = env.reset()
     for _ in range(5):  # warm-up: GL context, first renders
         td["action"] = td["expert_action"]
         td = step_mdp(env.step(td))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         td["action"] = td["expert_action"]
         out = env.step(td)
@@ -51,7 +54,7 @@ def run(env, steps: int) -> float:
         done = out["next", "done"]
         if done.any():
             td = env.reset(td) if done.ndim > 1 else env.reset()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def main() -> int:
@@ -59,6 +62,7 @@ def main() -> int:
     from torchrl.envs import ParallelEnv
 
     torch.set_num_threads(1)
+    load = os.getloadavg()[0]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="goal/red_cube_on_plate")
     p.add_argument("--steps", type=int, default=400)
@@ -66,21 +70,22 @@ def main() -> int:
     a = p.parse_args()
 
     env = make(a.task, a.size)
-    dt = run(env, a.steps)
-    single = a.steps / dt
+    dt, cpu = run(env, a.steps)
+    single, single_cpu = a.steps / dt, a.steps / cpu
     env.close()
     phys = make(a.task, a.size, render=False)
-    physics_only = a.steps / run(phys, a.steps)
+    physics_only = a.steps / run(phys, a.steps)[0]
 
     penv = ParallelEnv(2, _Factory(a.task, a.size), mp_start_method="spawn")
     penv.set_seed(0)
-    dt2 = run(penv, a.steps // 2)
+    dt2, _ = run(penv, a.steps // 2)
     par = 2 * (a.steps // 2) / dt2
     penv.close()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
           f"{os.environ.get('MUJOCO_GL')}")
     print(f"task {a.task}, cameras front+wrist, RGB+depth {a.size}x{a.size}, expert acting")
-    print(f"one process:          {single:7.1f} env steps/s")
+    print(f"load average before: {load:.1f} (other processes share these cores)")
+    print(f"one process:          {single:7.1f} env steps/s (per CPU-second: {single_cpu:.1f})")
     print(f"one process, no render: {physics_only:5.1f} env steps/s")
     print(f"ParallelEnv 2 workers: {par:7.1f} env steps/s ({par / single:.2f}x one process)")
     return 0

@@ -28,25 +28,28 @@ def frame(cfg: ModelConfig, size: int = 128) -> TensorDict:
     return td
 
 
-@torch.no_grad()
-def bench(variant: str, cfg: ModelConfig, steps: int, warmup: int = 20) -> tuple[float, float, int]:
-    chains = build_policy(variant, cfg)
-    chains.deploy.eval()
-    td = frame(cfg)
-    times = []
-    for i in range(steps + warmup):
+class Runner:
+    """One variant's deployment chain, stepping with its own rolling history."""
+
+    def __init__(self, variant: str, cfg: ModelConfig) -> None:
+        self.chains = build_policy(variant, cfg)
+        self.chains.deploy.eval()
+        self.cfg = cfg
+        self.td = frame(cfg)
+        self.times: list[float] = []
+
+    @torch.no_grad()
+    def step(self, record: bool) -> None:
         t0 = time.perf_counter()
-        out = chains.deploy(td)
+        out = self.chains.deploy(self.td)
         dt = time.perf_counter() - t0
         # carry the rolling history to the next step, as step_mdp would
-        nxt = frame(cfg)
+        nxt = frame(self.cfg)
         nxt.set(keys.HISTORY_FEATURES, out.get(("next", *keys.HISTORY_FEATURES)))
         nxt.set(keys.HISTORY_LEN, out.get(("next", *keys.HISTORY_LEN)))
-        td = nxt
-        if i >= warmup:
-            times.append(dt * 1e3)
-    times.sort()
-    return statistics.median(times), times[int(0.9 * len(times))], count_parameters(chains.modules)
+        self.td = nxt
+        if record:
+            self.times.append(dt * 1e3)
 
 
 def main() -> None:
@@ -60,11 +63,17 @@ def main() -> None:
     cfg = ModelConfig()
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"threads {args.threads}, steps {args.steps}")
+    runners = {v: Runner(v, cfg) for v in args.variants}
+    # interleave the variants step by step so that they all see the same machine load
+    for i in range(args.steps + 20):
+        for r in runners.values():
+            r.step(record=i >= 20)
     res = {}
-    for v in args.variants:
-        med, p90, n = bench(v, cfg, args.steps)
-        res[v] = med
-        print(f"{v:12s} median {med:6.2f} ms  p90 {p90:6.2f} ms  params {n / 1e6:.2f} M")
+    for v, r in runners.items():
+        t = sorted(r.times)
+        res[v] = statistics.median(t)
+        print(f"{v:12s} median {res[v]:6.2f} ms  min {t[0]:6.2f} ms  p90 {t[int(0.9 * len(t))]:6.2f} ms  "
+              f"params {count_parameters(r.chains.modules) / 1e6:.2f} M")
     if "rgb" in res and "di2" in res:
         print(f"di2 overhead over rgb: {100 * (res['di2'] / res['rgb'] - 1):+.1f} %")
 

@@ -33,14 +33,18 @@ def run_task(args: tuple[str, int, float]) -> dict:
     wins, lengths, failed = 0, [], []
     for seed in seeds:
         td = env.reset()
-        steps = 0
-        while True:
-            td = policy(td)
-            td = env.step(td)["next"]
-            steps += 1
-            if td[keys.DONE].item():
-                break
-        ok = bool(td[keys.SUCCESS].item())
+        if noise == 0:
+            # fast path: identical physics/expert/predicates, no observation tensordicts
+            ok, steps, _ = env.expert_episode()
+        else:
+            steps = 0
+            while True:
+                td = policy(td)
+                td = env.step(td)["next"]
+                steps += 1
+                if td[keys.DONE].item():
+                    break
+            ok = bool(td[keys.SUCCESS].item())
         wins += ok
         if ok:
             lengths.append(steps)

@@ -89,6 +89,7 @@ class TabletopEnv(EnvBase):
                 raise ValueError(f"init seeds must be >= 0, got {s}")
         self._rng = np.random.default_rng(seed)
         self._expert = TaskExpert(self.task) if expert else None
+        self._expert_act = np.zeros(keys.ACTION_DIM, np.float32)
         self._steps = 0
         self._init_seed = -1
         self._diverged = False
@@ -201,13 +202,12 @@ class TabletopEnv(EnvBase):
             raise ValueError(f"action contains NaN/inf: {a.tolist()}")
         return np.clip(a, -1.0, 1.0)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        a = self._check_action(tensordict.get(keys.ACTION))
+    def _advance(self, a: np.ndarray) -> None:
+        """One control step of the physics from a checked action; updates the episode flags."""
         if not self._diverged:
             self.controller.apply(self.data, a)
             try:
-                for _ in range(self.config.substeps):
-                    mujoco.mj_step(self.model, self.data)
+                mujoco.mj_step(self.model, self.data, nstep=self.config.substeps)
             except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
                 self._diverged = True
             if (not self._diverged) and (
@@ -218,8 +218,12 @@ class TabletopEnv(EnvBase):
             ):
                 self._diverged = True
         self._steps += 1
-        was = self._succeeded
         self._succeeded = (not self._diverged) and task_success(self.state, self.task)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        a = self._check_action(tensordict.get(keys.ACTION))
+        was = self._succeeded
+        self._advance(a)
         out = self._observation()
         terminated = self._succeeded or self._diverged
         truncated = self._steps >= self.max_steps and not terminated
@@ -228,6 +232,21 @@ class TabletopEnv(EnvBase):
         out.set(keys.TRUNCATED, torch.tensor([truncated]))
         out.set(keys.DONE, torch.tensor([terminated or truncated]))
         return out
+
+    def expert_episode(self) -> tuple[bool, int, bool]:
+        """Run the noise-free expert from the current reset to the episode's end, without building
+        observations: the fast path for expert evaluation (same physics, expert and predicates as
+        ``step``). Returns (success, steps, diverged)."""
+        if self._expert is None:
+            raise ValueError("expert_episode needs an env made with expert=True")
+        # the expert is stateful: continue from the action the last observation carried, rounded to
+        # float32 as it would be through a tensordict, so that this equals the step() path exactly
+        act = self._expert_act
+        while not (self._succeeded or self._diverged) and self._steps < self.max_steps:
+            self._advance(np.clip(act, -1.0, 1.0).astype(np.float32).astype(np.float64))
+            act = self._expert.act(self.state)
+        self._expert_act = act
+        return self._succeeded, self._steps, self._diverged
 
     def _observation(self) -> TensorDict:
         cfg = self.config
@@ -266,6 +285,7 @@ class TabletopEnv(EnvBase):
         out.set_non_tensor(keys.TASK_NAME, self.task.name)
         if self._expert is not None:
             act = self._expert.act(self.state) if not self._diverged else np.zeros(7, np.float32)
+            self._expert_act = act
             out.set(keys.EXPERT_ACTION, torch.as_tensor(np.clip(act, -1, 1), dtype=torch.float32))
         return out
 

@@ -67,19 +67,17 @@ class SceneState:
 
     def touching(self, name: str) -> tuple[bool, bool]:
         """Whether the left/right finger pad touches any geom of ``name``'s body."""
-        body = self._body[name]
-        left = right = False
         d = self.data
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = c.geom1, c.geom2
-            for pad, other in ((g1, g2), (g2, g1)):
-                if self.model.geom_bodyid[other] == body:
-                    if pad == self._pads[0]:
-                        left = True
-                    elif pad == self._pads[1]:
-                        right = True
-        return left, right
+        if d.ncon == 0:
+            return False, False
+        body = self._body[name]
+        g = d.contact.geom[: d.ncon]
+        b = self.model.geom_bodyid[g]
+        out = []
+        for pad in self._pads:
+            hit = ((g[:, 0] == pad) & (b[:, 1] == body)) | ((g[:, 1] == pad) & (b[:, 0] == body))
+            out.append(bool(hit.any()))
+        return out[0], out[1]
 
     def grasped(self, name: str) -> bool:
         return all(self.touching(name))

@@ -116,7 +116,7 @@ def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
     if (path / "checkpoints" / "latest.json").is_file():
         latest = read_json(path / "checkpoints" / "latest.json", "checkpoint pointer")
         return path / "checkpoints" / latest["path"]
-    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" if spec == SHIPPED else ""
+    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" * (spec == SHIPPED)
     raise FileNotFoundError(f"{what} = '{spec}': no checkpoint at {path} (no {HEADER} there nor in {path / MODEL_DIR})"
                             f"{hint}")
 
@@ -224,12 +224,14 @@ def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
     return open_dataset(out, verify="size")
 
 
-def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int) -> TensorDictBase:
+def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,
+                  depth: bool = True) -> TensorDictBase:
     """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use."""
     from di2_trl.data.cache import build_feature_cache, load_feature_cache
     from di2_trl.policies import build_vit_encoder
 
-    encoder = build_vit_encoder(model_cfg, depth=True, vit=vit)
+    # pre-training reads RGB only; every later stage shares one RGB-D cache per dataset
+    encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
     if dist.is_main:
         build_feature_cache(ds, encoder, batch_size=batch_size)
     barrier(dist)
@@ -317,6 +319,22 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
 
 
 # ------------------------------------------------------------------------------------------- run
+RESUME_MAY_CHANGE = ("train.steps", "train.ckpt_every", "train.val_every", "train.log_every", "train.logger",
+                     "train.keep_checkpoints", "cache_batch_size")
+
+
+def check_resume_config(cfg: RunConfig, out: Path, resume: bool) -> None:
+    """Resuming continues the same run: only the length and the bookkeeping may change."""
+    saved = out / RUN_YAML
+    if not (resume and saved.is_file()):
+        return
+    old = load_yaml(RunConfig, saved)
+    diff = [d for d in old.diff(cfg) if not d.startswith(RESUME_MAY_CHANGE)]
+    if diff:
+        raise ConfigError(f"{saved}: --resume with another config than the run's:\n  " + "\n  ".join(diff)
+                          + "\n(use another out_dir, or drop --resume to start over)")
+
+
 def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
     """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/)."""
     dist = init_distributed()
@@ -340,7 +358,8 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
         init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), None, only={"proj_depth"})
 
     ds = open_run_dataset(cfg, dist)
-    features = feature_cache(ds, model_cfg, vit, dist, cfg.cache_batch_size) if cfg.use_cache else None
+    features = (feature_cache(ds, model_cfg, vit, dist, cfg.cache_batch_size, depth=cfg.stage != "pretrain")
+                if cfg.use_cache else None)
     data = make_data(cfg, ds, features, dist)
 
     chains.train.train()
@@ -384,6 +403,7 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
         load_sampler_state=lambda s: _load_sampler_state(data.train, s),
     )
     if dist.is_main:
+        check_resume_config(cfg, out, resume)
         out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, out / RUN_YAML)
     summary = trainer.fit(resume=resume)

@@ -85,7 +85,8 @@ def main(p: PipelineConfig, resume: bool = False) -> dict[str, Path]:
         out = root / "baselines" / name
         teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
         if not (resume and _finished(out, budget.steps)):
-            run_stage(stage_config(p, "baseline", name, budget, p.init_from, out, teacher), resume=resume and out.exists())
+            rc = stage_config(p, "baseline", name, budget, p.init_from, out, teacher)
+            run_stage(rc, resume=resume and out.exists())
         results[name] = out / MODEL_DIR
     return results
 

@@ -11,7 +11,7 @@ from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
 from di2_trl.evaluation.loading import is_depth_key
 from di2_trl.evaluation.results import EvalResults
-from di2_trl.evaluation.rollout import make_worker_env, split_seeds
+from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, split_queue
 from di2_trl.evaluation.runner import EvalConfig, evaluate
 from di2_trl.modules.config import tiny_config
 from di2_trl.policies import build_policy
@@ -55,7 +55,7 @@ def test_eval_writes_episodes_results_and_video(serial_run):
 
 
 def test_rgb_modality_hides_depth_from_the_policy(ckpts):
-    env = make_worker_env(TASK, ENV, [1_000_000_000], "rgb", 0.0, 0)
+    env = make_task_env(TASK, ENV, [1_000_000_000], "rgb", 0.0, 0)
     try:
         td = env.reset()
         assert not any(is_depth_key(k) for k in td.keys(True, True))
@@ -123,8 +123,8 @@ def test_eval_config_validation():
         EvalConfig(trials=51)
     with pytest.raises(ValueError, match="no effect with modality 'rgb'"):
         EvalConfig(depth_noise=0.5)
-    assert split_seeds([1, 2, 3], 2, pad=2) == [[1, 3, 3, 3], [2, 2, 2]]
-    assert len(split_seeds([1], 4, pad=0)) == 1
+    q = [("a", 1), ("a", 2), ("b", 3)]
+    assert split_queue(q, 2) == [[("a", 1), ("a", 2)], [("b", 3)]] and split_queue(q[:1], 4) == [[("a", 1)]]
 
 
 def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):
@@ -133,3 +133,26 @@ def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):
     assert main(["eval", str(ckpts["di2"]), "--suite", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "unknown suite 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_task_queue_env_switches_tasks_with_the_right_frames():
+    import envs
+
+    seeds = [envs.get_task(t).eval_seeds[i] for t, i in ((TASK, 0), ("goal/open_drawer", 1))]
+    q = [(TASK, seeds[0]), ("goal/open_drawer", seeds[1])]
+    env = TaskQueueEnv(q, ENV, "rgbd")
+    try:
+        got = []
+        for _ in range(3):  # the third reset repeats the last episode
+            td = env.reset()
+            got.append((td.get(keys.TASK_NAME), int(td.get(keys.INIT_SEED))))
+        assert got == [q[0], q[1], q[1]]
+        ref = envs.make_env("goal/open_drawer", envs.EnvConfig(**ENV), init_seeds=[seeds[1]])
+        try:
+            want = ref.reset()
+        finally:
+            ref.close()
+        assert torch.equal(td.get(keys.rgb("front")), want.get(keys.rgb("front")))
+        assert torch.equal(td.get(keys.depth("wrist")), want.get(keys.depth("wrist")))
+    finally:
+        env.close()

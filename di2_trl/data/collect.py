@@ -153,11 +153,12 @@ def collect(
                     break
                 ok = sum(bool(d["success"]) for d in done.values())
                 rate = 1.0 if cfg.keep_failed or not done else max(ok / len(done), 0.2)
-                count = max(1, math.ceil((cfg.demos - len(kept)) / rate * 1.1))
+                # idle workers cost the same wall time as busy ones: give each an attempt
+                count = max(workers, math.ceil((cfg.demos - len(kept)) / rate * 1.1))
                 attempts = [k for k in range(first_missing, first_missing + 10 * count + len(done) + 1)
                             if k not in done][:count]
                 if attempts[-1] >= cap:
-                    raise RuntimeError(
+                    raise ValueError(
                         f"{task}: only {len(kept)} of {cfg.demos} demonstrations succeeded in {len(done)} attempts; "
                         "the scripted expert fails too often (check the task or use --keep-failed)"
                     )

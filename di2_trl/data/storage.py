@@ -15,7 +15,6 @@ uint8 RGB + uint16 depth.
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -337,7 +336,3 @@ def describe(man: dict[str, Any]) -> str:
     total = sum(int(a["bytes"]) for a in man["arrays"].values())
     lines.append(f"stored      {total / 2**20:.1f} MiB, {total / max(man['num_steps'], 1):.0f} bytes/step")
     return "\n".join(lines)
-
-
-def dumps_manifest(man: dict[str, Any]) -> str:
-    return json.dumps(man, indent=2)

@@ -54,7 +54,10 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
         models.append((Path(ck), chains))
     idx = heldout_episodes(ds, episodes, max_episodes)
     curves: dict[str, list[torch.Tensor]] = {}
+    variants = [c.variant for _, c in models]
     for ck, chains in models:
+        # two checkpoints of one variant (e.g. two seeds) are told apart by their directory name
+        tag = f" [{ck.name}]" if variants.count(chains.variant) > 1 else ""
         runs = {"real": chains.deploy_rgbd, "pred": chains.deploy}
         bypass = codebook_bypass_chain(chains)
         if bypass is not None:
@@ -63,9 +66,9 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
             ep, instruction = episode_frames(ds, e)
             out = replay(runs, ep, instruction, {k: _ACT for k in runs})
             real = continuous_action(out["real"])
-            for kind in runs.keys() - {"real"}:
+            for kind in [k for k in runs if k != "real"]:
                 err = (continuous_action(out[kind]) - real).norm(dim=-1)
-                curves.setdefault(_label(chains.variant, kind), []).append(err)
+                curves.setdefault(_label(chains.variant, kind) + tag, []).append(err)
     summary = {
         name: {"mean": float(torch.cat(v).mean()), "median": float(torch.cat(v).median()),
                "final_step_mean": float(torch.stack([c[-1] for c in v]).mean()), "steps": int(sum(map(len, v)))}
@@ -108,7 +111,7 @@ def _plot(curves: dict[str, list[torch.Tensor]], path: Path) -> None:
             padded[i, : len(c)] = c.numpy()
         mean, std = np.nanmean(padded, 0), np.nanstd(padded, 0)
         t = np.arange(length)
-        ax.plot(t, mean, label=f"{name} (mean {np.nanmean(padded):.3f})")
+        ax.plot(t, mean, label=f"{name} (mean {np.nanmean(padded):.3g})")
         ax.fill_between(t, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("step of the episode")
     ax.set_ylabel("‖a(pred. depth) − a(real depth)‖")

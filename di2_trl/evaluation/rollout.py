@@ -1,20 +1,22 @@
 """Evaluation rollouts through a TorchRL ``Collector`` over one env or a ``ParallelEnv`` of workers.
 
-Each worker env takes its share of the task's evaluation initial states as its ``init_seeds`` queue;
-the collector yields complete trajectories one at a time (``trajs_per_batch=1, traj_format="cat"``)
+Each worker env (a :class:`TaskQueueEnv`) takes a share of the ``(task, initial state)`` episodes and
+runs them one per reset, switching task envs as it goes, so workers start once per evaluation; the
+collector yields complete trajectories one at a time (``trajs_per_batch=1, traj_format="cat"``)
 so that each finished episode can be saved at once.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.data import NonTensor, Unbounded
 from torchrl.envs import (
     Compose,
     EnvBase,
@@ -65,12 +67,11 @@ def video_token_keys(chain: TensorDictSequential, cams: Sequence[str]) -> list[t
     return []
 
 
-def make_worker_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int], modality: str,
-                    depth_noise: float, noise_seed: int, threads: int = 1) -> EnvBase:
-    """One evaluation env (picklable through functools.partial, for ParallelEnv workers)."""
+def make_task_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int], modality: str,
+                  depth_noise: float, noise_seed: int) -> EnvBase:
+    """The env of one task as the policy sees it: no depth for ``rgb``, noisy depth if asked."""
     import envs
 
-    torch.set_num_threads(threads)
     cfg = envs.EnvConfig.from_dict(env_cfg, source="eval env config")
     env = envs.make_env(task, cfg, init_seeds=list(init_seeds))
     depth_keys = [keys.depth(c) for c in cfg.cameras]
@@ -84,18 +85,91 @@ def make_worker_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int
     return env
 
 
-def split_seeds(seeds: Sequence[int], workers: int, pad: int) -> list[list[int]]:
-    """Round-robin shares of ``seeds``; each share is padded with repeats of its last seed so that a
-    worker that finishes first keeps resetting (those extra episodes are discarded) instead of
-    exhausting its queue while the others finish."""
-    workers = max(1, min(workers, len(seeds)))
-    shares = [list(seeds[w::workers]) for w in range(workers)]
-    return [s + [s[-1]] * pad for s in shares]
+class TaskQueueEnv(EnvBase):
+    """Runs a queue of ``(task, init_seed)`` episodes, one per reset, switching task envs as the queue
+    moves on — so that one set of worker processes serves a whole multi-task evaluation.
+
+    After the queue, the last episode is repeated (the collector discards those). Specs are the
+    task-independent ones (depth bounds and instruction examples vary per task, shapes do not).
+    """
+
+    def __init__(self, queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str,
+                 depth_noise: float = 0.0, noise_seed: int = 0, threads: int = 1) -> None:
+        super().__init__(device="cpu", batch_size=torch.Size([]))
+        if not queue:
+            raise ValueError("TaskQueueEnv needs at least one (task, init_seed)")
+        torch.set_num_threads(threads)
+        self._queue = [(str(t), int(s)) for t, s in queue]
+        self._pos = -1
+        self._args = (env_cfg, modality, depth_noise, noise_seed)
+        self._task: str | None = None
+        self._env: EnvBase | None = None
+        self._make_specs(self._open(self._queue[0][0], 0))
+
+    def _open(self, task: str, pos: int) -> EnvBase:
+        """The env of ``task`` whose own init-seed queue is this task's remaining episodes from ``pos``."""
+        if self._task != task or self._env is None:
+            if self._env is not None:
+                self._env.close()
+            env_cfg, modality, depth_noise, noise_seed = self._args
+            seeds = [s for t, s in self._queue[pos:] if t == task]
+            self._env = make_task_env(task, env_cfg, seeds, modality, depth_noise, noise_seed)
+            self._task = task
+        return self._env
+
+    def _make_specs(self, env: EnvBase) -> None:
+        obs = env.observation_spec.clone()
+        for k in list(obs.keys(True, True)):
+            if isinstance(k, tuple) and k[0] == keys.DEPTH:
+                old = obs[k]
+                obs[k] = Unbounded(old.shape, dtype=old.dtype)
+        for k in (keys.INSTRUCTION, keys.TASK_NAME):
+            obs[k] = NonTensor(shape=(), example_data="")
+        self.observation_spec = obs
+        self.action_spec = env.action_spec.clone()
+        self.reward_spec = env.reward_spec.clone()
+        self.done_spec = env.done_spec.clone()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        if self._pos + 1 < len(self._queue):
+            self._pos += 1
+        else:
+            self._task = None  # a repeat of the last episode: a fresh env with that one initial state
+        task, seed = self._queue[self._pos]
+        td = self._open(task, self._pos).reset()
+        got = int(td.get(keys.INIT_SEED))
+        if got != seed:  # the task env's queue and ours went out of step: never mislabel an episode
+            raise RuntimeError(f"{task}: expected initial state {seed}, the env reset to {got}")
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        assert self._env is not None
+        return self._env._step(tensordict)
+
+    def _set_seed(self, seed: int | None) -> None:  # the queue fixes every initial state
+        return None
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def split_queue(items: Sequence[tuple[str, int]], workers: int) -> list[list[tuple[str, int]]]:
+    """Contiguous, balanced shares, so that each worker switches task envs as rarely as possible."""
+    workers = max(1, min(workers, len(items)))
+    base, extra = divmod(len(items), workers)
+    out, start = [], 0
+    for w in range(workers):
+        n = base + (w < extra)
+        out.append(list(items[start:start + n]))
+        start += n
+    return out
 
 
 def collect_episodes(
-    task: str,
-    seeds: Sequence[int],
+    items: Sequence[tuple[str, int]],
     chains_primer: Any,
     policy: DeployedPolicy,
     *,
@@ -105,36 +179,28 @@ def collect_episodes(
     depth_noise: float,
     noise_seed: int,
     workers: int = 1,
-    env_factory: Callable[..., EnvBase] = make_worker_env,
 ) -> Iterator[TensorDictBase]:
-    """Yield one complete trajectory per seed in ``seeds`` (in completion order, each exactly once)."""
-    pending = set(int(s) for s in seeds)
+    """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
+    exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is."""
+    pending = {(str(t), int(s)) for t, s in items}
     if not pending:
         return
-    # a worker that runs out of real episodes may at most do one-step episodes while the others finish
-    pad = len(pending) * max_steps + 2
-    shares = split_seeds(list(seeds), workers, pad)
-    fns = [functools.partial(env_factory, task, env_cfg, share, modality, depth_noise, noise_seed + w)
+    shares = split_queue(list(items), workers)
+    fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w)
            for w, share in enumerate(shares)]
     base: EnvBase = fns[0]() if len(fns) == 1 else ParallelEnv(len(fns), fns, mp_start_method="spawn")
-    # the primer is shared by every task's env: each gets its own copy (a transform has one parent)
+    # a fresh primer per env (a transform has one parent), expanded to the batch of workers
     primer = TensorDictPrimer(chains_primer.primers.clone(), default_value=0.0, expand_specs=True)
-    extra = [InitTracker(), primer]
-    if isinstance(base, TransformedEnv):
-        for t in extra:
-            base.append_transform(t)
-        env = base
-    else:
-        env = TransformedEnv(base, Compose(*extra))
+    env = TransformedEnv(base, Compose(InitTracker(), primer))
     per_batch = len(fns) * min(16, max_steps)
     collector = Collector(env, policy, frames_per_batch=per_batch, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", exploration_type=ExplorationType.DETERMINISTIC)
     try:
         for traj in collector:
-            seed = int(traj.get(keys.INIT_SEED)[0])
-            if seed not in pending:
-                continue  # a padding repeat
-            pending.discard(seed)
+            key = (traj_task(traj), int(traj.get(keys.INIT_SEED)[0]))
+            if key not in pending:
+                continue  # a repeat after a worker's queue ran out
+            pending.discard(key)
             yield traj
             if not pending:
                 break
@@ -142,3 +208,8 @@ def collect_episodes(
         collector.shutdown()
         if not env.is_closed:
             env.close()
+
+
+def traj_task(traj: TensorDictBase) -> str:
+    names = traj.get(keys.TASK_NAME)
+    return names if isinstance(names, str) else str(names.tolist()[0])

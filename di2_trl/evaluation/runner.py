@@ -21,7 +21,7 @@ from tqdm import tqdm
 from di2_trl.config import Config
 from di2_trl.evaluation.loading import check_checkpoint, load_for_eval, make_env_config
 from di2_trl.evaluation.results import Episode, EvalResults
-from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, video_token_keys
+from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, traj_task, video_token_keys
 from di2_trl.evaluation.summary import results_markdown
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
 
@@ -175,31 +175,27 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
     policy = DeployedPolicy(loaded.chain, keep=token_keys)
     primer = loaded.chains.make_tensordict_primer()
+    items = [(t, specs[t].eval_seeds[i]) for t in tasks for i in range(cfg.trials)
+             if episode_name(t, i) not in done]
+    max_steps = env_cfg.max_steps or max(specs[t].max_steps for t in tasks)
     bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
     try:
-        for ti, task in enumerate(tasks):
-            spec = specs[task]
-            todo = [i for i in range(cfg.trials) if episode_name(task, i) not in done]
-            if not todo:
-                continue
-            max_steps = env_cfg.max_steps or spec.max_steps
-            for traj in collect_episodes(
-                task, [spec.eval_seeds[i] for i in todo], primer, policy, env_cfg=env_dict, max_steps=max_steps,
-                modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003 + 1009 * ti,
-                workers=cfg.workers,
-            ):
-                ep = _episode_from_traj(traj, task, spec.eval_seeds)
-                name = episode_name(task, ep.init_index)
-                if (task, ep.init_index) in videos:
-                    from di2_trl.evaluation.video import write_rollout_video
+        for traj in collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
+                                     modality=cfg.modality, depth_noise=cfg.depth_noise,
+                                     noise_seed=cfg.seed * 1_000_003, workers=cfg.workers):
+            task = traj_task(traj)
+            ep = _episode_from_traj(traj, task, specs[task].eval_seeds)
+            name = episode_name(task, ep.init_index)
+            if (task, ep.init_index) in videos:
+                from di2_trl.evaluation.video import write_rollout_video
 
-                    tag = "success" if ep.success else "fail"
-                    write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
-                                        cams=list(env_cfg.cameras), depth_range=(env_cfg.depth_near, env_cfg.depth_far))
-                atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
-                done[name] = ep
-                bar.update(1)
-                bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
+                tag = "success" if ep.success else "fail"
+                write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
+                                    cams=list(env_cfg.cameras), depth_range=(env_cfg.depth_near, env_cfg.depth_far))
+            atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
+            done[name] = ep
+            bar.update(1)
+            bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
     finally:
         bar.close()
         results = _write_results(out, loaded, cfg, tasks, done, wanted, env_dict)

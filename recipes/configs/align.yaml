@@ -9,7 +9,7 @@ out_dir: runs/di2/align
 window: {window: 12, stride: 6, val_fraction: 0.1}
 train:
   steps: 1000
-  batch_size: 16
+  batch_size: 8
   ckpt_every: 250
   val_every: 250
   val_batches: 4

@@ -11,7 +11,7 @@ out_dir: runs/baselines/rgb
 window: {window: 12, stride: 6, val_fraction: 0.1}
 train:
   steps: 2000
-  batch_size: 16
+  batch_size: 8
   ckpt_every: 250
   val_every: 250
   val_batches: 4

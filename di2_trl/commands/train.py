@@ -1,0 +1,76 @@
+"""``di2 train STAGE --config FILE [--resume] [key=value ...]``: run one training recipe."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "train a stage (pretrain, warmup, align, codebook, finetune), a baseline, or the whole pipeline"
+
+DI2_STAGES = ("pretrain", "warmup", "align", "codebook", "finetune")
+BASELINES = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
+CHOICES = (*DI2_STAGES, "baseline", *BASELINES, "pipeline")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("stage", choices=CHOICES, metavar="STAGE",
+                   help=f"one of {', '.join(CHOICES)} (a baseline name = stage 'baseline' with that variant)")
+    p.add_argument("--config", default=None, help="YAML config (default: the stage's recipes/configs/<stage>.yaml)")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    # REMAINDER: options may come before or after the overrides (split again in _split)
+    p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
+                   help="config overrides, e.g. train.steps=100")
+
+
+def _split(args: argparse.Namespace) -> None:
+    """Move --resume / --print-config / --config FILE given among the overrides to their attributes."""
+    rest, items = [], list(args.overrides)
+    while items:
+        item = items.pop(0)
+        if item == "--resume":
+            args.resume = True
+        elif item == "--print-config":
+            args.print_config = True
+        elif item == "--config":
+            if not items:
+                raise ValueError("--config needs a file")
+            args.config = items.pop(0)
+        elif item.startswith("--config="):
+            args.config = item.split("=", 1)[1]
+        elif item.startswith("-"):
+            raise ValueError(f"unknown option {item!r} (overrides are key=value)")
+        else:
+            rest.append(item)
+    args.overrides = rest
+
+
+def run(args: argparse.Namespace) -> int:
+    import yaml
+
+    from di2_trl.config import load_yaml
+
+    _split(args)
+    if args.stage == "pipeline":
+        from recipes import pipeline
+        from recipes.common import CONFIG_DIR
+
+        pcfg = load_yaml(pipeline.PipelineConfig, args.config or CONFIG_DIR / "pipeline.yaml", args.overrides)
+        if args.print_config:
+            print(yaml.safe_dump(pcfg.to_dict(), sort_keys=False), end="")
+            return 0
+        for name, path in pipeline.main(pcfg, resume=args.resume).items():
+            print(f"{name}: {path}")
+        return 0
+
+    from recipes.common import load_run_config, run_stage
+
+    if args.stage in BASELINES:
+        stage, over = "baseline", [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]
+    else:
+        stage, over = args.stage, list(args.overrides)
+    cfg = load_run_config(args.config, over, stage=stage)
+    if args.print_config:
+        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+        return 0
+    print(run_stage(cfg, resume=args.resume))
+    return 0

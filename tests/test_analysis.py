@@ -1,0 +1,146 @@
+"""The analyses: action-prediction error, depth-feature fidelity, depth-noise robustness, videos."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from di2_trl import keys
+from di2_trl.checkpoint import save_checkpoint
+from di2_trl.data.storage import episode_to_steps, write_dataset
+from di2_trl.data.synthetic import synthetic_cameras, synthetic_rollout
+from di2_trl.evaluation.analysis_actions import action_error
+from di2_trl.evaluation.analysis_features import feature_fidelity
+from di2_trl.evaluation.analysis_noise import noise_sweep, parse_checkpoint_spec, robustness
+from di2_trl.evaluation.results import Episode, EvalResults
+from di2_trl.evaluation.runner import EvalConfig
+from di2_trl.evaluation.video import rollout_frames, tokens_pca_images
+from di2_trl.modules.config import tiny_config
+from di2_trl.policies import build_policy
+from tests._di2_batch import open_gates
+
+ENV = {"height": 16, "width": 16}
+
+
+def _dataset(root: Path, env: dict | None, n: int = 3, length: int = 5) -> Path:
+    eps = []
+    for k in range(n):
+        steps, final = episode_to_steps(synthetic_rollout(length, size=16, seed=k), list(keys.CAMERAS), task_index=0)
+        eps.append((steps, final, {"task_index": 0, "attempt": k, "init_seed": k, "success": True}))
+    extra = {"env": env} if env is not None else {}
+    table = [{"index": 0, "name": "spatial/x", "instruction": "put the bowl behind the plate", "discarded": 0}]
+    write_dataset(root, eps, tasks=table, cameras=synthetic_cameras(16), extra=extra)
+    return root
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("analysis")
+    torch.manual_seed(0)
+    cks = {}
+    for v in ("di2", "di2_no_dac", "rgb", "di2_gt"):
+        ch = build_policy(v, tiny_config())
+        open_gates(ch)  # a random init has closed gates: actions would ignore the depth tokens
+        cks[v] = save_checkpoint(root / v, ch, extra={"env": ENV})
+    return root, cks, _dataset(root / "ds", ENV)
+
+
+def test_action_error_curves_and_summary(setup, tmp_path):
+    _, cks, ds = setup
+    r = action_error([cks["di2"], cks["di2_no_dac"]], ds, tmp_path / "out", episodes=[0, 2], progress=False)
+    assert set(r["summary"]) == {"di2: DCM + DAC", "di2: DCM alone (codebook bypassed)", "di2_no_dac: DCM alone"}
+    for s in r["summary"].values():
+        assert s["steps"] == 10 and s["mean"] > 0
+    assert all(len(c) == 5 for v in r["per_step"].values() for c in v)
+    assert (tmp_path / "out" / "action_error.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "out" / "action_error.json").read_text())["episodes"] == [0, 2]
+    assert "| di2: DCM + DAC |" in (tmp_path / "out" / "action_error.md").read_text()
+
+
+def test_feature_fidelity_numbers_and_codebook(setup, tmp_path):
+    _, cks, ds = setup
+    r = feature_fidelity(cks["di2"], ds, tmp_path / "f", episodes=[1], progress=False)
+    cfg = tiny_config()
+    for cam in keys.CAMERAS:
+        e = r["per_camera"][cam]
+        assert e["dcm_vs_real"]["mse"] > 0 and -1 <= e["dcm_vs_real"]["cosine"] <= 1
+        assert 0 <= e["code_agreement"] <= 1
+    cb = r["codebook"]
+    assert sum(cb["real_depth"]["counts"]) == 5 * len(keys.CAMERAS) * cfg.perceiver.latents
+    assert 1 <= cb["real_depth"]["perplexity"] <= cfg.codebook.num_codes
+    assert (tmp_path / "f" / "features.png").stat().st_size > 1000
+    r2 = feature_fidelity(cks["di2_no_dac"], ds, tmp_path / "g", episodes=[1], progress=False)
+    assert "codebook" not in r2 and "code_agreement" not in r2["per_camera"]["front"]
+
+
+def test_analyses_refuse_bad_input_before_writing(setup, tmp_path):
+    root, cks, ds = setup
+    with pytest.raises(ValueError, match="predicts no depth"):
+        action_error([cks["rgb"]], ds, tmp_path / "a", progress=False)
+    other = _dataset(tmp_path / "other", {"height": 16, "width": 16, "substeps": 5}, n=1)
+    with pytest.raises(ValueError, match="(?s)another env config.*substeps: dataset 5 != checkpoint 10"):
+        action_error([cks["di2"]], other, tmp_path / "b", progress=False)
+    bare = _dataset(tmp_path / "bare", None, n=1)
+    with pytest.raises(ValueError, match="records no env config"):
+        feature_fidelity(cks["di2"], bare, tmp_path / "c", progress=False)
+    with pytest.raises(ValueError, match="out of range"):
+        feature_fidelity(cks["di2"], ds, tmp_path / "d", episodes=[7], progress=False)
+    assert [n for n in "abcd" if (tmp_path / n).exists()] == []
+
+
+def _res(variant, modality, noise, k, n=10):
+    eps = [Episode(task="spatial/t", init_index=i, init_seed=i, success=i < k, steps=5, ret=0.0) for i in range(n)]
+    return EvalResults(variant=variant, modality=modality, checkpoint=variant, depth_noise=noise, episodes=eps)
+
+
+def test_robustness_plot_and_table(tmp_path):
+    runs = [_res("rgbd", "rgbd", 0.0, 8), _res("rgbd", "rgbd", 1.0, 5), _res("rgbd", "rgbd", 2.0, 2),
+            _res("di2", "rgb", 0.0, 7)]
+    table = robustness(runs, tmp_path)
+    assert [p["severity"] for p in table["RGB-D-RF (rgbd)"]] == [0.0, 1.0, 2.0]
+    md = (tmp_path / "noise.md").read_text()
+    assert "| DI² (rgb) | 70.0" in md and md.count("70.0") == 3  # flat across the severities
+    assert (tmp_path / "noise.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="same depth-noise severity"):
+        robustness([_res("rgbd", "rgbd", 1.0, 1), _res("rgbd", "rgbd", 1.0, 2)], tmp_path)
+
+
+def test_noise_sweep_runs_real_evaluations(setup, tmp_path):
+    _, cks, _ = setup
+    cfg = EvalConfig(trials=1, max_steps=2, progress=False)
+    table = noise_sweep([cks["di2_gt"], cks["di2"]], ["spatial/bowl_behind_plate"], [0.0, 1.0], tmp_path, cfg)
+    assert len(table["Ours* (real depth) (rgbd)"]) == 2 and len(table["DI² (rgb)"]) == 1
+    assert (tmp_path / "di2_gt_di2_gt" / "rgbd_s1" / "results.json").is_file()
+    assert parse_checkpoint_spec("a/b@rgbd") == (Path("a/b"), "rgbd")
+    with pytest.raises(ValueError, match="after '@'"):
+        parse_checkpoint_spec("a@depth")
+
+
+def test_video_frames_show_rgb_depth_and_token_pca():
+    n, k, d = 4, 9, 8
+    traj = synthetic_rollout(n, size=16, seed=0)
+    for cam in keys.CAMERAS:
+        traj.set(keys.depth_q_tokens(cam), torch.randn(n, k, d))
+    ep = Episode(task="spatial/t", init_index=3, init_seed=0, success=True, steps=n, ret=1.0)
+    tok = [keys.depth_q_tokens(c) for c in keys.CAMERAS]
+    frames = rollout_frames(traj, ep, cams=list(keys.CAMERAS), token_keys=tok)
+    assert len(frames) == n + 10
+    h, w, _ = frames[0].shape
+    assert w == 3 * 160 and h == 22 + 2 * 160  # RGB | depth | PCA per camera row, under a banner
+    assert (frames[-1][0, 0] == [60, 180, 60]).all()  # success marked in green on the outcome frames
+    imgs = tokens_pca_images([torch.randn(n, k, d)], 30)
+    assert imgs[0].shape == (n, 30, 30, 3) and imgs[0].dtype.name == "uint8"
+
+
+def test_cli_analyze(setup, tmp_path, capsys):
+    from di2_trl.cli import main
+
+    _, cks, ds = setup
+    assert main(["analyze", "actions", str(cks["di2"]), "--data", str(ds), "--episodes", "0",
+                 "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    assert "mean action error" in capsys.readouterr().out
+    assert main(["analyze", "features", str(cks["rgb"]), "--data", str(ds), "--out", str(tmp_path / "p")]) == 2
+    assert "predicts no depth" in capsys.readouterr().err

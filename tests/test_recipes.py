@@ -1,0 +1,192 @@
+"""The training recipes on tiny configs: every stage and baseline, exact resume, config errors, DDP."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from di2_trl.checkpoint import load_checkpoint, read_header
+from di2_trl.config import ConfigError, save_yaml
+from di2_trl.data.synthetic import make_synthetic_dataset
+from di2_trl.modules.config import tiny_config
+from recipes import common
+from recipes.common import RunConfig, load_run_config, run_stage
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny_run(data: Path, out: Path, **kw) -> RunConfig:
+    model = tiny_config().replace(head={"use_proprio": True, "window": 4, "hidden": 32, "layers": 1},
+                                  codebook={"num_codes": 16})
+    base = {
+        "stage": "pretrain", "variant": "rgb", "datasets": [str(data)], "init_from": "", "out_dir": str(out),
+        "model": model.to_dict(), "window": {"window": 4, "stride": 2, "val_fraction": 0.34},
+        "train": {"steps": 4, "batch_size": 2, "ckpt_every": 2, "val_every": 2, "val_batches": 1, "log_every": 1,
+                  "optim": {"warmup_steps": 0, "lr": 1e-3}},
+    }
+    for k, v in kw.items():
+        base[k] = {**base[k], **v} if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return RunConfig.from_dict(base)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "d", episodes_per_task=3, tasks=2, size=16)
+
+
+@pytest.fixture(scope="module")
+def pretrained(data, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("pre")
+    return run_stage(tiny_run(data, out))
+
+
+def _state(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path / "weights.safetensors"))
+
+
+def _changed(a: dict, b: dict) -> set[str]:
+    return {k.split(".", 1)[0] for k in a if k in b and not torch.equal(a[k], b[k])}
+
+
+def test_pretrain_writes_checkpoint_config_and_env(pretrained):
+    header = read_header(pretrained)
+    assert header["variant"] == "rgb" and header["from_cache"] is False  # saved with its ViT: runs on images
+    extra = header["extra"]
+    assert extra["stage"] == "pretrain" and "env" in extra and extra["tasks"] == ["synthetic/task0", "synthetic/task1"]
+    assert (pretrained / common.RUN_YAML).is_file()
+    ckpts = sorted((pretrained.parent / "checkpoints").glob("step_*"))
+    assert [c.name for c in ckpts] == ["step_0000002", "step_0000004"]
+    assert all((c / common.RUN_YAML).is_file() and (c / "train_state.json").is_file() for c in ckpts)
+    summary = (pretrained.parent / "summary.json").read_text()
+    assert "val/loss" in summary
+    chains = load_checkpoint(pretrained)  # the RGB deployment chain reads no depth
+    assert not [k for k in chains.deploy.in_keys if "depth" in str(k)]
+
+
+def test_di2_stages_train_exactly_their_modules(data, pretrained, tmp_path):
+    init, before = str(pretrained), _state(pretrained)
+    expect = {"warmup": {"proj_rgb", "proj_depth", "text", "visual", "fusion", "head"}, "align": {"dcm"},
+              "codebook": {"codebook"}, "finetune": {"text", "visual", "fusion", "head"}}
+    for stage, trained in expect.items():
+        cfg = tiny_run(data, tmp_path / stage, stage=stage, variant="di2", init_from=init)
+        path = run_stage(cfg)
+        after = _state(path)
+        header = read_header(path)
+        assert set(header["extra"]["trained_modules"]) == trained
+        changed = _changed(before, after)
+        assert changed <= trained, f"{stage} changed frozen modules {changed - trained}"
+        assert "vit" not in changed and torch.equal(before["vit.pos"], after["vit.pos"])
+        init, before = str(path), after
+    chains = load_checkpoint(init)  # the final DI² policy deploys on RGB alone
+    assert chains.variant == "di2" and not [k for k in chains.deploy.in_keys if "depth" in str(k)]
+
+
+@pytest.mark.parametrize("variant", ["rgb", "rgbd", "data_aug", "mm_prompt", "crd"])
+def test_baselines_from_the_pretrained_policy(data, pretrained, tmp_path, variant):
+    teacher = ""
+    if variant == "crd":
+        teacher = str(run_stage(tiny_run(data, tmp_path / "warm", stage="warmup", variant="di2",
+                                         init_from=str(pretrained))))
+    cfg = tiny_run(data, tmp_path / variant, stage="baseline", variant=variant, init_from=str(pretrained),
+                   teacher_from=teacher, train={"steps": 2})
+    path = run_stage(cfg)
+    assert read_header(path)["variant"] == variant
+    if variant == "crd":  # the teacher's depth branch is the warm-up's and stays frozen
+        assert torch.equal(_state(path)["proj_depth.latents"], _state(Path(teacher))["proj_depth.latents"])
+
+
+def test_resume_after_kill_continues_identically(data, pretrained, tmp_path, monkeypatch):
+    def cfg(out):
+        return tiny_run(data, out, stage="baseline", variant="data_aug", init_from=str(pretrained),
+                        train={"steps": 8, "ckpt_every": 4, "val_every": 4})
+
+    run_stage(cfg(tmp_path / "full"))
+
+    class Killed(Exception):
+        pass
+
+    class KilledTrainer(common.Trainer):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+
+            def kill(step, _):
+                if step == 6:  # two steps past the checkpoint at step 4: lost work
+                    raise Killed
+            self.on_step = kill
+
+    monkeypatch.setattr(common, "Trainer", KilledTrainer)
+    with pytest.raises(Killed):
+        run_stage(cfg(tmp_path / "cut"))
+    monkeypatch.undo()
+    run_stage(cfg(tmp_path / "cut"), resume=True)
+
+    def losses(out):
+        rows = (out / "logs" / "baseline-data_aug" / "scalars" / "loss.csv").read_text().split()
+        return [(int(r.split(",")[0]), float(r.split(",")[1])) for r in rows]
+
+    full, cut = losses(tmp_path / "full"), losses(tmp_path / "cut")
+    assert [s for s, _ in cut] == list(range(1, 9))
+    assert [v for _, v in cut] == pytest.approx([v for _, v in full], rel=1e-5, abs=1e-6)
+    assert torch.equal(_state(tmp_path / "full" / "model")["head.lstm.weight_hh_l0"],
+                       _state(tmp_path / "cut" / "model")["head.lstm.weight_hh_l0"])
+
+
+def test_resume_refuses_another_config(data, pretrained, tmp_path):
+    cfg = tiny_run(data, tmp_path, stage="baseline", variant="rgb", init_from=str(pretrained), train={"steps": 2})
+    run_stage(cfg)
+    with pytest.raises(ConfigError, match="train.optim.lr"):
+        run_stage(cfg.replace(train={**cfg.train.to_dict(), "optim": {"lr": 0.5}}), resume=True)
+
+
+def test_config_errors_name_the_key_and_value(tmp_path):
+    with pytest.raises(ConfigError, match="unknown key 'train.stepz'.*did you mean 'steps'"):
+        load_run_config(None, ["train.stepz=3"], stage="warmup")
+    with pytest.raises(ConfigError, match="'train.steps' must be an integer, got 'many'"):
+        load_run_config(None, ["train.steps=many"], stage="align")
+    with pytest.raises(ConfigError, match="stage 'align' is a DI² stage"):
+        load_run_config(None, ["variant=rgb"], stage="align")
+    with pytest.raises(ConfigError, match="'stage' = 'pretrian' is not one of"):
+        load_run_config(common.default_config_path("align"), ["stage=pretrian"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("stage: align\nvariant: di2\nwindow: {windw: 3}\n")
+    with pytest.raises(ConfigError, match=f"{bad}: unknown key 'window.windw'"):
+        load_run_config(bad)
+    with pytest.raises(FileNotFoundError, match="datasets"):
+        run_stage(tiny_run(tmp_path / "missing", tmp_path / "o"))
+
+
+def test_window_must_match_the_policy_history(data, tmp_path):
+    with pytest.raises(ConfigError, match="window.window = 6 .* model.head.window = 4"):
+        run_stage(tiny_run(data, tmp_path, window={"window": 6}))
+
+
+def test_cli_train_reports_errors_and_runs(data, pretrained, tmp_path, capsys):
+    from di2_trl.cli import main
+
+    assert main(["train", "align", "train.steps=x"]) == 2
+    assert "'train.steps' must be an integer" in capsys.readouterr().err
+    cfg = tiny_run(data, tmp_path / "o", stage="baseline", variant="rgb", init_from=str(pretrained))
+    save_yaml(cfg, tmp_path / "c.yaml")
+    assert main(["train", "rgb", "--config", str(tmp_path / "c.yaml"), f"out_dir={tmp_path / 'o'}",
+                 "train.steps=1"]) == 0
+    assert (tmp_path / "o" / "model" / "checkpoint.json").is_file()
+
+
+def test_ddp_two_processes_on_a_recipe(data, tmp_path):
+    cfg = tiny_run(data, tmp_path / "out", stage="pretrain", train={"steps": 2, "ckpt_every": 2})
+    save_yaml(cfg, tmp_path / "c.yaml")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29541",
+           "-m", "recipes.pretrain", "--config", str(tmp_path / "c.yaml")]
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300, cwd=ROOT)
+    header = read_header(tmp_path / "out" / "model")
+    assert header["extra"]["steps"] == 2
+    state = __import__("json").loads((tmp_path / "out" / "checkpoints" / "step_0000002" / "train_state.json")
+                                     .read_text())
+    assert state["extra"]["world_size"] == 2 and len(state["extra"]["sampler"]) == 2
