@@ -1,15 +1,20 @@
 """Evaluation throughput (policy + env, through the collector): episodes per minute with 1 and 2 env
 workers, on one task's fixed initial states, a randomly initialised policy at the default CPU size.
 
-    python bench/bench_eval.py [--variant di2] [--trials 4] [--max-steps 50] [--workers 1 2] [--size 128]
+    python bench/bench_eval.py [--variant di2] [--trials 8] [--max-steps 50] [--workers 1 2]
+                               [--backend parallel_env process] [--size 128]
 
 Episodes run to ``--max-steps`` (a random policy never succeeds), so episodes/min scales with
-1/max-steps; steps/s is the size-independent figure. Timings include env start-up (worker spawn).
+1/max-steps; steps/s is the length-independent figure. "total" includes starting the env (and, for
+workers > 1, spawning the worker processes); "steady" is measured from the first finished episode
+to the last one.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import os
 import platform
 import tempfile
 import time
@@ -18,38 +23,70 @@ from pathlib import Path
 import torch
 
 
+def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, backend: str) -> dict[str, float]:
+    import envs
+    from di2_trl.evaluation.loading import load_for_eval, make_env_config
+    from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes
+    from di2_trl.evaluation.runner import make_policy
+
+    t0 = time.perf_counter()
+    loaded = load_for_eval(ck, "rgb")
+    env_cfg = make_env_config(loaded.env, max_steps=max_steps, cameras=tuple(loaded.chains.cfg.cameras),
+                              source=str(ck))
+    items = [(task, s) for s in envs.get_task(task).eval_seeds[:trials]]
+    stamps, steps = [], 0
+    for traj in collect_episodes(items, loaded.chains.make_tensordict_primer(), DeployedPolicy(loaded.chain),
+                                 env_cfg=env_cfg.to_dict(), max_steps=max_steps, modality="rgb", depth_noise=0.0,
+                                 noise_seed=0, workers=workers, backend=backend,
+                                 policy_factory=functools.partial(make_policy, str(ck), "rgb", ())):
+        stamps.append(time.perf_counter())
+        steps += traj.shape[0]
+    total = stamps[-1] - t0
+    out = {"episodes": len(stamps), "steps": steps, "total_s": total, "total_epm": 60 * len(stamps) / total,
+           "total_sps": steps / total, "startup_s": stamps[0] - t0}
+    if len(stamps) > workers:
+        span = stamps[-1] - stamps[workers - 1]  # from the first round of episodes to the end
+        n_after = len(stamps) - workers
+        out["steady_epm"] = 60 * n_after / span
+        out["steady_sps"] = steps * n_after / len(stamps) / span
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--variant", default="di2")
     ap.add_argument("--task", default="spatial/bowl_behind_plate")
-    ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--trials", type=int, default=8)
     ap.add_argument("--max-steps", type=int, default=50)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--backend", nargs="+", default=["parallel_env"], choices=["parallel_env", "process"])
     ap.add_argument("--size", type=int, default=128, help="env image size (the model's ViT size is 128)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the policy process")
     args = ap.parse_args()
 
     from di2_trl.checkpoint import save_checkpoint
-    from di2_trl.evaluation.runner import EvalConfig, evaluate
     from di2_trl.modules.config import ModelConfig
     from di2_trl.policies import build_policy
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"policy threads {args.threads}, variant {args.variant}, env {args.size}², task {args.task}, "
-          f"{args.trials} episodes x {args.max_steps} steps")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, policy threads {args.threads}, variant "
+          f"{args.variant}, env {args.size}², {args.trials} episodes x {args.max_steps} steps of {args.task}")
     with tempfile.TemporaryDirectory() as tmp:
         ck = save_checkpoint(Path(tmp) / "ckpt", build_policy(args.variant, ModelConfig()),
                              extra={"env": {"height": args.size, "width": args.size}})
-        for w in args.workers:
-            cfg = EvalConfig(trials=args.trials, max_steps=args.max_steps, workers=w, progress=False)
-            t0 = time.perf_counter()
-            res = evaluate(ck, [args.task], Path(tmp) / f"run_w{w}", cfg)
-            dt = time.perf_counter() - t0
-            steps = sum(e.steps for e in res.episodes)
-            print(f"workers {w}: {len(res.episodes)} episodes, {steps} steps in {dt:6.1f} s -> "
-                  f"{60 * len(res.episodes) / dt:6.2f} episodes/min, {steps / dt:6.1f} steps/s")
+        for backend in args.backend:
+            for w in args.workers:
+                if w == 1 and backend != args.backend[0]:
+                    continue  # one worker is in-process whatever the backend
+                r = run_once(ck, args.task, args.trials, args.max_steps, w, backend)
+                steady = (f"steady {r['steady_epm']:6.2f} episodes/min, {r['steady_sps']:6.1f} steps/s"
+                          if "steady_epm" in r else "steady n/a")
+                print(f"workers {w} ({backend if w > 1 else 'in-process'}): {r['episodes']} episodes in "
+                      f"{r['total_s']:6.1f} s -> total {r['total_epm']:6.2f} episodes/min, "
+                      f"{r['total_sps']:6.1f} steps/s; first episode after {r['startup_s']:5.1f} s; {steady}; "
+                      f"load {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -335,10 +335,23 @@ def check_resume_config(cfg: RunConfig, out: Path, resume: bool) -> None:
                           + "\n(use another out_dir, or drop --resume to start over)")
 
 
-def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
-    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/)."""
-    dist = init_distributed()
-    out = Path(cfg.out_dir)
+@dataclasses.dataclass
+class StageSetup:
+    """Everything a stage trains with (also what bench/bench_train.py times)."""
+
+    chains: PolicyChains
+    vit: nn.Module
+    data: RunData
+    loss: StageLoss
+    params: list[nn.Parameter]
+    loss_params: list[nn.Parameter]
+    extra: dict[str, Any]
+    saved: PolicyChains
+
+
+def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
+    """Build the stage's model (initialised from ``init_from``), data and loss."""
+    dist = dist or DistInfo()
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     model_cfg = effective_model_config(cfg)
@@ -381,7 +394,16 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
         "image_size": _image_size(ds),
         "run_config": cfg.to_dict(),
     }
-    saved = full_chains(chains, vit)
+    return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))
+
+
+def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
+    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/)."""
+    dist = init_distributed()
+    out = Path(cfg.out_dir)
+    st = prepare_stage(cfg, dist)
+    chains, data, loss, params, loss_params, extra, saved = (st.chains, st.data, st.loss, st.params,
+                                                             st.loss_params, st.extra, st.saved)
 
     def save_model(d: Path) -> None:
         save_checkpoint(d, saved, extra=extra)

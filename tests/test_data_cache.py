@@ -93,3 +93,14 @@ def test_damaged_cache_is_named(ds: Dataset) -> None:
     f.write_bytes(f.read_bytes()[:-10])
     with pytest.raises(DatasetError, match=r"front\.memmap.*truncated"):
         load_feature_cache(ds, enc)
+
+
+def test_sequential_encoder_stores_only_its_final_outputs(ds: Dataset) -> None:
+    from tensordict.nn import TensorDictSequential
+
+    norm = TensorDictModule(lambda x: x * 2 - 1, in_keys=[keys.rgb("front")], out_keys=[keys.rgb_in("front")])
+    conv = TensorDictModule(nn.Conv2d(3, 4, 4, 4), in_keys=[keys.rgb_in("front")], out_keys=[keys.vit_rgb("front")])
+    enc = TensorDictSequential(norm, conv)
+    build_feature_cache(ds, enc, progress=False)
+    feats = load_feature_cache(ds, enc)
+    assert set(feats.keys(True, True)) == {keys.vit_rgb("front")}

@@ -92,3 +92,16 @@ def test_never_overwrites_another_dataset(reference: Path, tmp_path: Path) -> No
     with pytest.raises(FileExistsError, match="not a di2 collection"):
         collect(CFG, foreign, progress=False)
     assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_second_concurrent_collection_is_refused(tmp_path: Path) -> None:
+    import fcntl
+
+    from di2_trl.data.collect import prepare_output
+
+    out = tmp_path / "busy"
+    prepare_output(out, CFG)
+    with open(out / ".lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running collection holds it
+        with pytest.raises(FileExistsError, match="another `di2 collect`"):
+            collect(CFG, out, progress=False)

@@ -59,3 +59,18 @@ def test_transform_on_env_outputs_and_is_seeded() -> None:
     reset = t._reset(td.clone(), td.clone())
     assert not torch.equal(reset.get(keys.depth("wrist")), td.get(keys.depth("wrist")))
     assert torch.equal(DepthNoise(severity=0.0)._call(td.clone()).get(keys.depth("front")), td.get(keys.depth("front")))
+
+
+def test_transform_in_the_real_env_keeps_specs_valid() -> None:
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import check_env_specs
+
+    import envs
+
+    base = envs.make_env("goal/red_cube_on_plate", envs.EnvConfig(height=16, width=16), seed=0)
+    env = TransformedEnv(base, DepthNoise(severity=2.0, seed=0))
+    check_env_specs(env)  # holes (0 m) are below the near plane: the spec is widened accordingly
+    td = env.rollout(2)
+    assert bool((td.get(keys.depth("front")) == 0).any())
+    far = float(base.observation_spec[keys.depth("wrist")].space.high.max())
+    assert float(td.get(("next", *keys.depth("wrist"))).max()) <= far

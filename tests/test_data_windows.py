@@ -96,3 +96,11 @@ def test_sequential_validation_pass_covers_every_window(ds: Dataset) -> None:
     seen = torch.cat([rb.sample().get("index")[:, -1] for _ in range((rb.num_windows + 2) // 3)])
     idx, _ = window_table(*ds.episode_bounds(), [0, 1], WindowConfig())
     assert set(seen.tolist()) == set(idx[:, -1].tolist())
+
+
+def test_uint8_rgb_and_prefetch_options(ds: Dataset) -> None:
+    rb = make_window_buffer(ds, cfg=WindowConfig(batch_size=4, rgb_float=False, prefetch=2))
+    for _ in range(3):
+        b = rb.sample()
+        assert b.batch_size == (4, 12)
+        assert b.get(keys.rgb("front")).dtype == torch.uint8 and b.get(keys.depth("front")).dtype == torch.float32

@@ -43,3 +43,10 @@ def test_report_tables_and_paired_test(tmp_path):
 def test_report_refuses_duplicates(tmp_path):
     with pytest.raises(ValueError, match="same method"):
         build_report([_res("rgb", "rgb", 2), _res("rgb", "rgb", 3)], tmp_path / "r.md")
+
+
+def test_report_flags_incomplete_runs(tmp_path):
+    part = _res("rgb", "rgb", 2)
+    part.meta["complete"] = False
+    text = build_report([part, _res("di2", "rgb", 9)], tmp_path / "r.md").read_text()
+    assert "**Incomplete evaluations**" in text and "ckpt/rgb" in text

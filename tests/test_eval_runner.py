@@ -11,7 +11,7 @@ from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
 from di2_trl.evaluation.loading import is_depth_key
 from di2_trl.evaluation.results import EvalResults
-from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, split_queue
+from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, split_queue, traj_task
 from di2_trl.evaluation.runner import EvalConfig, evaluate
 from di2_trl.modules.config import tiny_config
 from di2_trl.policies import build_policy
@@ -111,10 +111,17 @@ def test_rgbd_with_depth_noise(ckpts, tmp_path):
     assert res.modality == "rgbd" and res.depth_noise == 1.0 and len(res.episodes) == 1
 
 
-def test_two_workers_give_the_same_episodes(serial_run, ckpts, tmp_path):
+def test_parallel_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path):
     _, res = serial_run
-    res2 = evaluate(ckpts["di2"], [TASK], tmp_path / "w2", EvalConfig(trials=2, max_steps=4, workers=2,
-                                                                       progress=False))
+    res2 = evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], tmp_path / "w2",
+                    EvalConfig(trials=2, max_steps=4, workers=2, backend="parallel_env", progress=False))
+    assert res2.episodes == res.episodes
+
+
+def test_process_backend_gives_the_same_episodes(serial_run, ckpts, tmp_path):
+    _, res = serial_run
+    res2 = evaluate(ckpts["di2"], [TASK], tmp_path / "p2",
+                    EvalConfig(trials=2, max_steps=4, workers=2, backend="process", progress=False))
     assert res2.episodes == res.episodes[:2]
 
 
@@ -145,7 +152,7 @@ def test_task_queue_env_switches_tasks_with_the_right_frames():
         got = []
         for _ in range(3):  # the third reset repeats the last episode
             td = env.reset()
-            got.append((td.get(keys.TASK_NAME), int(td.get(keys.INIT_SEED))))
+            got.append((traj_task(td), int(td.get(keys.INIT_SEED))))
         assert got == [q[0], q[1], q[1]]
         ref = envs.make_env("goal/open_drawer", envs.EnvConfig(**ENV), init_seeds=[seeds[1]])
         try:
@@ -156,3 +163,40 @@ def test_task_queue_env_switches_tasks_with_the_right_frames():
         assert torch.equal(td.get(keys.depth("wrist")), want.get(keys.depth("wrist")))
     finally:
         env.close()
+
+
+def test_interrupted_eval_keeps_finished_episodes_and_resumes(ckpts, tmp_path, monkeypatch):
+    from di2_trl.evaluation import runner
+
+    real, calls = runner._episode_from_traj, []
+
+    def flaky(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "_episode_from_traj", flaky)
+    cfg = EvalConfig(trials=2, max_steps=3, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(ckpts["di2"], [TASK], tmp_path / "r", cfg)
+    part = EvalResults.load(tmp_path / "r")
+    assert len(part.episodes) == 1 and part.meta["complete"] is False
+    assert "incomplete run" in (tmp_path / "r" / "results.md").read_text()
+    monkeypatch.setattr(runner, "_episode_from_traj", real)
+    full = evaluate(ckpts["di2"], [TASK], tmp_path / "r", cfg)
+    assert [e.init_index for e in full.episodes] == [0, 1] and full.meta["complete"] is True
+    assert full.episodes[0] == part.episodes[0]
+
+
+def test_checkpoint_whose_weights_are_of_another_variant_is_refused(ckpts, tmp_path):
+    import shutil
+
+    bad = tmp_path / "relabelled"
+    shutil.copytree(ckpts["di2"], bad)
+    header = json.loads((bad / HEADER).read_text())
+    header["variant"] = "rgb"
+    (bad / HEADER).write_text(json.dumps(header))
+    with pytest.raises(ValueError, match="weights do not match variant 'rgb'"):
+        evaluate(bad, [TASK], tmp_path / "out", EvalConfig(trials=1, progress=False))
+    assert not (tmp_path / "out").exists()

@@ -259,3 +259,22 @@ def test_deploy_in_a_torchrl_rollout_with_primer_and_init_tracker():
     # the window grows to T, stays full, and restarts at every (auto-)reset
     assert ro[keys.HISTORY_LEN].view(-1).tolist() == [0, 1, 2, 3, T, T] * 2 + [0, 1]
     assert ro[keys.ACTION].shape == (14, 7)
+
+
+@pytest.mark.parametrize("change", [
+    {"head": {"use_proprio": True}}, {"dcm": {"input": "vit"}}, {"codebook": {"distance": "l2", "anchor": "random"}},
+    {"di2_train_depth": "pred"},
+])
+def test_config_options_build_and_run(change):
+    cfg = tiny_config().from_dict({**tiny_config().to_dict(), **{
+        k: ({**tiny_config().to_dict()[k], **v} if isinstance(v, dict) else v) for k, v in change.items()}})
+    ch = build_policy("di2", cfg)
+    assert ch.train(window_batch(cfg, 2, 4))[keys.POSE].shape == (2, 4, 6)
+    assert ch.deploy(frame_batch(cfg, 1, depth=False))[keys.ACTION].shape == (1, 7)
+    assert (keys.PROPRIO in ch.deploy.in_keys) == cfg.head.use_proprio
+    if cfg.di2_train_depth == "pred":
+        ch.train.eval()  # no codebook update between the two calls
+        out = ch.train(window_batch(cfg, 2, 4))
+        # the codebook quantises the predicted tokens in training too
+        torch.testing.assert_close(out[keys.depth_q_tokens("front")],
+                                   ch.modules["codebook"](out[keys.depth_pred_tokens("front")])[0])

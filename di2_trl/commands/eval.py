@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=50, help="initial states per task (the first N of the fixed 50)")
     p.add_argument("--out", required=True, help="run directory (new, or the same run to resume)")
     p.add_argument("--workers", type=int, default=1, help="env worker processes (results do not depend on it)")
+    p.add_argument("--backend", choices=["process", "parallel_env"], default="process",
+                   help="with --workers > 1: process = a collector process (env + policy) per worker; "
+                        "parallel_env = one batched policy over a ParallelEnv")
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")
     p.add_argument("--video", type=int, default=0, metavar="K", help="write K episodes as MP4")
     p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step limit")
@@ -28,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.evaluation.runner import EvalConfig, evaluate, resolve_tasks
     from di2_trl.evaluation.summary import results_markdown
 
-    cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, depth_noise=args.depth_noise,
+    cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, backend=args.backend,
+                     depth_noise=args.depth_noise,
                      video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label,
                      progress=not args.no_progress)
     tasks = resolve_tasks(args.task, args.suite)

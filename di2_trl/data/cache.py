@@ -34,7 +34,7 @@ def encoder_key(encoder: TensorDictModuleBase, preprocess: Any = None) -> str:
     """sha256 over what determines the encoder's outputs: class, in/out keys, repr, weights, buffers."""
     h = hashlib.sha256()
     h.update(f"v{CACHE_VERSION}|{type(encoder).__module__}.{type(encoder).__qualname__}".encode())
-    h.update(repr([list(map(str, encoder.in_keys)), list(map(str, encoder.out_keys))]).encode())
+    h.update(repr([list(map(str, encoder.in_keys)), list(map(str, stored_keys(encoder)))]).encode())
     h.update(repr(encoder).encode())
     h.update(repr(preprocess).encode())
     for name, t in sorted(encoder.state_dict().items()):
@@ -42,6 +42,17 @@ def encoder_key(encoder: TensorDictModuleBase, preprocess: Any = None) -> str:
         h.update(f"{name}|{t.dtype}|{list(t.shape)}".encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
+
+
+def stored_keys(encoder: TensorDictModuleBase) -> list[Any]:
+    """The encoder's final outputs: its ``out_keys`` minus intermediates that a later step of a
+    ``TensorDictSequential`` consumes (e.g. the normalised images fed to the ViT)."""
+    consumed: set[Any] = set()
+    subs = getattr(encoder, "module", None)
+    if isinstance(subs, torch.nn.ModuleList):
+        for m in subs:
+            consumed |= set(getattr(m, "in_keys", ()))
+    return [k for k in encoder.out_keys if k not in consumed]
 
 
 def cache_dir(ds: Dataset, key: str) -> Path:
@@ -75,7 +86,7 @@ def build_feature_cache(
     encoder = encoder.to(device).eval()
     n = ds.num_steps
     in_keys = list(encoder.in_keys)
-    out_keys = list(encoder.out_keys)
+    out_keys = stored_keys(encoder)
     with atomic_dir(path) as tmp:
         out: TensorDict | None = None
         for start in tqdm(range(0, n, batch_size), desc="feature cache", unit="batch", disable=not progress):

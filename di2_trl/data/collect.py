@@ -10,12 +10,14 @@ them are counted as discarded.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import functools
 import hashlib
 import math
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -126,12 +128,32 @@ def collect(
     env_fn: Callable[..., Any] | None = None,
 ) -> Path:
     """Run the collection (or resume it) and finalise the dataset at ``out``."""
-    import envs  # the simulator is needed only here
-
     out = Path(out)
     if prepare_output(out, cfg):
         shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
         return out
+    with _exclusive(out):
+        if (out / mf.MANIFEST).is_file():  # finished by a concurrent run while we waited
+            return out
+        return _collect(cfg, out, workers=workers, progress=progress, env_fn=env_fn)
+
+
+@contextlib.contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """One collection per directory at a time; the OS drops the lock when the process dies (kill -9)."""
+    with open(out / ".lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            raise FileExistsError(f"{out}: another `di2 collect` is writing this directory") from err
+        yield
+
+
+def _collect(
+    cfg: CollectConfig, out: Path, *, workers: int, progress: bool, env_fn: Callable[..., Any] | None
+) -> Path:
+    import envs  # the simulator is needed only here
+
     tasks = list(cfg.tasks) or envs.list_tasks(cfg.suite)
     tasks = [t if "/" in t else f"{cfg.suite}/{t}" for t in tasks]
     specs = [envs.get_task(t) for t in tasks]  # raises listing the valid names

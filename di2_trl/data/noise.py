@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from di2_trl import keys
@@ -35,7 +36,7 @@ class SensorModel:
     min_range_m: float = 0.105
     correlated: float = 0.5  # share of the noise variance that is spatially correlated
     corr_cells: int = 8  # the correlated noise lives on a grid this many times coarser
-    edge_jump_m: float = 0.04  # a depth discontinuity larger than this (x z) makes an edge hole
+    edge_jump: float = 0.03  # a jump of inverse depth above this fraction of it marks an edge
     edge_hole_p: float = 0.6  # probability that an edge pixel is missing at severity 1
     dropout_p: float = 0.005  # random missing pixels at severity 1
 
@@ -76,17 +77,15 @@ def depth_noise(
     disp = torch.round(disp / q) * q
     out = fb / disp.clamp_min(1e-6)
 
-    # holes at depth discontinuities: relative jump to any 4-neighbour
-    pad = F.pad(z, (1, 1, 1, 1), mode="replicate")
-    jump = torch.stack(
-        [
-            (pad[..., 1:-1, 2:] - z).abs(),
-            (pad[..., 1:-1, :-2] - z).abs(),
-            (pad[..., 2:, 1:-1] - z).abs(),
-            (pad[..., :-2, 1:-1] - z).abs(),
-        ]
-    ).amax(0)
-    edge = jump > sensor.edge_jump_m * z.clamp_min(0.1)
+    # holes at depth discontinuities. Inverse depth is linear in pixel coordinates on any plane, so its
+    # second difference is ~0 on flat (even steeply slanted) surfaces and large across an occlusion edge
+    inv = 1.0 / z.clamp_min(1e-3)
+    pad = F.pad(inv, (1, 1, 1, 1), mode="replicate")
+    d2 = torch.maximum(
+        (pad[..., 1:-1, 2:] + pad[..., 1:-1, :-2] - 2 * inv).abs(),
+        (pad[..., 2:, 1:-1] + pad[..., :-2, 1:-1] - 2 * inv).abs(),
+    )
+    edge = d2 > sensor.edge_jump * inv
     edge = F.max_pool2d(edge.float(), 3, stride=1, padding=1) > 0  # shadows are a few pixels wide
     u = torch.rand(b, 1, h, w, generator=generator)
     holes = (edge & (u < min(1.0, sensor.edge_hole_p * severity))) | (z < sensor.min_range_m)
@@ -117,12 +116,27 @@ class DepthNoise(Transform):
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(seed)
+        self._far: float | None = None  # the env's far plane, once the transform sits in an env
 
     def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
-        return depth_noise(obs, self.severity, generator=self.generator, focal_px=self.focal_px, sensor=self.sensor)
+        out = depth_noise(obs, self.severity, generator=self.generator, focal_px=self.focal_px, sensor=self.sensor)
+        # the env reports depth clipped to its far plane; noisy depth keeps that range (0 = hole)
+        return out.clamp_max(self._far) if self._far is not None and self.severity > 0 else out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        # holes are reported as 0 m, below the camera's near plane: widen the lower bound
+        for key in self.in_keys:
+            spec = observation_spec.get(key, None)
+            if isinstance(spec, Bounded):
+                high = spec.space.high
+                self._far = float(high.max()) if self._far is None else max(self._far, float(high.max()))
+                observation_spec.set(
+                    key, Bounded(torch.zeros_like(high), high, shape=spec.shape, dtype=spec.dtype, device=spec.device)
+                )
+        return observation_spec
 
     def __repr__(self) -> str:
         return f"DepthNoise(severity={self.severity}, keys={self.in_keys})"

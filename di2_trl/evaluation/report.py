@@ -130,6 +130,10 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:
         seen[key] = res.checkpoint
     clean = [r for r in results if r.depth_noise == 0.0]
     sections = ["# DI² evaluation report", ""]
+    # an interrupted `di2 eval` leaves results marked incomplete: say so rather than compare silently
+    partial = [r.checkpoint for r in results if r.meta.get("complete") is False]
+    if partial:
+        sections += ["**Incomplete evaluations** (rerun `di2 eval` to finish): " + ", ".join(sorted(partial)), ""]
     for modality, title, name in (
         ("rgbd", "Table I — RGB-D input", "rgbd"),
         ("rgb", "Table II — RGB-only input", "rgb"),

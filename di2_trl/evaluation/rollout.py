@@ -9,7 +9,7 @@ so that each finished episode can be saved at once.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import torch
@@ -94,11 +94,12 @@ class TaskQueueEnv(EnvBase):
     """
 
     def __init__(self, queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str,
-                 depth_noise: float = 0.0, noise_seed: int = 0, threads: int = 1) -> None:
+                 depth_noise: float = 0.0, noise_seed: int = 0, threads: int | None = None) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         if not queue:
             raise ValueError("TaskQueueEnv needs at least one (task, init_seed)")
-        torch.set_num_threads(threads)
+        if threads is not None:  # in a worker process: several of them share the machine's cores
+            torch.set_num_threads(threads)
         self._queue = [(str(t), int(s)) for t, s in queue]
         self._pos = -1
         self._args = (env_cfg, modality, depth_noise, noise_seed)
@@ -156,6 +157,13 @@ class TaskQueueEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+def make_queue_env(queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str, depth_noise: float,
+                   noise_seed: int, primer_spec: Any) -> EnvBase:
+    """A :class:`TaskQueueEnv` with the policy's history primer, for collectors that build envs in workers."""
+    env = TaskQueueEnv(queue, env_cfg, modality, depth_noise, noise_seed, threads=1)
+    return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer(primer_spec, default_value=0.0)))
+
+
 def split_queue(items: Sequence[tuple[str, int]], workers: int) -> list[list[tuple[str, int]]]:
     """Contiguous, balanced shares, so that each worker switches task envs as rarely as possible."""
     workers = max(1, min(workers, len(items)))
@@ -179,6 +187,8 @@ def collect_episodes(
     depth_noise: float,
     noise_seed: int,
     workers: int = 1,
+    backend: str = "process",
+    policy_factory: Callable[[], Any] | None = None,
 ) -> Iterator[TensorDictBase]:
     """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
     exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is."""
@@ -186,15 +196,28 @@ def collect_episodes(
     if not pending:
         return
     shares = split_queue(list(items), workers)
-    fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w)
-           for w, share in enumerate(shares)]
-    base: EnvBase = fns[0]() if len(fns) == 1 else ParallelEnv(len(fns), fns, mp_start_method="spawn")
-    # a fresh primer per env (a transform has one parent), expanded to the batch of workers
-    primer = TensorDictPrimer(chains_primer.primers.clone(), default_value=0.0, expand_specs=True)
-    env = TransformedEnv(base, Compose(InitTracker(), primer))
-    per_batch = len(fns) * min(16, max_steps)
-    collector = Collector(env, policy, frames_per_batch=per_batch, total_frames=-1, trajs_per_batch=1,
-                          traj_format="cat", exploration_type=ExplorationType.DETERMINISTIC)
+    primer_spec = chains_primer.primers.clone()
+    per_batch = min(16, max_steps)
+    common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
+                  exploration_type=ExplorationType.DETERMINISTIC)
+    env: EnvBase | None = None
+    if backend == "process" and len(shares) > 1:
+        # one collector process per share, each with its own env and its own copy of the policy
+        fns = [functools.partial(make_queue_env, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w,
+                                 primer_spec) for w, share in enumerate(shares)]
+        if policy_factory is None:
+            raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
+        collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
+                              frames_per_batch=per_batch, **common)
+    else:
+        threads = 1 if len(shares) > 1 else None
+        fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w,
+                                 threads) for w, share in enumerate(shares)]
+        base: EnvBase = fns[0]() if len(fns) == 1 else ParallelEnv(len(fns), fns, mp_start_method="spawn")
+        # a fresh primer per env (a transform has one parent), expanded to the batch of workers
+        primer = TensorDictPrimer(primer_spec, default_value=0.0, expand_specs=True)
+        env = TransformedEnv(base, Compose(InitTracker(), primer))
+        collector = Collector(env, policy, frames_per_batch=len(fns) * per_batch, **common)
     try:
         for traj in collector:
             key = (traj_task(traj), int(traj.get(keys.INIT_SEED)[0]))
@@ -206,10 +229,17 @@ def collect_episodes(
                 break
     finally:
         collector.shutdown()
-        if not env.is_closed:
+        if env is not None and not env.is_closed:
             env.close()
 
 
-def traj_task(traj: TensorDictBase) -> str:
-    names = traj.get(keys.TASK_NAME)
-    return names if isinstance(names, str) else str(names.tolist()[0])
+def traj_task(td: TensorDictBase) -> str:
+    """The task of a trajectory (or of one step): its first ``task_name``."""
+    names = td.get(keys.TASK_NAME)
+    while not isinstance(names, str):
+        names = names.tolist() if hasattr(names, "tolist") else names
+        if isinstance(names, list):
+            names = names[0]
+        elif not isinstance(names, str):
+            names = str(names)
+    return names

@@ -11,15 +11,18 @@ Run directory layout::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
+import torch
 from tqdm import tqdm
 
 from di2_trl.config import Config
-from di2_trl.evaluation.loading import check_checkpoint, load_for_eval, make_env_config
+from di2_trl.evaluation.loading import load_for_eval, make_env_config
 from di2_trl.evaluation.results import Episode, EvalResults
 from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, traj_task, video_token_keys
 from di2_trl.evaluation.summary import results_markdown
@@ -36,7 +39,11 @@ MAX_TRIALS = 50
 class EvalConfig(Config):
     modality: Literal["rgb", "rgbd"] = "rgb"
     trials: int = MAX_TRIALS  # initial states per task: the first `trials` of the task's fixed 50
-    workers: int = 1  # env processes (ParallelEnv); 1 = in-process
+    workers: int = 1  # env processes; 1 = in-process
+    # process: `workers` collector processes (TorchRL's process backend), each with its own env and
+    # policy copy — the faster one on CPUs (docs/BENCHMARKS.md); parallel_env: one collector over a
+    # ParallelEnv of `workers` envs, the policy batched in this process (for a policy on a GPU)
+    backend: Literal["process", "parallel_env"] = "process"
     depth_noise: float = 0.0  # severity of di2_trl.data.noise.DepthNoise on the env's depth (rgbd only)
     video: int = 0  # episodes written as MP4
     seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
@@ -161,7 +168,6 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     ckpt, out = Path(checkpoint), Path(out_dir)
     tasks = resolve_tasks(tasks)
     specs = {t: envs.get_task(t) for t in tasks}
-    check_checkpoint(ckpt, cfg.modality)
     loaded = load_for_eval(ckpt, cfg.modality)
     env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
                               source=str(ckpt))
@@ -179,27 +185,45 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
              if episode_name(t, i) not in done]
     max_steps = env_cfg.max_steps or max(specs[t].max_steps for t in tasks)
     bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
+    episodes = collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
+                                modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
+                                workers=cfg.workers, backend=cfg.backend,
+                                policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
+                                                                 tuple(token_keys)))
+    # closing() shuts the collector and its workers down at once on an interruption, not at GC
     try:
-        for traj in collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
-                                     modality=cfg.modality, depth_noise=cfg.depth_noise,
-                                     noise_seed=cfg.seed * 1_000_003, workers=cfg.workers):
-            task = traj_task(traj)
-            ep = _episode_from_traj(traj, task, specs[task].eval_seeds)
-            name = episode_name(task, ep.init_index)
-            if (task, ep.init_index) in videos:
-                from di2_trl.evaluation.video import write_rollout_video
+        with contextlib.closing(episodes):
+            for traj in episodes:
+                task = traj_task(traj)
+                ep = _episode_from_traj(traj, task, specs[task].eval_seeds)
+                name = episode_name(task, ep.init_index)
+                if (task, ep.init_index) in videos:
+                    from di2_trl.evaluation.video import write_rollout_video
 
-                tag = "success" if ep.success else "fail"
-                write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
-                                    cams=list(env_cfg.cameras), depth_range=(env_cfg.depth_near, env_cfg.depth_far))
-            atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
-            done[name] = ep
-            bar.update(1)
-            bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
+                    tag = "success" if ep.success else "fail"
+                    write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
+                                        cams=list(env_cfg.cameras),
+                                        depth_range=(env_cfg.depth_near, env_cfg.depth_far))
+                atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
+                done[name] = ep
+                bar.update(1)
+                bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
     finally:
         bar.close()
+        # also on an interruption: the finished episodes, marked incomplete
         results = _write_results(out, loaded, cfg, tasks, done, wanted, env_dict)
     return results
+
+
+def make_policy(checkpoint: str, modality: str, keep: tuple) -> DeployedPolicy:
+    """Builds the policy inside a collector worker process (backend 'process')."""
+    import warnings
+
+    torch.set_num_threads(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the parent already warned about anything in the checkpoint
+        loaded = load_for_eval(checkpoint, modality)
+    return DeployedPolicy(loaded.chain, keep=list(keep))
 
 
 def _write_results(out: Path, loaded: Any, cfg: EvalConfig, tasks: list[str], done: dict[str, Episode],

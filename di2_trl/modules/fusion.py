@@ -167,9 +167,8 @@ class GatedFusion(nn.Module):
         tm = text_mask.reshape(-1, text_mask.shape[-1])
         v = visual.reshape(-1, *visual.shape[-2:])
         vm = visual_mask.reshape(-1, visual_mask.shape[-1])
-        # a row with every visual token dropped would give NaN attention; let it see all, gated by 0 below
-        empty = ~vm.any(-1, keepdim=True)
-        vm = vm | empty
+        # a row with no visible token would give NaN attention weights; such a row sees all tokens
+        vm = vm | ~vm.any(-1, keepdim=True)
         for xa, lm in zip(self.xattn, self.lm, strict=True):
             x = xa(x, v, vm)
             x = lm(x, tm)

@@ -1,0 +1,102 @@
+"""Training throughput of every stage: windows per second with the frozen-feature cache and without
+(images through the frozen ViT every step), and the share of a step spent waiting for data.
+
+    python bench/bench_train.py                       # a synthetic 64 px dataset, the shipped model size
+    python bench/bench_train.py --data runs/data/base_64 --steps 10
+
+Prints a Markdown table (the one in docs/BENCHMARKS.md, "## Training"). Measures, never asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from di2_trl.config import load_yaml
+from di2_trl.train.trainer import total_loss
+from recipes.common import CONFIG_DIR, RunConfig, prepare_stage, run_stage
+
+STAGES = [("pretrain", "rgb"), ("warmup", "di2"), ("align", "di2"), ("codebook", "di2"), ("finetune", "di2"),
+          ("baseline", "rgb"), ("baseline", "cmkd")]
+
+
+def time_stage(cfg: RunConfig, steps: int) -> dict[str, float]:
+    st = prepare_stage(cfg)
+    opt = torch.optim.AdamW(st.params, lr=1e-4)
+    st.loss.train()
+    wait = busy = 0.0
+    for i in range(steps + 1):  # the first step warms up allocators: not counted
+        t0 = time.perf_counter()
+        batch = st.data.train.sample()
+        t1 = time.perf_counter()
+        loss = total_loss(st.loss(batch))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        t2 = time.perf_counter()
+        if i:
+            wait, busy = wait + t1 - t0, busy + t2 - t1
+    windows = steps * cfg.train.batch_size
+    return {"windows_per_s": windows / (wait + busy), "data_wait_frac": wait / (wait + busy),
+            "step_s": (wait + busy) / steps}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=None, help="dataset dir (default: a synthetic 64 px dataset)")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--size", type=int, default=64, help="image size of the synthetic dataset")
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="model config override of the (fresh) pre-trained policy, e.g. vit.depth=4")
+    ap.add_argument("--only", action="append", default=[], help="stage(s) to time (default: all)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_train_"))
+    data = args.data
+    if data is None:
+        from di2_trl.data.synthetic import make_synthetic_dataset
+
+        data = str(make_synthetic_dataset(tmp / "data", episodes_per_task=4, tasks=2, lengths=(60, 80), size=args.size))
+    common = [f"datasets=[{data}]", f"train.batch_size={args.batch_size}", "train.steps=1", "train.logger=none"]
+    # a (1-step) pre-trained policy of the shipped size to start the later stages from
+    model = [f"model.{m}" for m in args.model]
+    pre = run_stage(load_yaml(RunConfig, CONFIG_DIR / "pretrain.yaml", [*common, *model, f"out_dir={tmp / 'pre'}"]))
+    warm = run_stage(load_yaml(RunConfig, CONFIG_DIR / "warmup.yaml",
+                               [*common, f"init_from={pre}", f"out_dir={tmp / 'warm'}"]))
+    rows = []
+    for stage, variant in STAGES:
+        if args.only and stage not in args.only:
+            continue
+        file = "baseline" if stage == "baseline" else stage
+        over = [*common, f"variant={variant}", f"out_dir={tmp / stage}"]
+        over.append(f"init_from={pre if stage in ('pretrain', 'warmup', 'baseline') else warm}")
+        if stage == "pretrain":
+            over += ["init_from=", *model]
+        if variant == "cmkd":
+            over.append(f"teacher_from={warm}")
+        res = {}
+        for cache in (True, False):
+            cfg = load_yaml(RunConfig, CONFIG_DIR / f"{file}.yaml", [*over, f"use_cache={str(cache).lower()}"])
+            res[cache] = time_stage(cfg, args.steps)
+        rows.append((f"{stage} ({variant})", res))
+        c, n = res[True], res[False]
+        print(f"{stage:9s} {variant:5s} cache {c['windows_per_s']:8.1f} win/s (wait {100 * c['data_wait_frac']:.1f}%)"
+              f"  images {n['windows_per_s']:7.1f} win/s (wait {100 * n['data_wait_frac']:.1f}%)"
+              f"  speed-up {c['windows_per_s'] / n['windows_per_s']:.1f}x", flush=True)
+    print("\n| stage | windows/s, cache | windows/s, images | speed-up | data wait, cache | data wait, images |")
+    print("|---|---|---|---|---|---|")
+    for name, res in rows:
+        c, n = res[True], res[False]
+        print(f"| {name} | {c['windows_per_s']:.1f} | {n['windows_per_s']:.1f} | "
+              f"{c['windows_per_s'] / n['windows_per_s']:.1f}× | {100 * c['data_wait_frac']:.1f}% | "
+              f"{100 * n['data_wait_frac']:.1f}% |")
+
+
+if __name__ == "__main__":
+    main()
