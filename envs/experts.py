@@ -67,6 +67,7 @@ class PlaceSkill(Skill):
         self.yaw = 0.0
         self.tries = 0
         self._grip_off = 0.0
+        self._no_touch = 0
 
     def _grasp_z(self, s: SceneState) -> float:
         o = s.objects[self.st.obj]
@@ -130,7 +131,7 @@ class PlaceSkill(Skill):
             _, carry = self._place_point(s)
             target = np.array([ee[0], ee[1], carry])
             a = move_action(s, target, self.yaw, CLOSE, speed=0.6)
-            if self.timer > 3 and not s.grasped(self.st.obj):
+            if self.timer > 3 and self._lost(s):
                 return self._retry(s)
             if abs(target[2] - ee[2]) < 0.015 or self.timer > 40:
                 self.phase, self.timer = "carry", 0
@@ -139,7 +140,7 @@ class PlaceSkill(Skill):
             rel, carry = self._place_point(s)
             target = np.array([rel[0], rel[1], carry])
             a = move_action(s, target, self.yaw, CLOSE, speed=0.7)
-            if not s.grasped(self.st.obj):
+            if self._lost(s):
                 return self._retry(s)
             if np.linalg.norm(target[:2] - ee[:2]) < 0.008 or self.timer > 80:
                 self.phase, self.timer = "lower", 0
@@ -161,6 +162,14 @@ class PlaceSkill(Skill):
         if ee[2] > 0.17 or self.timer > 20:
             self.done = True
         return a
+
+    def _lost(self, s: SceneState) -> bool:
+        """The grasp is lost when the pads stop touching for 3 steps running (a contact can flicker
+        off for one step while the object is held) or the object is clearly away from the TCP."""
+        self._no_touch = 0 if s.grasped(self.st.obj) else self._no_touch + 1
+        off = s.pos(self.st.obj) - s.ee_pos()
+        off[2] += self._grip_off
+        return self._no_touch >= 3 or float(np.linalg.norm(off)) > 0.04
 
     def _retry(self, s: SceneState) -> np.ndarray:
         self.tries += 1

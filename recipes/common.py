@@ -18,6 +18,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs.transforms import Transform
 
+import di2_trl
 from di2_trl import keys
 from di2_trl.checkpoint import HEADER, WEIGHTS, read_header, save_checkpoint
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
@@ -31,7 +32,7 @@ from di2_trl.train.distributed import DistInfo, barrier, init_distributed
 Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline"]
 STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 CONFIG_DIR = Path(__file__).parent / "configs"
-ASSETS = Path(__file__).resolve().parents[1] / "di2_trl" / "assets"
+ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
 SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
 SHIPPED_DIR = ASSETS / "pretrained_rgb"
 MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from

@@ -48,6 +48,7 @@ def test_combine_unions_tasks_and_renumbers(root: Path, tmp_path: Path) -> None:
     # the last episode is b's task2 episode, with its frames
     last = out.manifest["episodes"][-1]
     assert last["task_index"] == 2 and int(out.data.get(keys.TASK_INDEX)[-1]) == 2
+    assert (out.root / "config.yaml").is_file()
     assert int(out.data.get(keys.EPISODE)[-1]) == out.num_episodes - 1
     src = b.episode(2, decode=False).get(keys.rgb("front"))
     assert (out.data.get(keys.rgb("front"))[last["start"] :] == src).all()
@@ -60,3 +61,10 @@ def test_cache_command_lists_and_rejects_bad_encoder(root: Path, capsys: pytest.
     assert "no feature caches" in capsys.readouterr().out
     assert main(["cache", str(root), "--encoder", "no_such_module:factory"]) == 2
     assert "cannot import" in capsys.readouterr().err
+
+
+def test_interrupted_combine_is_redone(root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c"
+    combine_datasets([root], out)
+    (out / "manifest.json").unlink()  # as if killed before the manifest was written
+    assert combine_datasets([root], out).num_episodes == open_dataset(root).num_episodes

@@ -51,13 +51,18 @@ def test_windows_are_consecutive_steps_of_one_episode_with_start_padding(ds: Dat
     assert torch.equal((b.get(keys.rgb("front"))[..., 0, 0, 0] * 255).round().long(), step % 256)
 
 
-def test_window_ends_follow_the_stride() -> None:
-    cfg = WindowConfig(window=12, stride=6, pad=11)
-    idx, mask = window_table(torch.tensor([0]), torch.tensor([20]), [0], cfg)
-    assert idx[:, -1].tolist() == [0, 6, 12, 18, 19]  # ends every 6 steps plus the episode's last step
-    assert (~mask).sum(1).tolist() == [11, 5, 0, 0, 0]
-    idx, mask = window_table(torch.tensor([0]), torch.tensor([20]), [0], WindowConfig(pad=0))
-    assert idx[:, -1].tolist() == [11, 17, 19] and bool(mask.all())
+def test_window_starts_follow_the_release_stride() -> None:
+    one = (torch.tensor([0]), torch.tensor([20]), [0])
+    idx, mask = window_table(*one, WindowConfig(window=12, stride=6, pad=11))
+    assert idx[:, 0].tolist() == [0, 0, 6, 8]  # starts -6 (padded), 0, 6, and the last window (8)
+    assert idx[:, -1].tolist() == [5, 11, 17, 19]
+    assert (~mask).sum(1).tolist() == [6, 0, 0, 0]
+    # the release: range(0, L - T, 6)
+    idx, mask = window_table(*one, WindowConfig(pad=0, include_last=False))
+    assert idx[:, 0].tolist() == list(range(0, 20 - 12, 6)) and bool(mask.all())
+    # an episode shorter than a window still gives one (padded) window
+    idx, mask = window_table(torch.tensor([0]), torch.tensor([5]), [0], WindowConfig(pad=0, include_last=False))
+    assert idx.tolist() == [[0] * 8 + [1, 2, 3, 4]] and (~mask).sum().item() == 7
 
 
 def test_split_by_episode_is_disjoint_per_task_and_deterministic(ds: Dataset) -> None:

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", action="append", default=[], help=f"target task (repeatable; default: {DEFAULT_TASKS})")
     p.add_argument("--demos", type=int, default=6, help="demonstrations per task")
     p.add_argument("--size", type=int, default=None, help="image size (default: the shipped policy's)")
-    p.add_argument("--steps", type=int, default=150, help="warm-up, align and fine-tune steps (codebook: half)")
+    p.add_argument("--steps", type=int, default=100, help="warm-up, align and fine-tune steps (codebook: half)")
     p.add_argument("--batch-size", type=int, default=8, help="windows per batch")
     p.add_argument("--trials", type=int, default=5, help="evaluation initial states per task")
     p.add_argument("--max-steps", type=int, default=None, help="evaluation step limit (default: the task's)")

@@ -3,19 +3,44 @@ union (by task name, in order of first appearance) and whose episodes are renumb
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from di2_trl.data.manifest import DatasetError
+from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
+from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, DatasetError
 from di2_trl.data.storage import Dataset, open_dataset, write_dataset
+
+
+@dataclasses.dataclass
+class CombineConfig(Config):
+    sources: list[str] = dataclasses.field(default_factory=list)
+
+
+def _prepare(out: Path) -> None:
+    """A new/empty directory, or the leftovers of an interrupted combine (no manifest yet), which are
+    removed. Anything else is refused."""
+    if not out.exists():
+        return
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    if not names:
+        return
+    if MANIFEST in names or not names <= {CONFIG, DATA_DIR, FINAL_DIR}:
+        raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite")
+    try:
+        load_yaml(CombineConfig, out / CONFIG)
+    except (ConfigError, FileNotFoundError) as err:
+        raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite") from err
+    for sub in (DATA_DIR, FINAL_DIR):
+        shutil.rmtree(out / sub, ignore_errors=True)
 
 
 def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -> Dataset:
     """Concatenate datasets with the same cameras, image sizes and keys into ``out`` (new directory)."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite")
+    _prepare(out)
     dss = [s if isinstance(s, Dataset) else open_dataset(s) for s in sources]
     if not dss:
         raise ValueError("combine_datasets: no source datasets")
@@ -48,6 +73,7 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -
             info |= {"task_index": remap[ep["task_index"]], "source": str(ds.root), "source_episode": ep["index"]}
             episodes.append((steps, final, info))
     out.mkdir(parents=True, exist_ok=True)
+    save_yaml(CombineConfig(sources=[str(d.root) for d in dss]), out / CONFIG)
     extra = {
         "suite": "+".join(str(d.manifest.get("suite")) for d in dss),
         "seed": [d.manifest.get("seed") for d in dss],

@@ -23,8 +23,9 @@ from di2_trl.data.transforms import DecodeFrames, DepthPreprocess
 @dataclasses.dataclass
 class WindowConfig(Config):
     window: int = 12  # T: steps per window
-    stride: int = 6  # steps between successive window ends inside an episode
-    pad: int = 11  # at most this many padded steps before an episode's first frame (T-1: every frame ends a window)
+    stride: int = 6  # steps between successive window starts (release: starts 0, 6, 12, ...)
+    pad: int = 11  # episode-start padding: extra windows start at -stride, -2*stride, ... >= -pad
+    include_last: bool = True  # also the window ending at the episode's last step (the release drops it)
     frame_skip: int = 1  # spacing of the steps inside a window
     batch_size: int = 32  # windows per batch
     val_fraction: float = 0.1  # episodes held out per task
@@ -50,18 +51,24 @@ def window_table(
     starts: torch.Tensor, lengths: torch.Tensor, episodes: Sequence[int], cfg: WindowConfig
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Flat row indices ``[W, T]`` and validity mask ``[W, T]`` of every window of ``episodes``.
-    Window ends run every ``stride`` steps from ``(T-1)*skip - pad`` and always include the last step;
-    positions before the episode start repeat its first frame with mask False."""
+
+    As the authors' release (``range(0, L - T, 6)``), windows start every ``stride`` steps from the
+    episode's first frame; with ``pad`` > 0 windows also start up to ``pad`` steps before it (on the
+    same grid), and with ``include_last`` the window ending at the last step is added. Positions
+    before the episode start repeat its first frame with mask False. ``pad=0, include_last=False``
+    reproduces the release (which also drops the start ``L - T``)."""
     t, skip = cfg.window, cfg.frame_skip
-    offsets = torch.arange(-(t - 1), 1, dtype=torch.int64) * skip
+    span = (t - 1) * skip + 1
+    offsets = torch.arange(t, dtype=torch.int64) * skip
     idx, mask = [], []
     for e in episodes:
         s0, n = int(starts[e]), int(lengths[e])
-        first = min(max((t - 1) * skip - cfg.pad, 0), n - 1)
-        ends = torch.arange(first, n, cfg.stride, dtype=torch.int64)
-        if int(ends[-1]) != n - 1:
-            ends = torch.cat([ends, torch.tensor([n - 1])])
-        pos = ends[:, None] + offsets[None, :]
+        first = -(cfg.pad // cfg.stride) * cfg.stride
+        win = torch.arange(first, max(first, n - span + 1), cfg.stride, dtype=torch.int64)
+        last = n - span  # negative for an episode shorter than a window: padded
+        if (cfg.include_last or win.numel() == 0) and (win.numel() == 0 or int(win[-1]) != last):
+            win = torch.cat([win, torch.tensor([last])])
+        pos = win[:, None] + offsets[None, :]
         mask.append(pos >= 0)
         idx.append(pos.clamp_min(0) + s0)
     if not idx:
