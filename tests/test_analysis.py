@@ -144,3 +144,12 @@ def test_cli_analyze(setup, tmp_path, capsys):
     assert "mean action error" in capsys.readouterr().out
     assert main(["analyze", "features", str(cks["rgb"]), "--data", str(ds), "--out", str(tmp_path / "p")]) == 2
     assert "predicts no depth" in capsys.readouterr().err
+
+
+def test_heldout_split_comes_from_the_training_run(setup):
+    from di2_trl.evaluation.analysis_replay import heldout_episodes, training_split
+
+    _, _, ds = setup
+    header = {"extra": {"run_config": {"window": {"val_fraction": 0.34, "split_seed": 3}}}}
+    assert training_split(header) == (0.34, 3) and training_split({"extra": {}}) == (0.1, 0)
+    assert len(heldout_episodes(ds, None, 0, 0.34, 3)) == 1

@@ -200,3 +200,12 @@ def test_checkpoint_whose_weights_are_of_another_variant_is_refused(ckpts, tmp_p
     with pytest.raises(ValueError, match="weights do not match variant 'rgb'"):
         evaluate(bad, [TASK], tmp_path / "out", EvalConfig(trials=1, progress=False))
     assert not (tmp_path / "out").exists()
+
+
+def test_checkpoint_without_env_config_uses_its_image_size(tmp_path):
+    from di2_trl.evaluation.loading import load_for_eval
+
+    ck = save_checkpoint(tmp_path / "c", build_policy("rgb", tiny_config()), extra={"env": {}, "image_size": 24})
+    with pytest.warns(UserWarning, match="does not record the env config"):
+        loaded = load_for_eval(ck, "rgb")
+    assert loaded.env == {"height": 24, "width": 24} and not loaded.env_recorded

@@ -23,6 +23,7 @@ from di2_trl.evaluation.analysis_replay import (
     heldout_episodes,
     load_completion_checkpoint,
     replay,
+    training_split,
 )
 from di2_trl.io import atomic_write_json, atomic_write_text
 
@@ -46,13 +47,20 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
     """Write ``action_error.json``, ``action_error.md`` and ``action_error.png`` into ``out_dir``."""
     from di2_trl.data.storage import open_dataset
 
+    if not checkpoints:
+        raise ValueError("give at least one checkpoint to the action-prediction error")
     ds = open_dataset(dataset, verify="size")
-    models = []
+    models, headers = [], []
     for ck in checkpoints:  # every input is checked before anything is computed or written
         chains, header = load_completion_checkpoint(ck, "the action-prediction error")
         check_dataset_env(ds, header, Path(ck))
         models.append((Path(ck), chains))
-    idx = heldout_episodes(ds, episodes, max_episodes)
+        headers.append(header)
+    splits = {training_split(h) for h in headers}
+    if len(splits) > 1 and not episodes:
+        raise ValueError(f"the checkpoints were trained with different validation splits {sorted(splits)}; "
+                         "pass --episodes to choose the held-out episodes")
+    idx = heldout_episodes(ds, episodes, max_episodes, *next(iter(splits)))
     curves: dict[str, list[torch.Tensor]] = {}
     variants = [c.variant for _, c in models]
     for ck, chains in models:

@@ -20,6 +20,7 @@ from di2_trl.evaluation.analysis_replay import (
     heldout_episodes,
     load_completion_checkpoint,
     replay,
+    training_split,
 )
 from di2_trl.io import atomic_write_json, atomic_write_text
 
@@ -46,7 +47,7 @@ def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str |
     ds = open_dataset(dataset, verify="size")
     chains, header = load_completion_checkpoint(checkpoint, "the depth-feature fidelity")
     check_dataset_env(ds, header, Path(checkpoint))
-    idx = heldout_episodes(ds, episodes, max_episodes)
+    idx = heldout_episodes(ds, episodes, max_episodes, *training_split(header))
     cams = list(chains.cfg.cameras)
     has_cb = chains.spec.codebook
     rec_real = [keys.depth_tokens(c) for c in cams]

@@ -39,7 +39,7 @@ def check_dataset_env(ds: Any, header: Mapping[str, Any], ckpt: Path) -> None:
         raise ValueError(f"{ds.root}: the dataset records no env config (manifest 'env'); cannot check that it "
                          f"matches the checkpoint {ckpt}")
     ck_env = (header.get("extra") or {}).get("env")
-    if not isinstance(ck_env, dict):
+    if not isinstance(ck_env, dict) or not ck_env:
         warnings.warn(f"{ckpt}: the checkpoint records no env config (extra['env']); not checking the dataset "
                       f"{ds.root} against it", stacklevel=2)
         return
@@ -72,6 +72,12 @@ def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
     from di2_trl.policies import _chain  # the same builder as every other chain of the variant
 
     return _chain(chains.modules, chains.cfg, chains.spec, False, "pred", training=False, modality=RGB_ONLY)
+
+
+def training_split(header: Mapping[str, Any]) -> tuple[float, int]:
+    """The validation split the recipe held out (``extra.run_config.window``); WindowConfig's defaults."""
+    window = ((header.get("extra") or {}).get("run_config") or {}).get("window") or {}
+    return float(window.get("val_fraction", 0.1)), int(window.get("split_seed", 0))
 
 
 def heldout_episodes(ds: Any, episodes: Sequence[int] | None, max_episodes: int, val_fraction: float = 0.1,

@@ -74,14 +74,16 @@ def load_for_eval(path: str | Path, modality: str, variant: str | None = None) -
     chains.modules.eval()
     extra = header.get("extra") or {}
     env = extra.get("env")
-    recorded = isinstance(env, dict)
+    # the recipes write {} for data that records no env config (e.g. synthetic data)
+    recorded = isinstance(env, dict) and bool(env)
     if not recorded:
+        size = int(extra.get("image_size") or chains.cfg.vit.image_size)
         warnings.warn(
             f"{path}: the checkpoint does not record the env config of its training data (extra['env']); "
-            f"evaluating with the default EnvConfig at the model's image size {chains.cfg.vit.image_size}",
+            f"evaluating with the default EnvConfig at {size}x{size}",
             stacklevel=2,
         )
-        env = {"height": chains.cfg.vit.image_size, "width": chains.cfg.vit.image_size}
+        env = {"height": size, "width": size}
     return LoadedPolicy(path, header, chains, chain, modality, dict(env), recorded)
 
 
