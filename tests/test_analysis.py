@@ -147,9 +147,10 @@ def test_cli_analyze(setup, tmp_path, capsys):
 
 
 def test_heldout_split_comes_from_the_training_run(setup):
+    from di2_trl.data.storage import open_dataset
     from di2_trl.evaluation.analysis_replay import heldout_episodes, training_split
 
-    _, _, ds = setup
+    ds = open_dataset(setup[2])
     header = {"extra": {"run_config": {"window": {"val_fraction": 0.34, "split_seed": 3}}}}
     assert training_split(header) == (0.34, 3) and training_split({"extra": {}}) == (0.1, 0)
     assert len(heldout_episodes(ds, None, 0, 0.34, 3)) == 1
