@@ -194,3 +194,16 @@ def test_real_panda_meshes_option_same_physics():
     assert (mesh.model.nq, mesh.model.nv, mesh.model.nu) == (prim.model.nq, prim.model.nv, prim.model.nu)
     td = mesh.reset()
     assert td[keys.rgb("front")].float().std() > 5
+
+
+def test_shared_scene_render_equals_per_camera_render():
+    """The renderer builds the scene once per frame; each camera must still see exactly its own image."""
+    from envs.render import CameraRenderer
+
+    env = envs.make_env("goal/red_cube_on_plate", SMALL, seed=0)
+    env.reset()
+    both = CameraRenderer(env.model, keys.CAMERAS, 32, 32).render(env.data)
+    for cam in keys.CAMERAS:
+        rgb, dep = CameraRenderer(env.model, [cam], 32, 32).render(env.data)[cam]
+        np.testing.assert_array_equal(both[cam][0], rgb)
+        np.testing.assert_array_equal(both[cam][1], dep)

@@ -1,0 +1,123 @@
+stage: pretrain
+variant: rgb
+datasets:
+- runs/data/base_64
+window:
+  window: 12
+  stride: 6
+  pad: 11
+  include_last: true
+  frame_skip: 1
+  batch_size: 32
+  val_fraction: 0.1
+  split_seed: 0
+  sample_seed: 0
+  depth_preprocess: false
+  depth_noise: 0.0
+  instruction: true
+  rgb_float: true
+  prefetch: 0
+model:
+  cameras:
+  - front
+  - wrist
+  width: 64
+  vit:
+    image_size: 64
+    patch: 8
+    width: 64
+    depth: 2
+    heads: 2
+    mlp_ratio: 4.0
+    freeze: true
+    weights: null
+    init_seed: 0
+  preprocess:
+    mean:
+    - 0.48145466
+    - 0.4578275
+    - 0.40821073
+    std:
+    - 0.26862954
+    - 0.26130258
+    - 0.27577711
+    depth_min: 0.01
+    depth_max: 5.0
+  text:
+    kind: hashed
+    max_len: 16
+    vocab_size: 4096
+    minilm_device: cpu
+  perceiver:
+    layers: 1
+    latents: 8
+    heads: 2
+    dim_head: 32
+    ff_mult: 4
+  dcm:
+    kind: dcm
+    tokens: null
+    layers: 1
+    heads: 2
+    dim_head: 32
+    ff_mult: 4
+    input: proj_rgb
+    detach_input: true
+  codebook:
+    num_codes: 128
+    distance: cosine
+    decay: 0.99
+    anchor: probrandom
+    beta: 0.25
+    reinit: true
+    dead_threshold: 0.001
+  fusion:
+    layers: 1
+    heads: 2
+    dim_head: 32
+    ff_mult: 4
+  head:
+    hidden: 128
+    layers: 1
+    dropout: 0.1
+    use_proprio: true
+    proprio_dim: 15
+    window: 12
+  dropout_p_rgb: 0.3
+  dropout_p_depth: 0.3
+  warmup_train_rgb_perceiver: true
+  di2_train_depth: real
+  components: {}
+model_overrides: []
+train:
+  steps: 700
+  batch_size: 8
+  ckpt_every: 100
+  keep_checkpoints: 2
+  val_every: 100
+  val_batches: 4
+  log_every: 10
+  logger: csv
+  seed: 0
+  num_threads: 2
+  optim:
+    name: adamw
+    lr: 0.0003
+    weight_decay: 0.1
+    betas:
+    - 0.9
+    - 0.999
+    schedule: constant
+    warmup_steps: 50
+    grad_clip: 1.0
+loss:
+  pose_loss: huber
+  gripper_weight: 0.01
+  kd_weight: 1.0
+  crd_weight: 1.0
+  crd_temperature: 0.07
+init_from: ''
+teacher_from: ''
+use_cache: true
+cache_batch_size: 64
+out_dir: runs/pretrain
