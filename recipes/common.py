@@ -311,6 +311,9 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
     if cfg.window.window != model_cfg.head.window:
         raise ConfigError(f"window.window = {cfg.window.window} but the policy's history is "
                           f"model.head.window = {model_cfg.head.window}; they must be equal")
+    if cfg.window.pad >= cfg.window.window:
+        # a window would be padding only: no frame to learn from (and NaN in CRD's contrastive term)
+        raise ConfigError(f"window.pad = {cfg.window.pad} must be < window.window = {cfg.window.window}")
     if cfg.use_cache and not model_cfg.vit.freeze:
         raise ConfigError("use_cache=true needs a frozen ViT (model.vit.freeze=true); "
                           "set use_cache=false to train the ViT on images")

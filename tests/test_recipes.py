@@ -26,7 +26,7 @@ def tiny_run(data: Path, out: Path, **kw) -> RunConfig:
                                   codebook={"num_codes": 16})
     base = {
         "stage": "pretrain", "variant": "rgb", "datasets": [str(data)], "init_from": "", "out_dir": str(out),
-        "model": model.to_dict(), "window": {"window": 4, "stride": 2, "val_fraction": 0.34},
+        "model": model.to_dict(), "window": {"window": 4, "stride": 2, "pad": 3, "val_fraction": 0.34},
         "train": {"steps": 4, "batch_size": 2, "ckpt_every": 2, "val_every": 2, "val_batches": 1, "log_every": 1,
                   "optim": {"warmup_steps": 0, "lr": 1e-3}},
     }
@@ -164,6 +164,8 @@ def test_config_errors_name_the_key_and_value(tmp_path):
 def test_window_must_match_the_policy_history(data, tmp_path):
     with pytest.raises(ConfigError, match="window.window = 6 .* model.head.window = 4"):
         run_stage(tiny_run(data, tmp_path, window={"window": 6}))
+    with pytest.raises(ConfigError, match="window.pad = 4 must be < window.window = 4"):
+        run_stage(tiny_run(data, tmp_path, window={"pad": 4}))
 
 
 def test_cli_train_reports_errors_and_runs(data, pretrained, tmp_path, capsys):

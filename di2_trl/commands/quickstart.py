@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         "datasets": [str(data)],
         "init_from": str(init),
         "out_dir": str(out / "train"),
-        "window": {"window": window, "stride": max(1, window // 2)},
+        "window": {"window": window, "stride": max(1, window // 2), "pad": window - 1},
         "warmup": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 3e-4, "warmup_steps": 10}},
         "align": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 1e-3, "warmup_steps": 10}},
         "codebook": {**train, "steps": max(1, steps // 2), "optim": {"name": "adam", "lr": 3e-4, "warmup_steps": 0}},
