@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from di2_trl.media import depth_bgr, write_mp4, write_png
+
 HELP = "write the initial camera frames (PNG) and an MP4 of the expert solving a task"
 
 
@@ -19,32 +21,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-video", action="store_true", help="only the PNGs")
 
 
-def depth_colormap(depth: np.ndarray, near: float, far: float) -> np.ndarray:
-    """[H,W] metres -> [H,W,3] uint8 RGB (turbo), scaled to the frame's own range for contrast."""
-    import cv2  # noqa: PLC0415
-
-    lo, hi = float(depth.min()), float(min(depth.max(), far))
-    norm = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
-    bgr = cv2.applyColorMap((255 - norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    return bgr[..., ::-1]
-
-
 def side_by_side(td, cams) -> np.ndarray:
-    """RGB beside depth per camera, cameras stacked horizontally: [H, 2*W*len(cams), 3] RGB."""
+    """RGB beside depth per camera, cameras stacked horizontally: [H, 2*W*len(cams), 3] BGR."""
     tiles = []
     for c in cams:
         rgb = td["rgb", c].numpy().transpose(1, 2, 0)
         dep = td["depth", c].numpy()[0]
-        tiles += [rgb, depth_colormap(dep, 0, float(dep.max()))]
+        tiles += [rgb[..., ::-1], depth_bgr(dep)]
     return np.concatenate(tiles, axis=1)
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2  # noqa: PLC0415
     from tqdm import tqdm  # noqa: PLC0415
 
     import envs  # noqa: PLC0415
-    from di2_trl.io import atomic_write_bytes, atomic_write_json  # noqa: PLC0415
+    from di2_trl.io import atomic_write_json  # noqa: PLC0415
 
     task = envs.get_task(args.task)
     if not 0 <= args.seed_index < len(task.eval_seeds):
@@ -59,31 +50,20 @@ def run(args: argparse.Namespace) -> int:
     for c in cfg.cameras:
         rgb = td["rgb", c].numpy().transpose(1, 2, 0)
         dep = td["depth", c].numpy()[0]
-        img = np.concatenate([rgb, depth_colormap(dep, 0, float(dep.max()))], axis=1)
-        ok, buf = cv2.imencode(".png", img[..., ::-1])
-        if not ok:  # pragma: no cover
-            raise ValueError(f"could not encode the {c} frame as PNG")
-        path = out / f"{stem}__{c}.png"
-        atomic_write_bytes(path, buf.tobytes())
+        path = write_png(np.concatenate([rgb[..., ::-1], depth_bgr(dep)], axis=1), out / f"{stem}__{c}.png")
         written.append(str(path))
     success = None
     steps = 0
     if not args.no_video:
-        frame = side_by_side(td, cfg.cameras)
-        path = out / f"{stem}__expert.mp4"
-        tmp = out / f".{stem}__expert.tmp.mp4"
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), args.fps, frame.shape[1::-1])
-        writer.write(frame[..., ::-1].copy())
+        frames = [side_by_side(td, cfg.cameras)]
         for _ in tqdm(range(env.max_steps), desc=task.name, leave=False):
             td["action"] = td["expert_action"]
             td = env.step(td)["next"]
             steps += 1
-            writer.write(side_by_side(td, cfg.cameras)[..., ::-1].copy())
+            frames.append(side_by_side(td, cfg.cameras))
             if td["done"].item():
                 break
-        writer.release()
-        tmp.replace(path)
-        written.append(str(path))
+        written.append(str(write_mp4(frames, out / f"{stem}__expert.mp4", fps=args.fps)))
         success = bool(td["success"].item())
     atomic_write_json(out / f"{stem}__show.json", {
         "task": task.name, "instruction": task.instruction, "init_seed": task.eval_seeds[args.seed_index],

@@ -3,8 +3,6 @@ with a cursor at the current step; as an MP4 of an episode or a PNG of one frame
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -12,6 +10,7 @@ import numpy as np
 
 from di2_trl import keys
 from di2_trl.data.storage import Dataset
+from di2_trl.media import depth_bgr, write_mp4, write_png
 
 _ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
 
@@ -25,11 +24,7 @@ def _tile(
         d = td_step[f"depth/{cam}"]  # [H, W] metres, 0 = missing
         near, far = near_far[cam]
         valid = d > 0
-        lo = float(d[valid].min()) if valid.any() else near
-        hi = float(d[valid].max()) if valid.any() else far
-        norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
-        cmap = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)  # near = warm
-        cmap[~valid] = 0
+        cmap = depth_bgr(d, None if valid.any() else near, None if valid.any() else far)
         pair = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), cmap], axis=1)
         pair = cv2.resize(pair, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         cv2.putText(pair, cam, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
@@ -89,24 +84,7 @@ def episode_frames(ds: Dataset, episode: int, *, scale: int | None = None) -> li
 
 
 def write_episode_video(ds: Dataset, episode: int, out: str | Path, *, fps: int = 20) -> Path:
-    out = Path(out)
-    frames = episode_frames(ds, episode)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
-    os.close(fd)
-    try:
-        h, w = frames[0].shape[:2]
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV cannot write MP4 to {out} (no mp4v encoder)")
-        for f in frames:
-            writer.write(f)
-        writer.release()
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+    return write_mp4(episode_frames(ds, episode), out, fps=fps)
 
 
 def write_frame_png(ds: Dataset, episode: int, frame: int, out: str | Path) -> Path:
@@ -114,12 +92,6 @@ def write_frame_png(ds: Dataset, episode: int, frame: int, out: str | Path) -> P
     frames = episode_frames(ds, episode)
     if not 0 <= frame < len(frames):
         raise ValueError(f"{ds.root}: frame {frame} out of range for episode {episode} ({len(frames)} steps)")
-    ok, buf = cv2.imencode(".png", frames[frame])
-    if not ok:
-        raise RuntimeError(f"cannot encode PNG for {out}")
-    from di2_trl.io import atomic_write_bytes
-
-    atomic_write_bytes(out, buf.tobytes())
-    return out
+    return write_png(frames[frame], out)
 
 

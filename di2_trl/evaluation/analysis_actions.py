@@ -26,6 +26,7 @@ from di2_trl.evaluation.analysis_replay import (
     training_split,
 )
 from di2_trl.io import atomic_write_json, atomic_write_text
+from di2_trl.media import save_figure
 
 _ACT = [keys.POSE, keys.GRIPPER_LOGIT]
 
@@ -126,7 +127,4 @@ def _plot(curves: dict[str, list[torch.Tensor]], path: Path) -> None:
     ax.set_title("Action-prediction error on held-out demonstrations")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)

@@ -23,6 +23,7 @@ from di2_trl.evaluation.analysis_replay import (
     training_split,
 )
 from di2_trl.io import atomic_write_json, atomic_write_text
+from di2_trl.media import save_figure
 
 
 def _usage(idx: torch.Tensor, n: int) -> dict[str, Any]:
@@ -152,7 +153,4 @@ def _plot(r: dict[str, Any], path: Path) -> None:
         ax.set_title("codebook usage")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)

@@ -14,6 +14,7 @@ from typing import Any
 from di2_trl.evaluation.report import label_of
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.io import atomic_write_json, atomic_write_text
+from di2_trl.media import save_figure
 
 
 def _series(results: Sequence[EvalResults]) -> dict[str, list[tuple[float, Any]]]:
@@ -93,10 +94,7 @@ def _plot(series: Mapping[str, list[tuple[float, Any]]], severities: list[float]
     ax.set_title("Robustness to depth-sensor noise")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 # the methods the paper evaluates on RGB-D input; every other variant is evaluated on RGB alone

@@ -9,6 +9,7 @@ from pathlib import Path
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, paired
 from di2_trl.io import atomic_write_text
+from di2_trl.media import save_figure
 
 PAPER_NAMES: dict[str, str] = {
     "rgb": "RGB-RF",
@@ -108,12 +109,7 @@ def bar_chart(results: Sequence[EvalResults], path: str | Path, title: str) -> P
     ax.set_title(title)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path)
 
 
 def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:

@@ -4,8 +4,6 @@ an image through a PCA of the tokens (3 components → RGB, one cell per token),
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +13,7 @@ import numpy as np
 import torch
 
 from di2_trl import keys
+from di2_trl.media import depth_bgr, write_mp4
 
 
 def tokens_pca_images(tokens: Sequence[torch.Tensor], size: int) -> list[np.ndarray]:
@@ -42,14 +41,6 @@ def tokens_pca_images(tokens: Sequence[torch.Tensor], size: int) -> list[np.ndar
     return out
 
 
-def _depth_bgr(d: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    valid = d > 0
-    norm = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
-    img = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO)  # near = warm
-    img[~valid] = 0
-    return img
-
-
 def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: Sequence[Any] = (),
                    depth_range: tuple[float, float] = (0.01, 3.0), min_size: int = 160) -> list[np.ndarray]:
     n = traj.shape[0]
@@ -74,7 +65,7 @@ def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: 
             rgb = traj.get(keys.rgb(c))[t].permute(1, 2, 0).numpy()
             cells = [cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
             if has_depth:
-                cells.append(_depth_bgr(traj.get(keys.depth(c))[t, 0].numpy(), *ranges[c]))
+                cells.append(depth_bgr(traj.get(keys.depth(c))[t, 0].numpy(), *ranges[c]))
             cells = [cv2.resize(x, (size, size), interpolation=cv2.INTER_NEAREST) for x in cells]
             if pcas:
                 cells.append(pcas[ci][t])
@@ -94,26 +85,6 @@ def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: 
             cv2.rectangle(frame, (0, 0), (frame.shape[1] - 1, frame.shape[0] - 1), colour, 3)
         frames.append(frame[: frame.shape[0] - frame.shape[0] % 2, : frame.shape[1] - frame.shape[1] % 2])
     return frames + [frames[-1]] * 10  # hold the outcome for half a second
-
-
-def write_mp4(frames: Sequence[np.ndarray], out: str | Path, fps: int = 20) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".tmp.mp4", dir=out.parent)
-    os.close(fd)
-    try:
-        h, w = frames[0].shape[:2]
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV cannot write MP4 to {out} (no mp4v encoder)")
-        for f in frames:
-            writer.write(np.ascontiguousarray(f))
-        writer.release()
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
 
 
 def write_rollout_video(traj: Any, out: str | Path, episode: Any, *, cams: Sequence[str],
