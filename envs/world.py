@@ -58,6 +58,11 @@ def build_world(
     root.visual.map.zfar = depth_far
     root.visual.quality.shadowsize = 0  # shadows dominate CPU rendering cost (NOTES.md)
     root.visual.quality.offsamples = 0
+    # tessellation of capsules/cylinders and the floor is what the software rasteriser pays for:
+    # 12x6 segments look the same at 128 px and render both cameras ~3x faster than 28x16
+    root.visual.quality.numslices = 12
+    root.visual.quality.numstacks = 6
+    root.visual.quality.numquads = 1
     getattr(root.visual, "global").offwidth = max(width, 64)
     getattr(root.visual, "global").offheight = max(height, 64)
     root.visual.headlight.ambient = (0.35, 0.35, 0.35)
