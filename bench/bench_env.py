@@ -40,20 +40,15 @@ def run(env, steps: int) -> tuple[float, float]:
 
     CPU time counts this process's threads only (for ParallelEnv, the parent): on a shared machine
     steps / CPU-seconds of one process estimates its speed on an idle core."""
-    from torchrl.envs.utils import step_mdp
-
     td = env.reset()
     for _ in range(5):  # warm-up: GL context, first renders
         td["action"] = td["expert_action"]
-        td = step_mdp(env.step(td))
+        _, td = env.step_and_maybe_reset(td)
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         td["action"] = td["expert_action"]
-        out = env.step(td)
-        td = step_mdp(out)
-        done = out["next", "done"]
-        if done.any():
-            td = env.reset(td) if done.ndim > 1 else env.reset()
+        # resets only the workers whose episode ended
+        _, td = env.step_and_maybe_reset(td)
     return time.perf_counter() - t0, time.process_time() - c0
 
 

@@ -1,5 +1,5 @@
-"""What every recipe shares: the run config, data (window replay buffers over datasets on disk, the
-frozen-feature cache), model initialisation from a checkpoint, and the checkpoint format of a run.
+"""What every recipe shares: the run config, the stage's model, loss and trainer, and the checkpoint
+format of a run. Data lives in ``recipes/data.py``, weight initialisation in ``recipes/weights.py``.
 
 A recipe is ``main(cfg, resume) -> Path``: it calls :func:`run_stage` with its stage; this module
 does the rest so the recipe files stay short and readable.
@@ -8,7 +8,6 @@ does the rest so the recipe files stay short and readable.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -16,26 +15,42 @@ import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs.transforms import Transform
 
-import di2_trl
-from di2_trl import keys
-from di2_trl.checkpoint import HEADER, WEIGHTS, read_header, save_checkpoint
+from di2_trl.checkpoint import save_checkpoint
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
-from di2_trl.data.windows import WindowConfig, WindowReplayBuffer, make_window_buffer, split_episodes
-from di2_trl.io import atomic_dir, read_json
+from di2_trl.data.windows import WindowConfig
+from di2_trl.io import atomic_dir
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import VARIANTS, PolicyChains, build_policy, set_trainable, stage_modules
 from di2_trl.train import TrainConfig, Trainer
 from di2_trl.train.distributed import DistInfo, barrier, init_distributed
 
+# re-exported: the pieces a recipe is made of
+from recipes.data import (  # noqa: F401
+    FeaturesToFloat,
+    RunData,
+    feature_cache,
+    image_size,
+    load_sampler_state,
+    make_data,
+    open_run_dataset,
+    sampler_state,
+    val_batches,
+)
+from recipes.weights import (  # noqa: F401
+    MODEL_DIR,
+    SHIPPED,
+    SHIPPED_DIR,
+    effective_model_config,
+    full_chains,
+    init_weights,
+    read_state,
+    resolve_checkpoint,
+)
+
 Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline"]
 STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 CONFIG_DIR = Path(__file__).parent / "configs"
-ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
-SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
-SHIPPED_DIR = ASSETS / "pretrained_rgb"
-MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 LOSS_STATE = "loss_state.safetensors"  # parameters owned by the loss (CRD projections), for resume
 
@@ -105,162 +120,6 @@ def default_config_path(stage: str) -> Path:
         have = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
         raise ConfigError(f"no packaged config for '{stage}' ({path}); packaged: {have}")
     return path
-
-
-# ------------------------------------------------------------------------------------ checkpoints
-def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
-    """A checkpoint directory from ``spec``: "shipped", a checkpoint dir, or a run dir (its model/)."""
-    path = SHIPPED_DIR if spec == SHIPPED else Path(spec)
-    for cand in (path, path / MODEL_DIR):
-        if (cand / HEADER).is_file():
-            return cand
-    if (path / "checkpoints" / "latest.json").is_file():
-        latest = read_json(path / "checkpoints" / "latest.json", "checkpoint pointer")
-        return path / "checkpoints" / latest["path"]
-    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" * (spec == SHIPPED)
-    raise FileNotFoundError(f"{what} = '{spec}': no checkpoint at {path} (no {HEADER} there nor in {path / MODEL_DIR})"
-                            f"{hint}")
-
-
-def read_state(ckpt: Path) -> dict[str, torch.Tensor]:
-    f = ckpt / WEIGHTS
-    if not f.is_file():
-        raise FileNotFoundError(f"checkpoint weights not found: {f}")
-    return load_file(str(f))
-
-
-def effective_model_config(cfg: RunConfig) -> ModelConfig:
-    if not cfg.init_from:
-        return cfg.model.with_overrides(cfg.model_overrides, source="model_overrides")
-    header = read_header(resolve_checkpoint(cfg.init_from))
-    base = ModelConfig.from_dict(header["config"], source=f"{cfg.init_from}/{HEADER}")
-    return base.with_overrides(cfg.model_overrides, source="model_overrides")
-
-
-def init_weights(chains: PolicyChains, ckpt: Path, vit: nn.Module | None, *, only: set[str] | None = None) -> list[str]:
-    """Copy the checkpoint's weights into every module of ``chains`` it has (``only``: these modules).
-    A stage adds modules (a depth perceiver, the DCM, the codebook): those start fresh. A module present
-    in both must match exactly. Returns the names of the modules loaded."""
-    state = read_state(ckpt)
-    own = chains.modules.state_dict()
-    loaded: set[str] = set()
-    take: dict[str, torch.Tensor] = {}
-    for k, v in state.items():
-        mod = k.split(".", 1)[0]
-        if mod == "vit" or (only is not None and mod not in only) or mod not in chains.modules:
-            continue
-        if k not in own:
-            if k == "visual.prompts":  # an MM-Prompt checkpoint into a variant without prompts
-                continue
-            raise ValueError(f"{ckpt}: tensor '{k}' has no counterpart in variant '{chains.variant}'")
-        if k == "visual.slot_embed" and v.shape[0] < own[k].shape[0] and v.shape[1:] == own[k].shape[1:]:
-            # an RGB policy into an RGB-D one: slots are ordered rgb/<cam>... then depth/<cam>..., so the
-            # checkpoint's rows are the RGB slots; the depth slots keep their fresh init
-            v = torch.cat([v, own[k][v.shape[0]:]])
-        if own[k].shape != v.shape:
-            raise ValueError(f"{ckpt}: '{k}' is {list(v.shape)} in the checkpoint, {list(own[k].shape)} in the model "
-                             "(model config differs from the checkpoint's)")
-        take[k] = v
-        loaded.add(mod)
-    for mod in loaded:
-        missing = [k for k in own if k.startswith(mod + ".") and k not in take and k != "visual.prompts"]
-        if missing:
-            raise ValueError(f"{ckpt}: module '{mod}' is incomplete in the checkpoint (missing {missing[:5]})")
-    chains.modules.load_state_dict(take, strict=False)
-    if vit is not None:
-        vstate = {k.split(".", 1)[1]: v for k, v in state.items() if k.startswith("vit.")}
-        if vstate:
-            vit.load_state_dict(vstate)
-    return sorted(loaded)
-
-
-def full_chains(chains: PolicyChains, vit: nn.Module) -> PolicyChains:
-    """The chains as saved: cache-fed training chains plus the frozen ViT, so a checkpoint runs on images."""
-    if "vit" in chains.modules:
-        return chains
-    mods = nn.ModuleDict({"vit": vit, **dict(chains.modules.items())})
-    return dataclasses.replace(chains, modules=mods, from_cache=False)
-
-
-# ------------------------------------------------------------------------------------------ data
-class FeaturesToFloat(Transform):
-    """The cache stores fp16; the modules compute in fp32."""
-
-    def __init__(self) -> None:
-        super().__init__(in_keys=[], out_keys=[])
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        feats = td.get(keys.FEATURES, None)
-        if feats is not None:
-            td.set(keys.FEATURES, feats.apply(lambda t: t.float() if t.is_floating_point() else t))
-        return td
-
-    _call = forward
-
-
-@dataclasses.dataclass
-class RunData:
-    dataset: Any  # di2_trl.data.storage.Dataset
-    train: WindowReplayBuffer
-    val: WindowReplayBuffer | None
-    env: dict[str, Any]
-
-
-def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
-    from di2_trl.data.combine import combine_datasets
-    from di2_trl.data.storage import open_dataset
-
-    if not cfg.datasets:
-        raise ConfigError("datasets: no dataset directory given (datasets=[DIR, ...]); collect one with `di2 collect`")
-    for d in cfg.datasets:
-        if not Path(d).is_dir():
-            raise FileNotFoundError(f"datasets: dataset directory not found: {d}")
-    if len(cfg.datasets) == 1:
-        return open_dataset(cfg.datasets[0], verify="size")
-    # several suites: one combined dataset, made once beside the run
-    out = Path(cfg.out_dir) / "combined_data"
-    if dist.is_main and not (out / "manifest.json").is_file():
-        combine_datasets(cfg.datasets, out)
-    barrier(dist)
-    return open_dataset(out, verify="size")
-
-
-def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,
-                  depth: bool = True) -> TensorDictBase:
-    """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use."""
-    from di2_trl.data.cache import build_feature_cache, load_feature_cache
-    from di2_trl.policies import build_vit_encoder
-
-    # pre-training reads RGB only; every later stage shares one RGB-D cache per dataset
-    encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
-    if dist.is_main:
-        build_feature_cache(ds, encoder, batch_size=batch_size)
-    barrier(dist)
-    return load_feature_cache(ds, encoder)
-
-
-def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo) -> RunData:
-    # the train config's batch size is the one that counts; each rank draws its own windows
-    wcfg = cfg.window.replace(batch_size=cfg.train.batch_size, sample_seed=cfg.window.sample_seed + 1000 * dist.rank)
-    train_eps, val_eps = split_episodes(ds, wcfg.val_fraction, wcfg.split_seed)
-    extra = [FeaturesToFloat()] if features is not None else []
-    tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)
-    va = (make_window_buffer(ds, val_eps, wcfg, features=features, shuffle=False, extra_transforms=extra)
-          if val_eps else None)
-    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}))
-
-
-def val_batches(data: RunData, n: int) -> Iterator[TensorDictBase]:
-    if data.val is None:
-        return iter(())
-    sampler = data.val.sampler
-    sampler.load_state_dict({**sampler.state_dict(), "cursor": 0})  # the same held-out windows every time
-
-    def gen() -> Iterator[TensorDictBase]:
-        for _ in range(min(n, max(1, -(-sampler.num_windows // data.val.windows_per_batch)))):
-            yield data.val.sample()
-
-    return gen()
 
 
 # ------------------------------------------------------------------------------------------ model
@@ -395,7 +254,7 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
         "init_from": str(init) if init is not None else "",
         "init_modules": loaded,
         "trained_modules": sorted(stage_modules(chains, cfg.stage)),
-        "image_size": _image_size(ds),
+        "image_size": image_size(ds),
         "run_config": cfg.to_dict(),
     }
     return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))
@@ -425,8 +284,8 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
         loss, params, data.train.sample, cfg.train, out, save_model=save_model, load_model=load_model,
         val_batches=lambda: val_batches(data, cfg.train.val_batches), dist_info=dist,
         name=f"{cfg.stage}-{cfg.variant}",
-        sampler_state=lambda: _sampler_state(data.train),
-        load_sampler_state=lambda s: _load_sampler_state(data.train, s),
+        sampler_state=lambda: sampler_state(data.train),
+        load_sampler_state=lambda s: load_sampler_state(data.train, s),
     )
     if dist.is_main:
         check_resume_config(cfg, out, resume)
@@ -446,21 +305,6 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
             save_yaml(cfg, tmp / RUN_YAML)
     barrier(dist)
     return final
-
-
-def _image_size(ds: Any) -> int:
-    cams = ds.manifest.get("cameras") or {}
-    first = next(iter(cams.values()), {})
-    return int(first.get("height", 0))
-
-
-def _sampler_state(buf: WindowReplayBuffer) -> dict[str, Any]:
-    s = buf.sampler.state_dict()
-    return {"rng": s["rng"].tolist(), "cursor": int(s["cursor"])}
-
-
-def _load_sampler_state(buf: WindowReplayBuffer, s: dict[str, Any]) -> None:
-    buf.sampler.load_state_dict({"rng": torch.tensor(s["rng"], dtype=torch.uint8), "cursor": s["cursor"]})
 
 
 def cli(stage: str, argv: list[str] | None = None) -> Path:

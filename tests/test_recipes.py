@@ -192,3 +192,38 @@ def test_ddp_two_processes_on_a_recipe(data, tmp_path):
     state = __import__("json").loads((tmp_path / "out" / "checkpoints" / "step_0000002" / "train_state.json")
                                      .read_text())
     assert state["extra"]["world_size"] == 2 and len(state["extra"]["sampler"]) == 2
+
+
+def test_shipped_policy_and_packaged_configs():
+    from recipes.pipeline import PipelineConfig
+
+    path = common.resolve_checkpoint("shipped")
+    header = read_header(path)
+    assert header["variant"] == "rgb" and header["extra"]["env"]["height"] == header["extra"]["image_size"]
+    assert (path / "MODEL_CARD.md").is_file() and (path / "weights.safetensors").stat().st_size < 20 * 2**20
+    chains = load_checkpoint(path)
+    assert not [k for k in chains.deploy.in_keys if "depth" in str(k)]
+    for stage in ("pretrain", "warmup", "align", "codebook", "finetune", "baseline"):
+        cfg = load_run_config(None, stage=stage)
+        assert cfg.stage == stage
+    # the DI² stages start from the shipped policy and build the di2 chains from its config
+    warm = load_run_config(None, stage="warmup")
+    assert warm.init_from == "shipped" and common.effective_model_config(warm).vit.width == chains.cfg.vit.width
+    from di2_trl.config import load_yaml
+
+    assert load_yaml(PipelineConfig, common.CONFIG_DIR / "pipeline.yaml").variant == "di2"
+
+
+def test_pretrain_can_train_the_vit_on_images_and_later_stages_cache_it(data, tmp_path):
+    cfg = tiny_run(data, tmp_path / "pre", use_cache=False, train={"steps": 2},
+                   model={"vit": {**tiny_config().vit.to_dict(), "freeze": False}})
+    pre = run_stage(cfg)
+    before = load_file(str(Path(pre) / "weights.safetensors"))
+    assert "vit" in read_header(pre)["extra"]["trained_modules"]
+    from di2_trl.modules.vit import make_vit
+
+    assert not torch.equal(before["vit.pos"], make_vit(cfg.model.vit).pos.detach())  # the ViT was trained
+    warm = run_stage(tiny_run(data, tmp_path / "warm", stage="warmup", variant="di2", init_from=str(pre)))
+    after = _state(warm)
+    assert torch.equal(before["vit.pos"], after["vit.pos"])  # the pre-trained ViT, frozen, fed the cache
+    assert read_header(warm)["config"]["vit"]["freeze"] is True

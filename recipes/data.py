@@ -1,0 +1,118 @@
+"""A stage's data: the datasets on disk (combined when several), the frozen-feature cache, and the
+train / held-out window replay buffers (TorchRL) with their resumable sampler state."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs.transforms import Transform
+
+from di2_trl import keys
+from di2_trl.config import ConfigError
+from di2_trl.data.windows import WindowReplayBuffer, make_window_buffer, split_episodes
+from di2_trl.modules.config import ModelConfig
+from di2_trl.train.distributed import DistInfo, barrier
+
+if TYPE_CHECKING:
+    from recipes.common import RunConfig
+
+
+class FeaturesToFloat(Transform):
+    """The cache stores fp16; the modules compute in fp32."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        feats = td.get(keys.FEATURES, None)
+        if feats is not None:
+            td.set(keys.FEATURES, feats.apply(lambda t: t.float() if t.is_floating_point() else t))
+        return td
+
+    _call = forward
+
+
+@dataclasses.dataclass
+class RunData:
+    dataset: Any  # di2_trl.data.storage.Dataset
+    train: WindowReplayBuffer
+    val: WindowReplayBuffer | None
+    env: dict[str, Any]
+
+
+def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
+    from di2_trl.data.combine import combine_datasets
+    from di2_trl.data.storage import open_dataset
+
+    if not cfg.datasets:
+        raise ConfigError("datasets: no dataset directory given (datasets=[DIR, ...]); collect one with `di2 collect`")
+    for d in cfg.datasets:
+        if not Path(d).is_dir():
+            raise FileNotFoundError(f"datasets: dataset directory not found: {d}")
+    if len(cfg.datasets) == 1:
+        return open_dataset(cfg.datasets[0], verify="size")
+    # several suites: one combined dataset, made once beside the run
+    out = Path(cfg.out_dir) / "combined_data"
+    if dist.is_main and not (out / "manifest.json").is_file():
+        combine_datasets(cfg.datasets, out)
+    barrier(dist)
+    return open_dataset(out, verify="size")
+
+
+def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,
+                  depth: bool = True) -> TensorDictBase:
+    """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use."""
+    from di2_trl.data.cache import build_feature_cache, load_feature_cache
+    from di2_trl.policies import build_vit_encoder
+
+    # pre-training reads RGB only; every later stage shares one RGB-D cache per dataset
+    encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
+    if dist.is_main:
+        build_feature_cache(ds, encoder, batch_size=batch_size)
+    barrier(dist)
+    return load_feature_cache(ds, encoder)
+
+
+def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo) -> RunData:
+    # the train config's batch size is the one that counts; each rank draws its own windows
+    wcfg = cfg.window.replace(batch_size=cfg.train.batch_size, sample_seed=cfg.window.sample_seed + 1000 * dist.rank)
+    train_eps, val_eps = split_episodes(ds, wcfg.val_fraction, wcfg.split_seed)
+    extra = [FeaturesToFloat()] if features is not None else []
+    tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)
+    va = (make_window_buffer(ds, val_eps, wcfg, features=features, shuffle=False, extra_transforms=extra)
+          if val_eps else None)
+    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}))
+
+
+def val_batches(data: RunData, n: int) -> Iterator[TensorDictBase]:
+    if data.val is None:
+        return iter(())
+    sampler = data.val.sampler
+    sampler.load_state_dict({**sampler.state_dict(), "cursor": 0})  # the same held-out windows every time
+
+    def gen() -> Iterator[TensorDictBase]:
+        for _ in range(min(n, max(1, -(-sampler.num_windows // data.val.windows_per_batch)))):
+            yield data.val.sample()
+
+    return gen()
+
+
+def image_size(ds: Any) -> int:
+    cams = ds.manifest.get("cameras") or {}
+    first = next(iter(cams.values()), {})
+    return int(first.get("height", 0))
+
+
+def sampler_state(buf: WindowReplayBuffer) -> dict[str, Any]:
+    s = buf.sampler.state_dict()
+    return {"rng": s["rng"].tolist(), "cursor": int(s["cursor"])}
+
+
+def load_sampler_state(buf: WindowReplayBuffer, s: dict[str, Any]) -> None:
+    buf.sampler.load_state_dict({"rng": torch.tensor(s["rng"], dtype=torch.uint8), "cursor": s["cursor"]})

@@ -1,0 +1,105 @@
+"""Where a stage's weights come from: resolving ``init_from`` (the shipped policy, a checkpoint or a
+run directory), the model config it implies, copying matching modules into a new variant, and the
+chains as saved (with the frozen ViT)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from safetensors.torch import load_file
+from torch import nn
+
+import di2_trl
+from di2_trl.checkpoint import HEADER, WEIGHTS, read_header
+from di2_trl.io import read_json
+from di2_trl.modules.config import ModelConfig
+from di2_trl.policies import PolicyChains
+
+if TYPE_CHECKING:
+    from recipes.common import RunConfig
+
+ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
+SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
+SHIPPED_DIR = ASSETS / "pretrained_rgb"
+MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
+
+
+def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
+    """A checkpoint directory from ``spec``: "shipped", a checkpoint dir, or a run dir (its model/)."""
+    path = SHIPPED_DIR if spec == SHIPPED else Path(spec)
+    for cand in (path, path / MODEL_DIR):
+        if (cand / HEADER).is_file():
+            return cand
+    if (path / "checkpoints" / "latest.json").is_file():
+        latest = read_json(path / "checkpoints" / "latest.json", "checkpoint pointer")
+        return path / "checkpoints" / latest["path"]
+    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" * (spec == SHIPPED)
+    raise FileNotFoundError(f"{what} = '{spec}': no checkpoint at {path} (no {HEADER} there nor in {path / MODEL_DIR})"
+                            f"{hint}")
+
+
+def read_state(ckpt: Path) -> dict[str, torch.Tensor]:
+    f = ckpt / WEIGHTS
+    if not f.is_file():
+        raise FileNotFoundError(f"checkpoint weights not found: {f}")
+    return load_file(str(f))
+
+
+def effective_model_config(cfg: RunConfig) -> ModelConfig:
+    if not cfg.init_from:
+        model = cfg.model
+    else:
+        header = read_header(resolve_checkpoint(cfg.init_from))
+        model = ModelConfig.from_dict(header["config"], source=f"{cfg.init_from}/{HEADER}")
+    if cfg.stage != "pretrain":
+        # only pre-training may train the ViT (model.vit.freeze=false); every later stage keeps it frozen
+        model = model.replace(vit={**model.vit.to_dict(), "freeze": True})
+    return model.with_overrides(cfg.model_overrides, source="model_overrides")
+
+
+def init_weights(chains: PolicyChains, ckpt: Path, vit: nn.Module | None, *, only: set[str] | None = None) -> list[str]:
+    """Copy the checkpoint's weights into every module of ``chains`` it has (``only``: these modules).
+    A stage adds modules (a depth perceiver, the DCM, the codebook): those start fresh. A module present
+    in both must match exactly. Returns the names of the modules loaded."""
+    state = read_state(ckpt)
+    own = chains.modules.state_dict()
+    loaded: set[str] = set()
+    take: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        mod = k.split(".", 1)[0]
+        if mod == "vit" or (only is not None and mod not in only) or mod not in chains.modules:
+            continue
+        if k not in own:
+            if k == "visual.prompts":  # an MM-Prompt checkpoint into a variant without prompts
+                continue
+            raise ValueError(f"{ckpt}: tensor '{k}' has no counterpart in variant '{chains.variant}'")
+        if k == "visual.slot_embed" and v.shape[0] < own[k].shape[0] and v.shape[1:] == own[k].shape[1:]:
+            # an RGB policy into an RGB-D one: slots are ordered rgb/<cam>... then depth/<cam>..., so the
+            # checkpoint's rows are the RGB slots; the depth slots keep their fresh init
+            v = torch.cat([v, own[k][v.shape[0]:]])
+        if own[k].shape != v.shape:
+            raise ValueError(f"{ckpt}: '{k}' is {list(v.shape)} in the checkpoint, {list(own[k].shape)} in the model "
+                             "(model config differs from the checkpoint's)")
+        take[k] = v
+        loaded.add(mod)
+    for mod in loaded:
+        missing = [k for k in own if k.startswith(mod + ".") and k not in take and k != "visual.prompts"]
+        if missing:
+            raise ValueError(f"{ckpt}: module '{mod}' is incomplete in the checkpoint (missing {missing[:5]})")
+    chains.modules.load_state_dict(take, strict=False)
+    if vit is not None:
+        vstate = {k.split(".", 1)[1]: v for k, v in state.items() if k.startswith("vit.")}
+        if vstate:
+            vit.load_state_dict(vstate)
+    return sorted(loaded)
+
+
+def full_chains(chains: PolicyChains, vit: nn.Module) -> PolicyChains:
+    """The chains as saved: cache-fed training chains plus the frozen ViT, so a checkpoint runs on images."""
+    if "vit" in chains.modules:
+        return chains
+    mods = nn.ModuleDict({"vit": vit, **dict(chains.modules.items())})
+    return dataclasses.replace(chains, modules=mods, from_cache=False)
