@@ -54,7 +54,8 @@ def run(env, steps: int) -> tuple[float, float]:
 
 def main() -> int:
     import torch
-    from torchrl.envs import ParallelEnv
+
+    from envs.parallel import SleepyParallelEnv
 
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
@@ -71,7 +72,7 @@ def main() -> int:
     phys = make(a.task, a.size, render=False)
     physics_only = a.steps / run(phys, a.steps)[0]
 
-    penv = ParallelEnv(2, _Factory(a.task, a.size), mp_start_method="spawn")
+    penv = SleepyParallelEnv(2, _Factory(a.task, a.size), mp_start_method="spawn")
     penv.set_seed(0)
     dt2, _ = run(penv, a.steps // 2)
     par = 2 * (a.steps // 2) / dt2

@@ -12,8 +12,18 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 from envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
 from envs.experts import ExpertPolicy  # noqa: E402
+from envs.parallel import SleepyParallelEnv  # noqa: E402
 from envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
 from envs.tasks.spec import TaskSpec  # noqa: E402
 
-__all__ = ["EnvConfig", "ExpertPolicy", "TabletopEnv", "TaskSpec", "get_task", "list_suites", "list_tasks",
-           "make_env"]
+__all__ = [
+    "EnvConfig",
+    "ExpertPolicy",
+    "SleepyParallelEnv",
+    "TabletopEnv",
+    "TaskSpec",
+    "get_task",
+    "list_suites",
+    "list_tasks",
+    "make_env",
+]

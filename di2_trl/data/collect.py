@@ -237,16 +237,16 @@ def _run_attempts(
 ) -> None:
     """Roll out ``attempts`` of one task in ``min(workers, len(attempts))`` ParallelEnv workers,
     writing each finished episode as a chunk as soon as it ends."""
-    from torchrl.envs import ParallelEnv
     from torchrl.envs.utils import step_mdp
 
     import envs
+    from envs.parallel import SleepyParallelEnv
 
     w = max(1, min(workers, len(attempts)))
     seeds = {k: episode_seed(cfg.seed, task, k, spec.eval_seeds) for k in attempts}
     queues = [attempts[i::w] for i in range(w)]
     fns = [functools.partial(make, task, env_cfg, init_seeds=[seeds[k] for k in q], expert=True) for q in queues]
-    penv = ParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
+    penv = SleepyParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
     policy = envs.ExpertPolicy(noise_std=0.0)
     try:
         td = penv.reset()

@@ -22,7 +22,6 @@ from torchrl.envs import (
     EnvBase,
     ExcludeTransform,
     InitTracker,
-    ParallelEnv,
     RemoveEmptySpecs,
     TensorDictPrimer,
     TransformedEnv,
@@ -30,6 +29,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import ExplorationType
 
 from di2_trl import keys
+from envs.parallel import SleepyParallelEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -213,7 +213,7 @@ def collect_episodes(
         threads = 1 if len(shares) > 1 else None
         fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w,
                                  threads) for w, share in enumerate(shares)]
-        base: EnvBase = fns[0]() if len(fns) == 1 else ParallelEnv(len(fns), fns, mp_start_method="spawn")
+        base: EnvBase = fns[0]() if len(fns) == 1 else SleepyParallelEnv(len(fns), fns, mp_start_method="spawn")
         # a fresh primer per env (a transform has one parent), expanded to the batch of workers
         primer = TensorDictPrimer(primer_spec, default_value=0.0, expand_specs=True)
         env = TransformedEnv(base, Compose(InitTracker(), primer))
