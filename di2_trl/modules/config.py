@@ -88,7 +88,9 @@ class FusionConfig(Config):
 @dataclasses.dataclass
 class HeadConfig(Config):
     hidden: int = 256
-    layers: int = 2
+    # one layer at the CPU size: re-running a 2-layer LSTM over the 12-step window each control step
+    # cost ~0.9 ms of a 10 ms budget (docs/BENCHMARKS.md, "Policy"); the release uses 4 (release_config)
+    layers: int = 1
     dropout: float = 0.1
     use_proprio: bool = False
     proprio_dim: int = 15
