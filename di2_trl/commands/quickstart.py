@@ -9,7 +9,6 @@ Every step is resumable: rerun the same command after an interruption.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -36,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.checkpoint import read_header
     from di2_trl.data.collect import CollectConfig, collect
     from di2_trl.evaluation.runner import EvalConfig, evaluate
+    from di2_trl.io import atomic_write_json, atomic_write_text
     from recipes import pipeline
     from recipes.common import resolve_checkpoint
 
@@ -86,11 +86,11 @@ def run(args: argparse.Namespace) -> int:
     text = (f"# di2 quickstart\n\nRGB-only evaluation, {args.trials} initial states per task; "
             f"{args.demos} demos per task; {steps} warm-up/fine-tune steps. Wall time {elapsed / 60:.1f} min.\n\n"
             + table + "\n")
-    (out / "quickstart.md").write_text(text)
+    atomic_write_text(out / "quickstart.md", text)
     summary = {"tasks": tasks, "trials": args.trials, "elapsed_s": elapsed,
                "checkpoints": {k: str(v) for k, v in ckpts.items()},
                "results": {k: r.overall().to_dict() for k, r in results.items()}}
-    (out / "quickstart.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out / "quickstart.json", summary)
     print(text)
     print(f"wrote {out / 'quickstart.md'} and {out / 'quickstart.json'}")
     return 0
@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
 
 def results_table(results: dict, tasks: list[str]) -> str:
     short = [t.split("/", 1)[1] for t in tasks]
-    lines = ["| method | overall | " + " | ".join(short) + " |", "|---|---|" + "---|" * len(tasks)]
+    head = "| method | overall: success % (k/n) [Wilson 95%] | " + " | ".join(short) + " |"
+    lines = [head, "|---|---|" + "---|" * len(tasks)]
     for name, res in results.items():
         per = res.per_task()
         cells = [_pct(per[t]) if t in per else "-" for t in tasks]
@@ -108,4 +109,7 @@ def results_table(results: dict, tasks: list[str]) -> str:
 
 def _pct(rate) -> str:  # noqa: ANN001 - di2_trl.evaluation.stats.Rate
     k, n = rate.successes, rate.trials
-    return f"{100.0 * k / n:.0f}% ({k}/{n})" if n else "-"
+    if not n:
+        return "-"
+    lo, hi = rate.ci95
+    return f"{100.0 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
