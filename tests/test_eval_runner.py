@@ -118,6 +118,21 @@ def test_parallel_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path
     assert res2.episodes == res.episodes
 
 
+def test_parallel_env_workers_switch_tasks(ckpts, tmp_path):
+    # 3 tasks over 2 workers: one worker switches task envs mid-queue
+    tasks = [TASK, "goal/open_drawer", "object/red_can_in_basket"]
+    serial = evaluate(ckpts["di2"], tasks, tmp_path / "w1", EvalConfig(trials=1, max_steps=3, progress=False))
+    res = evaluate(ckpts["di2"], tasks, tmp_path / "w2",
+                   EvalConfig(trials=1, max_steps=3, workers=2, backend="parallel_env", progress=False))
+    assert [e.task for e in res.episodes] == [e.task for e in serial.episodes] and res.episodes == serial.episodes
+
+
+def test_process_backend_refuses_task_switches(ckpts, tmp_path):
+    with pytest.raises(ValueError, match="cannot yet run several tasks in one worker"):
+        evaluate(ckpts["di2"], [TASK, "goal/open_drawer", "object/red_can_in_basket"], tmp_path / "p3",
+                 EvalConfig(trials=1, max_steps=3, workers=2, backend="process", progress=False))
+
+
 def test_process_backend_gives_the_same_episodes(serial_run, ckpts, tmp_path):
     _, res = serial_run
     res2 = evaluate(ckpts["di2"], [TASK], tmp_path / "p2",

@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=50, help="initial states per task (the first N of the fixed 50)")
     p.add_argument("--out", required=True, help="run directory (new, or the same run to resume)")
     p.add_argument("--workers", type=int, default=1, help="env worker processes (results do not depend on it)")
-    p.add_argument("--backend", choices=["process", "parallel_env"], default="process",
+    p.add_argument("--backend", choices=["process", "parallel_env"], default="parallel_env",
                    help="with --workers > 1: process = a collector process (env + policy) per worker; "
                         "parallel_env = one batched policy over a ParallelEnv")
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")

@@ -207,6 +207,13 @@ def collect_episodes(
                                  primer_spec) for w, share in enumerate(shares)]
         if policy_factory is None:
             raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
+        switching = [w for w, share in enumerate(shares) if len({t for t, _ in share}) > 1]
+        if switching:
+            # known bug: a process-backend worker hangs on the first episode after switching task envs
+            raise ValueError(
+                f"backend 'process' cannot yet run several tasks in one worker (workers {switching} would switch "
+                f"tasks and hang); use backend 'parallel_env' (the default) or at least as many workers as tasks"
+            )
         collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
                               frames_per_batch=per_batch, **common)
     else:

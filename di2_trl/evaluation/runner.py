@@ -40,10 +40,10 @@ class EvalConfig(Config):
     modality: Literal["rgb", "rgbd"] = "rgb"
     trials: int = MAX_TRIALS  # initial states per task: the first `trials` of the task's fixed 50
     workers: int = 1  # env processes; 1 = in-process
-    # process: `workers` collector processes (TorchRL's process backend), each with its own env and
-    # policy copy — the faster one on CPUs (docs/BENCHMARKS.md); parallel_env: one collector over a
-    # ParallelEnv of `workers` envs, the policy batched in this process (for a policy on a GPU)
-    backend: Literal["process", "parallel_env"] = "process"
+    # parallel_env: one collector over a (sleepy) ParallelEnv of `workers` envs, the policy batched in
+    # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
+    # env and policy copy — refused when a worker would have to switch tasks (it hangs there)
+    backend: Literal["process", "parallel_env"] = "parallel_env"
     depth_noise: float = 0.0  # severity of di2_trl.data.noise.DepthNoise on the env's depth (rgbd only)
     video: int = 0  # episodes written as MP4
     seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
