@@ -20,14 +20,7 @@ from torchrl.objectives import LossModule
 from di2_trl import keys
 from di2_trl.modules.codebook import DepthAwareCodebook
 from di2_trl.modules.fusion import ModalityDropout  # noqa: F401 - re-exported: the Data Aug / MM Prompt dropout
-
-
-def total_loss(out: TensorDictBase) -> torch.Tensor:
-    """Sum of the ``loss_*`` entries."""
-    terms = [v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_")]
-    if not terms:
-        raise KeyError(f"no loss_* entries in {list(out.keys())}")
-    return torch.stack(terms).sum()
+from di2_trl.train.trainer import total_loss  # noqa: F401 - one definition, re-exported
 
 
 def _get(td: TensorDictBase, key, who: str) -> torch.Tensor:  # noqa: ANN001
