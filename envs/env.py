@@ -20,7 +20,7 @@ from envs.experts import TaskExpert
 from envs.render import CameraRenderer
 from envs.state import SceneState
 from envs.tasks import get_task
-from envs.tasks.spec import EVAL_SEED_BASE, PlacementError, TaskSpec, task_success
+from envs.tasks.spec import EVAL_SEED_BASE, PlacementError, TaskSpec, jittered_layout, task_success
 from envs.world import build_world
 
 PROPRIO_DIM = 15  # ee pos (3), ee quat wxyz (4), gripper opening (1), joint positions (7)
@@ -40,6 +40,11 @@ class EnvConfig(Config):
     depth_near: float = 0.01
     depth_far: float = 3.0
     max_steps: int = 0  # 0: the task's own step limit
+    # "layout": LIBERO-style, each task's fixed nominal layout jittered per episode (see
+    # envs.tasks.spec.jittered_layout); "scatter": every object anywhere on the table
+    placement: str = "layout"
+    layout_jitter: float = 0.03  # metres, per axis
+    layout_yaw_jitter: float = 0.25  # radians
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -50,6 +55,10 @@ class EnvConfig(Config):
             raise ValueError(f"height/width must be >= 8, got {self.height}x{self.width}")
         if self.substeps < 1 or self.control_hz <= 0:
             raise ValueError(f"substeps must be >= 1 and control_hz > 0, got {self.substeps}, {self.control_hz}")
+        if self.placement not in ("layout", "scatter"):
+            raise ValueError(f"placement must be 'layout' or 'scatter', got {self.placement!r}")
+        if self.layout_jitter < 0 or self.layout_yaw_jitter < 0:
+            raise ValueError(f"layout jitter must be >= 0, got {self.layout_jitter}, {self.layout_yaw_jitter}")
         if not 0 < self.depth_near < self.depth_far:
             raise ValueError(f"need 0 < depth_near < depth_far, got {self.depth_near}, {self.depth_far}")
 
@@ -167,14 +176,18 @@ class TabletopEnv(EnvBase):
         init_seed = self._next_init_seed()
         self._init_seed = init_seed
         rng = np.random.default_rng(init_seed)
-        for _ in range(20):
-            try:
-                layout, drawers = self.task.sampler(rng)
-                break
-            except PlacementError:
-                continue
-        else:  # pragma: no cover - samplers are tested on every task
-            raise RuntimeError(f"{self.task.name}: no collision-free layout for init seed {init_seed}")
+        cfg = self.config
+        if cfg.placement == "layout":
+            layout, drawers = jittered_layout(self.task, rng, cfg.layout_jitter, cfg.layout_yaw_jitter)
+        else:
+            for _ in range(20):
+                try:
+                    layout, drawers = self.task.sampler(rng)
+                    break
+                except PlacementError:
+                    continue
+            else:  # pragma: no cover - samplers are tested on every task
+                raise RuntimeError(f"{self.task.name}: no collision-free layout for init seed {init_seed}")
         mujoco.mj_resetData(self.model, self.data)
         self.controller.reset(self.data)
         for a in self._finger_q:

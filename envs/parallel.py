@@ -35,3 +35,14 @@ class SleepyParallelEnv(ParallelEnv):
                     raise RuntimeError(f"ParallelEnv worker {dead[0]} died")
         for i in workers_range:
             flags[index[i]] = 0
+
+
+def without_strings(env):  # noqa: ANN001, ANN201 - any TorchRL env
+    """``env`` without its string observations. A NonTensor entry makes ``ParallelEnv`` pickle it
+    through a pipe on every step, in both directions; a worker whose strings are known to the parent
+    (data collection: one task per worker) does not need to send them."""
+    from torchrl.envs import ExcludeTransform, TransformedEnv
+
+    from di2_trl import keys
+
+    return TransformedEnv(env, ExcludeTransform(keys.INSTRUCTION, keys.TASK_NAME))

@@ -107,3 +107,33 @@ def test_object_sets_are_not_all_identical():
     sets = {tuple(sorted(envs.get_task(n).object_names())) for n in envs.list_tasks("base")}
     assert len(sets) > 10
     assert list(itertools.islice(sets, 1))
+
+
+def test_layout_placement_jitters_one_nominal_layout_per_task():
+    from envs.tasks.spec import nominal_layout
+
+    t = envs.get_task("spatial/bowl_behind_plate")
+    nominal, _ = nominal_layout(t)
+    cfg = envs.EnvConfig(render=False)
+    assert cfg.placement == "layout"
+    env = envs.make_env(t.name, cfg, init_seeds=list(t.eval_seeds[:6]))
+    plates = []
+    for _ in range(6):
+        env.reset()
+        for name, (x, y, _) in nominal.items():  # settling moves objects by millimetres at most
+            p = env.scene.pos(name)
+            assert abs(p[0] - x) <= cfg.layout_jitter + 0.01 and abs(p[1] - y) <= cfg.layout_jitter + 0.01, name
+        plates.append(env.scene.pos("white_plate")[:2].copy())
+    assert np.ptp(np.array(plates), 0).max() > 0.01  # jittered, not frozen
+    # goal: one layout for ten goals; spatial: a layout per task
+    assert nominal_layout(envs.get_task("goal/open_drawer"))[0] == nominal_layout(envs.get_task("goal/can_on_plate"))[0]
+    assert nominal_layout(envs.get_task("spatial/bowl_left_of_plate"))[0] != nominal
+    # the whole-table scatter is still there
+    env = envs.make_env(t.name, envs.EnvConfig(render=False, placement="scatter"), init_seeds=list(t.eval_seeds[:6]))
+    far = 0
+    for _ in range(6):
+        env.reset()
+        far += float(np.abs(env.scene.pos("white_plate")[:2] - np.array(nominal["white_plate"][:2])).max()) > 0.05
+    assert far >= 3
+    with pytest.raises(ValueError, match="placement"):
+        envs.EnvConfig(placement="grid")

@@ -154,6 +154,7 @@ def max_steps_for(stages: Sequence[Stage]) -> int:
 
 
 def make_task(suite: str, name: str, objects: Sequence[ObjSpec], stages: Sequence[Stage], sampler: Sampler,
-              instruction: str | None = None) -> TaskSpec:
+              instruction: str | None = None, layout_key: str = "") -> TaskSpec:
     instr = instruction or " and ".join(stage_instruction(s) for s in stages)
-    return TaskSpec(f"{suite}/{name}", instr, tuple(objects), sampler, tuple(stages), max_steps_for(stages))
+    return TaskSpec(f"{suite}/{name}", instr, tuple(objects), sampler, tuple(stages), max_steps_for(stages),
+                    layout_key=layout_key)

@@ -33,4 +33,4 @@ def tasks() -> list[TaskSpec]:
         ("close_drawer", [Drawer("cabinet", False)], opened),
         ("blue_cube_in_drawer", [Place("blue_cube", "cabinet", "in")], opened),
     ]
-    return [make_task("goal", n, OBJECTS, st, smp) for n, st, smp in goals]
+    return [make_task("goal", n, OBJECTS, st, smp, layout_key="goal") for n, st, smp in goals]

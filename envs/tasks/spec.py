@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -58,6 +59,8 @@ class TaskSpec:
     max_steps: int
     index: int = 0  # global index, fixes the evaluation seeds
     eval_seeds: tuple[int, ...] = field(default=())
+    # tasks with the same key share one nominal layout (``goal``: one layout, ten goals); "" = own
+    layout_key: str = ""
 
     @property
     def suite(self) -> str:
@@ -191,3 +194,54 @@ def _centre(spec: ObjSpec | None, v: tuple[float, float, float]) -> tuple[float,
 
 def _radius(spec: ObjSpec | None) -> float:
     return footprint(spec) if spec is not None else 0.05
+
+
+# --- LIBERO-style placement: a fixed nominal layout per task, jittered per episode ---------------
+_NOMINAL: dict[str, tuple[Layout, dict[str, float]]] = {}
+
+
+def nominal_layout(task: TaskSpec) -> tuple[Layout, dict[str, float]]:
+    """The task's own sampler, drawn once from a seed fixed by its layout key (stable across runs)."""
+    key = task.layout_key or task.name
+    if task.name not in _NOMINAL:
+        rng = np.random.default_rng(zlib.crc32(key.encode()))
+        for _ in range(20):
+            try:
+                _NOMINAL[task.name] = task.sampler(rng)
+                break
+            except PlacementError:
+                continue
+        else:  # pragma: no cover - samplers are tested on every task
+            raise PlacementError(f"{task.name}: no nominal layout")
+    layout, drawers = _NOMINAL[task.name]
+    return dict(layout), dict(drawers)
+
+
+def jittered_layout(
+    task: TaskSpec, rng: np.random.Generator, jitter: float, yaw_jitter: float, tries: int = 200
+) -> tuple[Layout, dict[str, float]]:
+    """The nominal layout with every object moved by U(±jitter) m and turned by U(±yaw_jitter) rad.
+
+    LIBERO samples each object in a small region around a per-task layout; a layout scattered over
+    the whole table needs far more demonstrations to learn than a CPU budget allows. Collisions are
+    re-drawn; after ``tries`` failures the nominal layout (collision-free by construction) is used.
+    A cabinet moves by a third of the jitter and keeps its yaw.
+    """
+    nominal, drawers = nominal_layout(task)
+    by_name = {s.name: s for s in task.objects}
+    for _ in range(tries):
+        out: Layout = {}
+        for name, (x, y, yaw) in nominal.items():
+            spec = by_name.get(name)
+            cab = spec is not None and spec.kind == "cabinet"
+            j = jitter / 3 if cab else jitter
+            dx, dy = rng.uniform(-j, j, size=2)
+            dyaw = 0.0 if cab else rng.uniform(-yaw_jitter, yaw_jitter)
+            out[name] = (float(x + dx), float(y + dy), float(yaw + dyaw))
+        circles = [(*_centre(by_name.get(n), v), _radius(by_name.get(n))) for n, v in out.items()]
+        if all(
+            math.hypot(a[0] - b[0], a[1] - b[1]) > a[2] + b[2] + 0.004
+            for i, a in enumerate(circles) for b in circles[i + 1:]
+        ):
+            return out, drawers
+    return nominal, drawers
