@@ -63,9 +63,11 @@ class ActionLoss(_Base):
     def action_terms(self, td: TensorDictBase) -> dict[str, torch.Tensor]:
         pose = _get(td, keys.POSE, "ActionLoss")
         logit = _get(td, keys.GRIPPER_LOGIT, "ActionLoss")
-        action = _get(td, keys.ACTION, "ActionLoss")
+        # demonstrations collected with action noise carry the expert's clean action: that is the label
+        label = keys.EXPERT_ACTION if keys.EXPERT_ACTION in td.keys() else keys.ACTION
+        action = _get(td, label, "ActionLoss")
         if action.shape[-1] != keys.ACTION_DIM or action.shape[:-1] != pose.shape[:-1]:
-            raise ValueError(f"ActionLoss: 'action' shape {list(action.shape)} does not match the prediction "
+            raise ValueError(f"ActionLoss: {label!r} shape {list(action.shape)} does not match the prediction "
                              f"{list(pose.shape[:-1])} + [{keys.ACTION_DIM}]")
         target = action[..., : keys.POSE_DIM].to(pose.dtype)
         if self.pose_loss == "huber":

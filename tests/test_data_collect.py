@@ -105,3 +105,15 @@ def test_second_concurrent_collection_is_refused(tmp_path: Path) -> None:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running collection holds it
         with pytest.raises(FileExistsError, match="another `di2 collect`"):
             collect(CFG, out, progress=False)
+
+
+def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) -> None:
+    cfg = CFG.replace(demos=1, size=16, expert_noise=0.05, keep_failed=True)
+    ds = open_dataset(collect(cfg, tmp_path / "noisy", workers=1, progress=False))
+    executed, label = ds.data.get(keys.ACTION), ds.data.get(keys.EXPERT_ACTION)
+    assert label.shape == executed.shape
+    assert not torch.equal(label[:, :6], executed[:, :6])
+    torch.testing.assert_close(label[:, 6], executed[:, 6])  # the gripper command is never perturbed
+    # noise-free collection stores no duplicate of the action
+    assert keys.EXPERT_ACTION not in open_dataset(collect(CFG.replace(demos=1, size=16), tmp_path / "clean",
+                                                          workers=1, progress=False)).data.keys()

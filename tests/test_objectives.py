@@ -125,3 +125,11 @@ def test_modality_dropout_fractions_and_masks():
                                              [True] * 5]
     for i in range(3):
         torch.testing.assert_close(td[keys.VISUAL_TOKENS][i, 0], core.prompts[i, 0])
+
+
+def test_action_loss_learns_the_expert_action_when_the_demos_are_noisy():
+    td = _pred_td()
+    clean = ActionLoss()(td)["loss_pose"]
+    td[keys.EXPERT_ACTION] = torch.cat([td[keys.POSE], td[keys.ACTION][..., 6:]], -1).detach()
+    out = ActionLoss()(td)
+    assert float(out["loss_pose"]) == 0.0 and float(clean) > 0  # the label is the expert's, not the executed one

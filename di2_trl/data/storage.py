@@ -53,6 +53,10 @@ def episode_to_steps(
     for key in STEP_KEYS:
         if key in rollout.keys():
             steps.set(key, rollout.get(key).clone())
+    # with action noise the executed action is not the label: keep the expert's clean action (DART)
+    label = rollout.get(keys.EXPERT_ACTION, None)
+    if label is not None and not torch.equal(label, rollout.get(keys.ACTION)):
+        steps.set(keys.EXPERT_ACTION, label.clone())
     if keys.STEP not in steps.keys():
         steps.set(keys.STEP, torch.arange(length, dtype=torch.int64).unsqueeze(-1))
     final.set(keys.PROPRIO, nxt.get(keys.PROPRIO)[-1:].clone())

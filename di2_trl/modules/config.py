@@ -83,6 +83,9 @@ class FusionConfig(Config):
     heads: int = 4
     dim_head: int = 32
     ff_mult: int = 4
+    # tanh-gate start value; 0 is Flamingo's (a pre-trained LM starts unchanged), training from
+    # scratch needs the visual path open (see GatedCrossAttentionBlock)
+    gate_init: float = 0.0
 
 
 @dataclasses.dataclass

@@ -116,15 +116,21 @@ class ModalityDropout(TensorDictModuleBase):
 
 
 class GatedCrossAttentionBlock(nn.Module):
-    """Flamingo's GATED XATTN-DENSE: tanh gates initialised at 0, so it starts as the identity."""
+    """Flamingo's GATED XATTN-DENSE: tanh-gated cross-attention + FFN.
 
-    def __init__(self, dim: int, heads: int, dim_head: int, ff_mult: int) -> None:
+    Flamingo opens the gates at 0 so that a pre-trained LM starts unchanged. Here the "LM" is trained
+    from scratch too, and a closed gate starves the visual path: with Adam the gate moves ~lr per
+    step, so after 600 steps at 3e-4 it was still at 0.05 and the actions ignored the images.
+    ``gate_init`` sets the starting value (0 reproduces Flamingo).
+    """
+
+    def __init__(self, dim: int, heads: int, dim_head: int, ff_mult: int, gate_init: float = 0.0) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
         self.attn = Attention(dim, heads, dim_head)
-        self.attn_gate = nn.Parameter(torch.zeros(1))
+        self.attn_gate = nn.Parameter(torch.full((1,), float(gate_init)))
         self.ff = FeedForward(dim, ff_mult)
-        self.ff_gate = nn.Parameter(torch.zeros(1))
+        self.ff_gate = nn.Parameter(torch.full((1,), float(gate_init)))
 
     def forward(self, x: torch.Tensor, media: torch.Tensor, media_mask: torch.Tensor | None) -> torch.Tensor:
         x = x + self.attn(self.norm(x), media, media_mask) * self.attn_gate.tanh()
@@ -153,7 +159,8 @@ class GatedFusion(nn.Module):
         super().__init__()
         self.width = width
         self.xattn = nn.ModuleList(
-            GatedCrossAttentionBlock(width, cfg.heads, cfg.dim_head, cfg.ff_mult) for _ in range(cfg.layers)
+            GatedCrossAttentionBlock(width, cfg.heads, cfg.dim_head, cfg.ff_mult, cfg.gate_init)
+            for _ in range(cfg.layers)
         )
         self.lm = nn.ModuleList(LMBlock(width, cfg.heads, cfg.dim_head, cfg.ff_mult) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(width)

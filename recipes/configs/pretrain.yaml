@@ -16,8 +16,11 @@ model:
   perceiver: {layers: 1, latents: 8, heads: 2, dim_head: 32}
   dcm: {layers: 1, heads: 2, dim_head: 32}
   codebook: {num_codes: 128}
-  fusion: {layers: 1, heads: 2, dim_head: 32}
-  head: {hidden: 128, layers: 1, dropout: 0.1, use_proprio: true, window: 12}
+  # trained from scratch: open tanh gates (Flamingo's closed ones starve the visual path, see
+  # GatedCrossAttentionBlock); no proprioception, as in RoboFlamingo — with it the policy copied its
+  # own motion and stalled next to the cube (0/10 against 2/10 without, docs/TRAINING.md)
+  fusion: {layers: 1, heads: 2, dim_head: 32, gate_init: 1.0}
+  head: {hidden: 128, layers: 1, dropout: 0.1, use_proprio: false, window: 12}
   text: {kind: hashed, max_len: 16}
 train:
   steps: 1000
