@@ -1,7 +1,7 @@
 stage: pretrain
 variant: rgb
 datasets:
-- runs/data/base_64
+- runs/ship/base20
 window:
   window: 12
   stride: 6
@@ -76,11 +76,12 @@ model:
     heads: 2
     dim_head: 32
     ff_mult: 4
+    gate_init: 1.0
   head:
     hidden: 128
     layers: 1
     dropout: 0.1
-    use_proprio: true
+    use_proprio: false
     proprio_dim: 15
     window: 12
   dropout_p_rgb: 0.3
@@ -90,11 +91,11 @@ model:
   components: {}
 model_overrides: []
 train:
-  steps: 700
-  batch_size: 8
-  ckpt_every: 100
+  steps: 6000
+  batch_size: 16
+  ckpt_every: 500
   keep_checkpoints: 2
-  val_every: 100
+  val_every: 500
   val_batches: 4
   log_every: 10
   logger: csv
@@ -120,4 +121,4 @@ init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: runs/pretrain
+out_dir: runs/ship/pretrain
