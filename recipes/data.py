@@ -82,6 +82,12 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
 def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo) -> RunData:
     # the train config's batch size is the one that counts; each rank draws its own windows
     wcfg = cfg.window.replace(batch_size=cfg.train.batch_size, sample_seed=cfg.window.sample_seed + 1000 * dist.rank)
+    if features is None:
+        # images feed the ViT: keep RGB uint8 (the model normalises it; 4x fewer bytes to gather) and
+        # leave depth out when the policy reads none — 2-3x more windows/s (docs/BENCHMARKS.md)
+        from di2_trl.policies import VARIANTS
+
+        wcfg = wcfg.replace(rgb_float=False, depth=VARIANTS[cfg.variant].depth_branch)
     train_eps, val_eps = split_episodes(ds, wcfg.val_fraction, wcfg.split_seed)
     extra = [FeaturesToFloat()] if features is not None else []
     tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)

@@ -14,17 +14,18 @@ from pathlib import Path
 
 HELP = "collect a small RGB-D dataset, run DI² and the RGB baseline from the shipped policy, evaluate (RGB only)"
 
-DEFAULT_TASKS = ("object/red_can_in_basket", "object/orange_cube_in_basket")
+# the drawer tasks are the ones the CPU-sized policies learn from a few demonstrations (docs/RESULTS.md)
+DEFAULT_TASKS = ("goal/open_drawer", "goal/close_drawer")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory (rerun the same command to resume)")
     p.add_argument("--task", action="append", default=[], help=f"target task (repeatable; default: {DEFAULT_TASKS})")
-    p.add_argument("--demos", type=int, default=6, help="demonstrations per task")
+    p.add_argument("--demos", type=int, default=10, help="demonstrations per task")
     p.add_argument("--size", type=int, default=None, help="image size (default: the shipped policy's)")
-    p.add_argument("--steps", type=int, default=100, help="warm-up, align and fine-tune steps (codebook: half)")
-    p.add_argument("--batch-size", type=int, default=8, help="windows per batch")
-    p.add_argument("--trials", type=int, default=5, help="evaluation initial states per task")
+    p.add_argument("--steps", type=int, default=300, help="warm-up, align and fine-tune steps (codebook: half)")
+    p.add_argument("--batch-size", type=int, default=16, help="windows per batch")
+    p.add_argument("--trials", type=int, default=10, help="evaluation initial states per task")
     p.add_argument("--max-steps", type=int, default=None, help="evaluation step limit (default: the task's)")
     p.add_argument("--workers", type=int, default=2, help="env processes for collection and evaluation")
     p.add_argument("--init-from", default="shipped", help="pre-trained RGB policy (default: the shipped one)")

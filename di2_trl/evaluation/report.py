@@ -42,7 +42,7 @@ def _suites(results: Sequence[EvalResults]) -> list[str]:
     return [s for s in SUITE_ORDER if s in present] + sorted(present - set(SUITE_ORDER))
 
 
-def _cell(rate: Rate | None) -> str:
+def rate_cell(rate: Rate | None) -> str:
     if rate is None or rate.trials == 0:
         return "–"
     lo, hi = rate.ci95
@@ -55,7 +55,8 @@ def table(results: Sequence[EvalResults], title: str, reference: str = "di2") ->
     results = _sort(results)
     suites = _suites(results)
     ref = next((r for r in results if r.variant == reference), None)
-    head = ["method", *suites, "avg (suite mean)", "all trials", f"Δ vs {PAPER_NAMES.get(reference, reference)}"]
+    head = ["method", *suites, "avg (suite mean)", "all trials",
+            f"Δ vs {label_of(ref) if ref is not None else PAPER_NAMES.get(reference, reference)}"]
     lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for res in results:
         per_suite = res.per_suite()
@@ -66,7 +67,7 @@ def table(results: Sequence[EvalResults], title: str, reference: str = "di2") ->
         else:
             cmp = paired(res.trials(), ref.trials())
             delta = f"{100 * cmp.difference:+.1f} (p={cmp.p_value:.3g}, n={cmp.n})" if cmp.n else "no shared trials"
-        row = [label_of(res), *(_cell(per_suite.get(s)) for s in suites), avg, _cell(res.overall()), delta]
+        row = [label_of(res), *(rate_cell(per_suite.get(s)) for s in suites), avg, rate_cell(res.overall()), delta]
         lines.append("| " + " | ".join(row) + " |")
     lines += [
         "",
@@ -137,7 +138,9 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:
         group = [r for r in clean if r.modality == modality]
         if not group:
             continue
-        sections.append(table(group, title, reference="di2_gt" if modality == "rgbd" else "di2"))
+        # with RGB-D input the reference is Ours*: a di2_gt run, or the DI² checkpoint fed real depth
+        ref = "di2_gt" if modality == "rgbd" and any(r.variant == "di2_gt" for r in group) else "di2"
+        sections.append(table(group, title, reference=ref))
         png = bar_chart(group, out_md.with_name(f"{out_md.stem}_{name}.png"), title)
         sections += [f"![{title}]({png.name})", ""]
     ablation = [r for r in clean if r.modality == "rgb" and r.variant in ABLATION]

@@ -1,0 +1,333 @@
+"""The paper's study on the project's suites, in one resumable command.
+
+    python recipes/reproduce.py --scale small            # or: di2 reproduce --scale small
+    python recipes/reproduce.py --scale paper            # the full protocol (distributed evaluation)
+    python recipes/reproduce.py --scale small trials=30  # any field below as key=value
+
+Phases, each skipped when its files are complete (rerun the same command to continue):
+1. data — RGB-D demonstrations of the chosen target-suite tasks, one dataset per suite, combined;
+2. train — from the shipped pre-trained RGB policy, on that data: the DI² pipeline (warm-up → align →
+   codebook → fine-tune), its two ablations, and every baseline with DI²'s action-loss step budget;
+3. eval — every method with RGB-only input (Table II, ablation) and every depth-reading method with
+   RGB-D input (Table I; Ours* = the DI² checkpoint with real depth through its codebook);
+4. analyses — action error from predicted vs real depth (Fig. 4), depth-token fidelity and codebook
+   usage, the depth-noise robustness sweep;
+5. report — ``report.md`` (tables + McNemar tests), ``claims.json``, ``RESULTS.md`` with the paper's
+   numbers beside ours, ``timing.json`` (wall time per phase, summed over resumed runs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+from di2_trl.config import Config
+from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+
+# one task per suite for `small`: chosen so that every skill family appears (pick-place into a
+# container, relational pick-place, the drawer, a two-stage task)
+SMALL_TASKS = (
+    "object/red_can_in_basket",
+    "spatial/bowl_behind_plate",
+    "goal/open_drawer",
+    "goal/red_cube_in_bowl",
+    "long/open_drawer_push_can",
+)
+BASELINES = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
+ABLATIONS = ("di2_mlp", "di2_no_dac")
+DEPTH_INPUT = ("rgbd", "data_aug", "mm_prompt")  # + DI² with real depth (Ours*)
+OURS_STAR = "Ours* (DI² with real depth)"
+
+
+@dataclasses.dataclass
+class ReproduceConfig(Config):
+    scale: Literal["small", "paper"] = "small"
+    out_dir: str = "runs/reproduce"
+    tasks: list[str] = dataclasses.field(default_factory=lambda: list(SMALL_TASKS))
+    demos: int = 20  # per task
+    trials: int = 20  # evaluation initial states per task (the first N of the fixed 50)
+    size: int = 0  # image size; 0 = the pre-trained policy's
+    init_from: str = "shipped"
+    workers: int = 2
+    batch_size: int = 16
+    warmup_steps: int = 600
+    align_steps: int = 600
+    codebook_steps: int = 300
+    finetune_steps: int = 600
+    lr: float = 3e-4
+    align_lr: float = 1e-3
+    seed: int = 0
+    max_steps: int | None = None  # evaluation step limit; None: each task's own
+    videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
+    analysis_episodes: int = 10  # held-out demonstrations replayed by the analyses
+    noise_tasks: int = 2  # the first N tasks go into the depth-noise sweep
+    noise_trials: int = 10
+    noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
+
+    def __post_init__(self) -> None:
+        import envs
+
+        if not self.tasks:
+            raise ValueError("reproduce: tasks is empty")
+        for t in self.tasks:
+            envs.get_task(t)  # an unknown name lists the valid ones
+            if t.split("/", 1)[0] == "base":
+                raise ValueError(f"reproduce: {t} is a pre-training (base) task; choose target-suite tasks")
+        for name in ("demos", "trials", "workers", "batch_size", "warmup_steps", "align_steps",
+                     "codebook_steps", "finetune_steps", "noise_trials"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"reproduce: {name} must be >= 1, got {getattr(self, name)}")
+        if self.trials > 50 or self.noise_trials > 50:
+            raise ValueError("reproduce: trials must be <= 50 (the fixed evaluation initial states)")
+
+
+def preset(scale: str) -> dict[str, Any]:
+    """The fields a scale sets; the command line can still override each of them."""
+    if scale == "small":
+        return {"scale": "small"}
+    if scale == "paper":
+        import envs
+
+        tasks = [t for s in ("spatial", "object", "goal", "long") for t in envs.list_tasks(s)]
+        return {"scale": "paper", "tasks": tasks, "demos": 50, "trials": 50, "out_dir": "runs/reproduce_paper",
+                "warmup_steps": 20000, "align_steps": 20000, "codebook_steps": 5000, "finetune_steps": 20000,
+                "batch_size": 32, "lr": 1e-4, "align_lr": 1e-4, "noise_tasks": 40, "noise_trials": 20,
+                "noise_severities": [0.0, 0.5, 1.0, 2.0, 4.0], "videos": 8, "analysis_episodes": 50}
+    raise ValueError(f"scale must be 'small' or 'paper', got {scale!r}")
+
+
+class _Clock:
+    """Wall time per phase, accumulated across resumed runs in ``timing.json``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.data: dict[str, Any] = read_json(path, "timing") if path.is_file() else {"phases": {}, "runs": 0}
+        self.data["runs"] += 1
+
+    def run(self, name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        out = fn()
+        self.data["phases"][name] = self.data["phases"].get(name, 0.0) + time.perf_counter() - t0
+        self.data["total_s"] = sum(self.data["phases"].values())
+        atomic_write_json(self.path, self.data)
+        return out
+
+
+def _by_suite(tasks: list[str]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for t in tasks:
+        out.setdefault(t.split("/", 1)[0], []).append(t)
+    return out
+
+
+def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
+    from di2_trl.data.collect import CollectConfig, collect
+    from di2_trl.data.combine import combine_datasets
+    from di2_trl.data.manifest import MANIFEST
+
+    root = Path(cfg.out_dir) / "data"
+    parts = []
+    for suite, tasks in _by_suite(cfg.tasks).items():
+        ccfg = CollectConfig(suite=suite, tasks=tasks, demos=cfg.demos, size=size, seed=cfg.seed)
+        parts.append(collect(ccfg, root / suite, workers=cfg.workers, progress=progress))
+    if len(parts) == 1:
+        return Path(parts[0])
+    combined = root / "all"
+    if not (combined / MANIFEST).is_file():
+        combine_datasets(parts, combined)
+    return combined
+
+
+def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
+              baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
+    """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
+    from di2_trl.checkpoint import read_header
+    from recipes import pipeline
+
+    window = int(read_header(init)["config"]["head"]["window"])
+    common = {"batch_size": cfg.batch_size, "log_every": 10, "val_batches": 4}
+
+    def stage(steps: int, lr: float, name: str = "adamw", warm: int = 20) -> dict[str, Any]:
+        every = max(1, steps // 3)
+        return {**common, "steps": steps, "ckpt_every": every, "val_every": every, "seed": cfg.seed,
+                "optim": {"name": name, "lr": lr, "warmup_steps": warm}}
+
+    ckpts: dict[str, Path] = {}
+    for variant in variants:
+        pcfg = pipeline.PipelineConfig.from_dict({
+            "variant": variant,
+            "datasets": [str(data)],
+            "init_from": str(init),
+            "out_dir": str(Path(cfg.out_dir) / "train" / variant),
+            "window": {"window": window, "stride": max(1, window // 2), "pad": window - 1},
+            "warmup": stage(cfg.warmup_steps, cfg.lr),
+            "align": stage(cfg.align_steps, cfg.align_lr),
+            "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
+            "finetune": stage(cfg.finetune_steps, cfg.lr),
+            "baselines": list(baselines) if variant == "di2" else [],
+        }, source="reproduce")
+        got = pipeline.main(pcfg, resume=True)
+        ckpts[variant] = got["finetune"]
+        for b in baselines:
+            if b in got:
+                ckpts[b] = got[b]
+    return ckpts
+
+
+def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
+    """(run name, modality, checkpoint, label) of every evaluation of the tables."""
+    plan = [(f"rgb/{v}", "rgb", ckpts[v], "") for v in (*BASELINES, *ABLATIONS, "di2")]
+    plan += [(f"rgbd/{v}", "rgbd", ckpts[v], "") for v in DEPTH_INPUT]
+    plan.append(("rgbd/di2", "rgbd", ckpts["di2"], OURS_STAR))
+    return plan
+
+
+def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> list[Any]:
+    from di2_trl.evaluation.runner import EvalConfig, evaluate
+
+    base = EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+                      progress=progress)
+    results = []
+    for name, modality, ck, label in eval_plan(ckpts):
+        video = cfg.videos if name in ("rgb/di2", "rgb/rgb") else 0
+        results.append(evaluate(ck, cfg.tasks, Path(cfg.out_dir) / "eval" / name,
+                                base.replace(modality=modality, label=label, video=video)))
+    return results
+
+
+def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> dict[str, Any]:
+    from di2_trl.evaluation.analysis_actions import action_error
+    from di2_trl.evaluation.analysis_features import feature_fidelity
+    from di2_trl.evaluation.analysis_noise import noise_sweep
+    from di2_trl.evaluation.runner import EvalConfig
+
+    root = Path(cfg.out_dir) / "analysis"
+    out: dict[str, Any] = {}
+    done = root / "actions" / "action_error.json"
+    out["actions"] = read_json(done, "action error") if done.is_file() else action_error(
+        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], data, root / "actions",
+        max_episodes=cfg.analysis_episodes, progress=progress)
+    done = root / "features" / "features.json"
+    out["features"] = read_json(done, "features") if done.is_file() else feature_fidelity(
+        ckpts["di2"], data, root / "features", max_episodes=cfg.analysis_episodes, progress=progress)
+    ecfg = EvalConfig(trials=cfg.noise_trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+                      progress=progress)
+    specs = [str(ckpts[v]) for v in DEPTH_INPUT] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
+    out["noise"] = noise_sweep(specs, cfg.tasks[: cfg.noise_tasks], cfg.noise_severities, root / "noise", ecfg)
+    return out
+
+
+def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], None] = lambda s: None,
+        probe_budget: int = 0) -> Path:
+    """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
+    K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
+    and the report shows both."""
+    from di2_trl.checkpoint import read_header
+    from di2_trl.config import save_yaml
+    from di2_trl.evaluation.report import build_report
+    from recipes.common import resolve_checkpoint
+    from recipes.reproduce_report import claims, results_markdown
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "reproduce.yaml"
+    if cfg_path.is_file():
+        from di2_trl.config import load_yaml
+
+        prev = load_yaml(ReproduceConfig, cfg_path)
+        if prev != cfg:
+            raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
+                             "rerun with the same settings to resume, or choose another out_dir")
+    else:
+        save_yaml(cfg, cfg_path)
+    clock = _Clock(out / "timing.json")
+    init = resolve_checkpoint(cfg.init_from)
+    header = read_header(init)
+    size = cfg.size or int(header.get("extra", {}).get("image_size") or header["config"]["vit"]["image_size"])
+
+    log(f"[1/5] data: {cfg.demos} demos x {len(cfg.tasks)} tasks at {size}px")
+    data = clock.run("data", lambda: collect_data(cfg, size, progress))
+    log(f"[2/5] training DI², {len(ABLATIONS)} ablations and {len(BASELINES)} baselines from {init}")
+    ckpts = clock.run("train", lambda: train_all(cfg, data, init))
+    log(f"[3/5] evaluating: {len(eval_plan(ckpts))} runs x {len(cfg.tasks)} tasks x {cfg.trials} trials")
+    results = clock.run("eval", lambda: evaluate_all(cfg, ckpts, progress))
+    log("[4/5] analyses: action error, depth-token fidelity, depth-noise sweep")
+    ana = clock.run("analyses", lambda: analyses(cfg, ckpts, data, progress))
+    probes = {}
+    if probe_budget:
+        log(f"[4b] budget probe: DI² and RGB-RF with {probe_budget}x the steps")
+        probes[probe_budget] = clock.run(f"probe_budget{probe_budget}x",
+                                         lambda: budget_probe(cfg, probe_budget, progress=progress))
+    for p in sorted(out.glob("probe_budget*x/probe.json")):
+        r = read_json(p, "budget probe")
+        probes.setdefault(int(r["factor"]), r)
+    ana["budget_probes"] = [probes[k] for k in sorted(probes)]
+    log("[5/5] report")
+    build_report(results, out / "report.md")
+    cl = claims(results, ana)
+    atomic_write_json(out / "claims.json", cl)
+    machine = {"python": platform.python_version(), "platform": platform.platform(),
+               "cpus": _cpus(), "date": time.strftime("%Y-%m-%d")}
+    atomic_write_json(out / "machine.json", machine)
+    text = results_markdown(cfg, results, ana, cl, read_json(out / "timing.json", "timing"), machine, out)
+    atomic_write_text(out / "RESULTS.md", text)
+    return out / "RESULTS.md"
+
+
+def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) -> dict[str, Any]:
+    """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
+    initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
+    Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
+    from di2_trl.evaluation.runner import EvalConfig, evaluate
+    from recipes.common import resolve_checkpoint
+
+    if factor < 1:
+        raise ValueError(f"the budget factor must be >= 1, got {factor}")
+    root = Path(cfg.out_dir) / f"probe_budget{factor}x"
+    data = Path(cfg.out_dir) / "data" / ("all" if len(_by_suite(cfg.tasks)) > 1 else cfg.tasks[0].split("/")[0])
+    if not (data / "manifest.json").is_file():
+        raise FileNotFoundError(f"{data}: the study's dataset is missing; run the study first")
+    probe = cfg.replace(out_dir=str(root), warmup_steps=cfg.warmup_steps * factor, align_steps=cfg.align_steps * factor,
+                        codebook_steps=cfg.codebook_steps * factor, finetune_steps=cfg.finetune_steps * factor)
+    ckpts = train_all(probe, data, resolve_checkpoint(cfg.init_from), variants=("di2",), baselines=("rgb",))
+    ecfg = EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+                      progress=progress)
+    res = {v: evaluate(ckpts[v], cfg.tasks, root / "eval" / "rgb" / v, ecfg) for v in ("rgb", "di2")}
+    from recipes.reproduce_report import compare
+
+    out = {"factor": factor, "steps": {"warmup": probe.warmup_steps, "align": probe.align_steps,
+                                       "codebook": probe.codebook_steps, "finetune": probe.finetune_steps,
+                                       "baseline": probe.warmup_steps + probe.finetune_steps},
+           "rates": {v: r.overall().to_dict() for v, r in res.items()},
+           "per_task": {v: {t: rt.to_dict() for t, rt in r.per_task().items()} for v, r in res.items()},
+           "di2_vs_rgb": compare(res["di2"], res["rgb"])}
+    atomic_write_json(root / "probe.json", out)
+    return out
+
+
+def _cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def load_config(scale: str, overrides: list[str]) -> ReproduceConfig:
+    return ReproduceConfig.from_dict(preset(scale), source=f"--scale {scale}").with_overrides(overrides)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from di2_trl.commands import reproduce as command
+
+    ap = argparse.ArgumentParser(prog="recipes/reproduce.py", description=__doc__.split("\n", 1)[0])
+    command.add_arguments(ap)
+    return command.run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli())

@@ -1,0 +1,297 @@
+"""The study's verdicts and its ``RESULTS.md``: every number here is read from the files the study wrote.
+
+The paper's numbers (LIBERO, 50 trials per task, METHOD.md) stand beside ours for reference only:
+the suites, the policy and the budgets differ, so only the direction of each claim is comparable.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from di2_trl.evaluation.report import PAPER_NAMES, SUITE_ORDER, rate_cell
+from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.stats import Rate, mcnemar_exact, paired
+from di2_trl.io import atomic_write_text
+
+ALPHA = 0.05
+# success %, LIBERO; per suite where the paper gives it (object, spatial, long, goal)
+PAPER_RGB = {"rgb": (57.95, {"object": 86.2, "spatial": 69.6, "long": 24.2, "goal": 51.8}),
+             "rgbd": (15.65, {}), "data_aug": (54.50, {}), "mm_prompt": (48.90, {}), "crd": (47.60, {}),
+             "cmkd": (50.60, {}), "di2": (63.15, {"object": 78.6, "spatial": 71.2, "long": 36.4, "goal": 66.4})}
+PAPER_RGBD = {"rgbd": 61.25, "data_aug": 58.45, "mm_prompt": 58.75, "ours*": 63.95}
+# the paper's ablation rows: w/o DCM & w/o DAC, DCM only, DCM + DAC
+PAPER_ABLATION = {"di2_mlp": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"),
+                  "di2": (63.15, "DCM + DAC")}
+
+
+def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict[str, EvalResults]]:
+    rgb = {r.variant: r for r in results if r.modality == "rgb" and r.depth_noise == 0}
+    rgbd = {("ours*" if r.variant == "di2" else r.variant): r
+            for r in results if r.modality == "rgbd" and r.depth_noise == 0}
+    return rgb, rgbd
+
+
+def compare(a: EvalResults, b: EvalResults) -> dict[str, Any]:
+    pc = paired(a.trials(), b.trials())
+    return {"a": a.overall().rate, "b": b.overall().rate, "difference": pc.difference, "p": pc.p_value,
+            "only_a": pc.only_a, "only_b": pc.only_b, "n": pc.n}
+
+
+def _verdict(diff: float, p: float) -> str:
+    if diff > 0 and p < ALPHA:
+        return "holds"
+    if diff > 0:
+        return "same direction, not significant"
+    if diff == 0:
+        return "no difference"
+    return "does not hold" if p >= ALPHA else "reversed (significant)"
+
+
+def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str, Any]:
+    """The paper's four claims, each with the measured effect, an exact test and a verdict."""
+    rgb, rgbd = _index(results)
+    out: dict[str, Any] = {"alpha": ALPHA}
+    c = compare(rgb["di2"], rgb["rgb"])
+    out["di2_beats_rgb_rf"] = {"claim": "DI² with RGB only beats RGB-RF", **c,
+                               "verdict": _verdict(c["difference"], c["p"])}
+    drop_di2 = compare(rgbd["ours*"], rgb["di2"])
+    drop_rgbd = compare(rgbd["rgbd"], rgb["rgbd"])
+    collapse = drop_rgbd["difference"] > 0 and drop_rgbd["p"] < ALPHA
+    little = drop_di2["difference"] < drop_rgbd["difference"] and drop_di2["p"] >= ALPHA
+    out["depth_removal"] = {
+        "claim": "DI² loses little when depth is removed, while RGB-D-RF collapses",
+        "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
+        "verdict": "holds" if collapse and little else
+        ("partly: RGB-D-RF collapses, but DI² loses significantly too" if collapse else
+         "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
+    }
+    out["codebook_lowers_action_error"] = _action_claim(analyses.get("actions", {}))
+    against = {}
+    for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
+        c = compare(rgb["di2"], rgb[v])
+        against[v] = {**c, "verdict": _verdict(c["difference"], c["p"])}
+    verdicts = {a["verdict"] for a in against.values()}
+    out["di2_beats_distillation_and_dropout"] = {
+        "claim": "DI² (RGB only) beats CMKD, CRD, Data Aug and MM Prompt", "per_baseline": against,
+        "verdict": "holds" if verdicts == {"holds"} else
+        ("does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed"),
+    }
+    return out
+
+
+def _action_claim(actions: dict[str, Any]) -> dict[str, Any]:
+    """DI² (DCM + DAC) against its no-codebook ablation on the same held-out episodes: mean error and
+    a two-sided sign test over episodes."""
+    per = actions.get("per_step", {})
+    with_cb, without = per.get("di2: DCM + DAC"), per.get("di2_no_dac: DCM alone")
+    res: dict[str, Any] = {"claim": "the codebook lowers the action error (predicted vs real depth)"}
+    if not with_cb or not without or len(with_cb) != len(without):
+        return {**res, "verdict": "not measured"}
+    ma = [sum(e) / len(e) for e in with_cb]
+    mb = [sum(e) / len(e) for e in without]
+    lower = sum(a < b for a, b in zip(ma, mb, strict=True))
+    higher = sum(a > b for a, b in zip(ma, mb, strict=True))
+    mean_a, mean_b = sum(ma) / len(ma), sum(mb) / len(mb)
+    p = mcnemar_exact(lower, higher)
+    return {**res, "with_codebook": mean_a, "without_codebook": mean_b, "episodes_lower": lower,
+            "episodes_higher": higher, "p": p, "verdict": _verdict(mean_b - mean_a, p)}
+
+
+# ------------------------------------------------------------------------------------ Markdown
+def _suites(results: Sequence[EvalResults]) -> list[str]:
+    present = {s for r in results for s in r.per_suite()}
+    return [s for s in SUITE_ORDER if s in present]
+
+
+def _table_rgb(rgb: dict[str, EvalResults], suites: list[str], rows: Sequence[str]) -> list[str]:
+    head = ["method", *suites, "all trials", "paper avg", *(f"paper {s}" for s in suites)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for v in rows:
+        if v not in rgb:
+            continue
+        r = rgb[v]
+        per = r.per_suite()
+        pav, psu = PAPER_RGB.get(v, (None, {}))
+        cells = [PAPER_NAMES.get(v, v), *(rate_cell(per.get(s)) for s in suites), rate_cell(r.overall()),
+                 "–" if pav is None else f"{pav:.2f}", *(f"{psu[s]:.1f}" if s in psu else "–" for s in suites)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _claims_md(cl: dict[str, Any]) -> list[str]:
+    def d(c: dict[str, Any]) -> str:
+        return (f"{100 * c['difference']:+.1f} pts (only A {c['only_a']}, only B {c['only_b']}, n {c['n']}; "
+                f"p = {c['p']:.3g})")
+
+    a = cl["di2_beats_rgb_rf"]
+    r = cl["depth_removal"]
+    k = cl["codebook_lowers_action_error"]
+    b = cl["di2_beats_distillation_and_dropout"]
+    lines = ["| claim of the paper | measured here | verdict |", "|---|---|---|",
+             f"| {a['claim']} | DI² − RGB-RF = {d(a)} | **{a['verdict']}** |",
+             f"| {r['claim']} | Ours* − DI² (RGB) = {d(r['di2_drop'])}; RGB-D-RF with − without depth = "
+             f"{d(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
+    if "with_codebook" in k:
+        lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs {k['without_codebook']:.4f} "
+                     f"without; lower on {k['episodes_lower']} of {k['episodes_lower'] + k['episodes_higher']} "
+                     f"episodes (sign test p = {k['p']:.3g}) | **{k['verdict']}** |")
+    else:
+        lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
+    per = "; ".join(f"vs {PAPER_NAMES[v]} {d(c)}" for v, c in b["per_baseline"].items())
+    lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
+    return lines
+
+
+def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[str, Any], cl: dict[str, Any],
+                     timing: dict[str, Any], machine: dict[str, Any], out: Path) -> str:
+    rgb, rgbd = _index(results)
+    suites = _suites(results)
+    phases = ", ".join(f"{k} {v / 60:.1f} min" for k, v in timing.get("phases", {}).items())
+    cmd = f"python recipes/reproduce.py --scale {cfg.scale}"
+    L = [
+        "# Results: DI² on the di2-trl suites",
+        "",
+        f"Produced by `{cmd}` (config: `reproduce.yaml`), every number read from the files it cites. "
+        f"Wall time {timing.get('total_s', 0) / 60:.1f} min over {timing.get('runs', 1)} run(s) ({phases}); "
+        f"machine: {machine['cpus']} CPU cores, {machine['platform']}, Python {machine['python']}, "
+        f"{machine['date']}.",
+        "",
+        f"Protocol: tasks {', '.join(f'`{t}`' for t in cfg.tasks)}; {cfg.demos} scripted demonstrations per "
+        f"task (RGB-D); every method fine-tuned from the pre-trained RGB policy `{cfg.init_from}` on the same "
+        f"data: DI² "
+        f"warm-up {cfg.warmup_steps} + align {cfg.align_steps} + codebook {cfg.codebook_steps} + fine-tune "
+        f"{cfg.finetune_steps} steps, each baseline {cfg.warmup_steps + cfg.finetune_steps} action-loss steps "
+        f"(batch {cfg.batch_size} windows); {cfg.trials} fixed evaluation initial states per task, deterministic "
+        "policies. Cells: success % [Wilson 95 %]; per suite, then over all trials. Paper: LIBERO, 50 "
+        "trials per task — a different benchmark, policy and budget, shown for direction only.",
+        "",
+        "## The paper's claims",
+        "",
+        *_claims_md(cl),
+        "",
+        f"Tests: exact McNemar on the paired trials (same task, same initial state), two-sided, α = {ALPHA}.",
+        "",
+        "## Table II — RGB-only input",
+        "",
+        *_table_rgb(rgb, suites, ["rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd", "di2"]),
+        "",
+        "## Table I — RGB-D input",
+        "",
+        "| method | " + " | ".join(suites) + " | all trials | paper avg |",
+        "|---|" + "---|" * (len(suites) + 2),
+    ]
+    for v in ("rgbd", "data_aug", "mm_prompt", "ours*"):
+        if v in rgbd:
+            per = rgbd[v].per_suite()
+            name = "Ours* (DI² with real depth)" if v == "ours*" else PAPER_NAMES[v]
+            L.append(f"| {name} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
+                     + f" | {rate_cell(rgbd[v].overall())} | {PAPER_RGBD[v]:.2f} |")
+    L += ["", "## Table III — ablation (RGB-only input)", "",
+          "| ours | " + " | ".join(suites) + " | all trials | paper row | paper avg |",
+          "|---|" + "---|" * (len(suites) + 3)]
+    for v in ("di2_mlp", "di2_no_dac", "di2"):
+        if v in rgb:
+            per = rgb[v].per_suite()
+            pav, prow = PAPER_ABLATION[v]
+            L.append(f"| {PAPER_NAMES[v]} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
+                     + f" | {rate_cell(rgb[v].overall())} | {prow} | {pav:.2f} |")
+    L += ["", "The paper's first ablation row has neither DCM nor DAC; ours keeps the codebook and swaps the "
+          "DCM for an MLP (`di2_mlp`), so that row compares like with unlike.", "",
+          "Per-task tables, paired differences against DI² / Ours* and bar charts: [report.md](report.md).", "",
+          "![RGB-only](report_rgb.png)", "", "![RGB-D](report_rgbd.png)", ""]
+    act = analyses.get("actions", {}).get("summary", {})
+    if act:
+        L += ["## Action error from predicted vs real depth (paper Fig. 4)", "",
+              "Replaying held-out demonstrations: the distance between the action from DCM-predicted depth and "
+              "the action from real depth, per step (lower is better).", "",
+              "| model | mean | median | last step | steps |", "|---|---|---|---|---|"]
+        L += [f"| {n} | {s['mean']:.4f} | {s['median']:.4f} | {s['final_step_mean']:.4f} | {s['steps']} |"
+              for n, s in act.items()]
+        L += ["", "![action error](analysis/actions/action_error.png)", ""]
+    feat = analyses.get("features", {})
+    if feat:
+        L += ["## Depth-token fidelity and codebook usage", "", "| camera | comparison | MSE | cosine |",
+              "|---|---|---|---|"]
+        for cam, e in feat.get("per_camera", {}).items():
+            for name, v in e.items():
+                if isinstance(v, dict):
+                    L.append(f"| {cam} | {name.replace('_', ' ')} | {v['mse']:.4g} | {v['cosine']:.4f} |")
+            if "code_agreement" in e:
+                L.append(f"| {cam} | same codeword, predicted vs real | – | {e['code_agreement']:.3f} |")
+        cb = feat.get("codebook")
+        if cb:
+            L += ["", f"Codebook of {cb['num_codes']} codes: real depth uses {cb['real_depth']['used_codes']} "
+                  f"(perplexity {cb['real_depth']['perplexity']:.1f}), predicted depth "
+                  f"{cb['predicted_depth']['used_codes']} (perplexity {cb['predicted_depth']['perplexity']:.1f})."]
+        L += ["", "![features](analysis/features/features.png)", ""]
+    noise = analyses.get("noise", {})
+    if noise:
+        sev = sorted({p["severity"] for pts in noise.values() for p in pts})
+        L += ["## Robustness to depth-sensor noise", "",
+              f"Tasks {', '.join(f'`{t}`' for t in cfg.tasks[: cfg.noise_tasks])}, {cfg.noise_trials} trials each; "
+              "RGB-only methods read no depth, so one evaluation holds at every severity.", "",
+              "| method | " + " | ".join(f"s = {s:g}" for s in sev) + " |", "|---|" + "---|" * len(sev)]
+        for name, pts in noise.items():
+            by = {p["severity"]: p for p in pts}
+            cells = []
+            for s in sev:
+                p = by.get(s) or (pts[0] if len(pts) == 1 else None)
+                cells.append("–" if p is None else
+                             rate_cell(Rate(int(p["successes"]), int(p["trials"]))))
+            L.append(f"| {name} | " + " | ".join(cells) + " |")
+        L += ["", "![noise](analysis/noise/noise.png)", ""]
+    probes = analyses.get("budget_probes") or []
+    if probes:
+        L += ["## Does the gap depend on the training budget?", "",
+              "DI² and RGB-RF trained again on the same data from the same policy with K times every step "
+              "budget, evaluated as above with RGB-only input (`--probe-budget K`).", "",
+              "| budget | DI² steps (warm-up/align/codebook/fine-tune) | RGB-RF steps | RGB-RF | DI² | DI² − RGB-RF |",
+              "|---|---|---|---|---|---|"]
+        base = {"rgb": rgb.get("rgb"), "di2": rgb.get("di2")}
+        if base["rgb"] and base["di2"]:
+            c = compare(base["di2"], base["rgb"])
+            L.append(f"| 1× (the tables) | {cfg.warmup_steps}/{cfg.align_steps}/{cfg.codebook_steps}/"
+                     f"{cfg.finetune_steps} | {cfg.warmup_steps + cfg.finetune_steps} | "
+                     f"{rate_cell(base['rgb'].overall())} | {rate_cell(base['di2'].overall())} | "
+                     f"{100 * c['difference']:+.1f} pts (p = {c['p']:.3g}) |")
+        for pr in probes:
+            st, rt, c = pr["steps"], pr["rates"], pr["di2_vs_rgb"]
+            L.append(f"| {pr['factor']}× | {st['warmup']}/{st['align']}/{st['codebook']}/{st['finetune']} | "
+                     f"{st['baseline']} | {rate_cell(Rate(rt['rgb']['successes'], rt['rgb']['trials']))} | "
+                     f"{rate_cell(Rate(rt['di2']['successes'], rt['di2']['trials']))} | "
+                     f"{100 * c['difference']:+.1f} pts (p = {c['p']:.3g}) |")
+        L.append("")
+    videos = sorted((out / "eval").glob("rgb/*/videos/*.mp4"))
+    if videos:
+        L += ["## Rollouts", ""] + [f"- [{v.parent.parent.name}: {v.stem}]({v.relative_to(out).as_posix()})"
+                                    for v in videos] + [""]
+    return "\n".join(L)
+
+
+def publish(out_dir: str | Path, dest_md: str | Path, notes: str | Path | None = None) -> Path:
+    """Write ``dest_md`` (e.g. ``docs/RESULTS.md``) from the study's ``RESULTS.md``, copying the files it
+    links (figures, report, per-run results, videos) into ``<dest_md's folder>/results/`` and pointing
+    the links there; ``notes`` (Markdown) is appended — the human reading of the numbers above it."""
+    out, dest_md = Path(out_dir), Path(dest_md)
+    src = out / "RESULTS.md"
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no RESULTS.md (run the study first)")
+    assets = dest_md.parent / "results"
+    files = [*out.glob("*.png"), *out.glob("report.md"), *out.glob("claims.json"), *out.glob("reproduce.yaml"),
+             *out.glob("timing.json"), *out.glob("machine.json"), *out.glob("analysis/*/*.png"),
+             *out.glob("analysis/*/*.json"), *out.glob("analysis/*/*.md"), *out.glob("eval/*/*/results.*"),
+             *out.glob("eval/rgb/*/videos/*.mp4")]
+    for f in files:
+        target = assets / f.relative_to(out)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, target)
+    text = re.sub(r"\]\((?!https?:|#)([^)]+)\)", lambda m: f"](results/{m.group(1)})", src.read_text())
+    if notes is not None:
+        text += "\n" + Path(notes).read_text()
+    dest_md.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(dest_md, text)
+    return dest_md
