@@ -121,6 +121,9 @@ def main() -> None:
         "images, RGB left uint8, depth -> float32": cfg.replace(rgb_float=False),
         "images, RGB+depth -> float32, prefetch 2": cfg.replace(prefetch=2),
         "images, RGB left uint8, prefetch 2": cfg.replace(rgb_float=False, prefetch=2),
+        # what image-fed pre-training of the RGB policy reads (recipes/data.make_data)
+        "images, RGB uint8 only (no depth)": cfg.replace(rgb_float=False, depth=False),
+        "images, RGB uint8 only, prefetch 2": cfg.replace(rgb_float=False, depth=False, prefetch=2),
     }
     for name, c in variants.items():
         report(name, sample_rate(make_window_buffer(ds, cfg=c), args.seconds))

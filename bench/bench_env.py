@@ -23,16 +23,22 @@ def make(task: str, size: int, render: bool = True):
 
 
 class _Factory:
-    """Picklable env constructor for spawned ParallelEnv workers."""
+    """Picklable env constructor for spawned ParallelEnv workers; ``strings=False`` drops the
+    instruction / task-name strings from the worker's output, as data collection does."""
 
-    def __init__(self, task: str, size: int) -> None:
-        self.task, self.size = task, size
+    def __init__(self, task: str, size: int, strings: bool = True) -> None:
+        self.task, self.size, self.strings = task, size, strings
 
     def __call__(self):
         import torch
 
         torch.set_num_threads(1)
-        return make(self.task, self.size)
+        env = make(self.task, self.size)
+        if self.strings:
+            return env
+        from envs.parallel import without_strings
+
+        return without_strings(env)
 
 
 def run(env, steps: int) -> tuple[float, float]:
@@ -72,18 +78,22 @@ def main() -> int:
     phys = make(a.task, a.size, render=False)
     physics_only = a.steps / run(phys, a.steps)[0]
 
-    penv = SleepyParallelEnv(2, _Factory(a.task, a.size), mp_start_method="spawn")
-    penv.set_seed(0)
-    dt2, _ = run(penv, a.steps // 2)
-    par = 2 * (a.steps // 2) / dt2
-    penv.close()
+    par = {}
+    for strings in (True, False):
+        penv = SleepyParallelEnv(2, _Factory(a.task, a.size, strings), mp_start_method="spawn")
+        penv.set_seed(0)
+        dt2, _ = run(penv, a.steps // 2)
+        par[strings] = 2 * (a.steps // 2) / dt2
+        penv.close()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
           f"{os.environ.get('MUJOCO_GL')}")
     print(f"task {a.task}, cameras front+wrist, RGB+depth {a.size}x{a.size}, expert acting")
     print(f"load average before: {load:.1f} (other processes share these cores)")
     print(f"one process:          {single:7.1f} env steps/s (per CPU-second: {single_cpu:.1f})")
     print(f"one process, no render: {physics_only:5.1f} env steps/s")
-    print(f"ParallelEnv 2 workers: {par:7.1f} env steps/s ({par / single:.2f}x one process)")
+    print(f"ParallelEnv 2 workers: {par[True]:7.1f} env steps/s ({par[True] / single:.2f}x one process)")
+    print(f"  without the strings: {par[False]:7.1f} env steps/s ({par[False] / single:.2f}x one process; "
+          "as `di2 collect` runs it)")
     return 0
 
 

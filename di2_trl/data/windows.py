@@ -35,6 +35,7 @@ class WindowConfig(Config):
     depth_noise: float = 0.0  # severity of the simulated sensor noise (0 = exact depth)
     instruction: bool = True  # attach the instruction strings (NonTensor [B, T])
     rgb_float: bool = True  # False: RGB stays uint8 (convert on the accelerator; 4x less host traffic)
+    depth: bool = True  # False: leave the depth images out (a policy that reads none)
     prefetch: int = 0  # batches sampled ahead in background threads (torchrl ReplayBuffer prefetch)
 
     def __post_init__(self) -> None:
@@ -206,6 +207,8 @@ def make_window_buffer(
         if not (images if images is not None else False):
             data = data.exclude(*[k for cam in ds.cameras for k in (keys.rgb(cam), keys.depth(cam))])
         data = TensorDict({}, data.batch_size).update(data).update(features)
+    if not cfg.depth:
+        data = data.exclude(*[keys.depth(cam) for cam in ds.cameras])
     with_images = keys.rgb(ds.cameras[0]) in data.keys(True)
     tfs: list[Transform] = []
     if with_images:
