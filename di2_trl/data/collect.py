@@ -245,7 +245,8 @@ def _run_attempts(
     w = max(1, min(workers, len(attempts)))
     seeds = {k: episode_seed(cfg.seed, task, k, spec.eval_seeds) for k in attempts}
     queues = [attempts[i::w] for i in range(w)]
-    fns = [functools.partial(make, task, env_cfg, init_seeds=[seeds[k] for k in q], expert=True) for q in queues]
+    fns = [functools.partial(_without_strings, make, task, env_cfg, init_seeds=[seeds[k] for k in q], expert=True)
+           for q in queues]
     penv = SleepyParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
     policy = envs.ExpertPolicy(noise_std=0.0)
     try:
@@ -283,6 +284,15 @@ def _run_attempts(
                 td = penv.reset(td)
     finally:
         penv.close()
+
+
+def _without_strings(make: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """A worker env without its string observations: the dataset stores none per step, and
+    ParallelEnv would otherwise pickle them through a pipe every step (1.32x → 1.53x one process
+    with 2 workers, docs/BENCHMARKS.md)."""
+    from envs.parallel import without_strings
+
+    return without_strings(make(*args, **kwargs))
 
 
 def _noise_gen(seed: int) -> torch.Generator:
