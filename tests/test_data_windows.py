@@ -109,3 +109,21 @@ def test_uint8_rgb_and_prefetch_options(ds: Dataset) -> None:
         b = rb.sample()
         assert b.batch_size == (4, 12)
         assert b.get(keys.rgb("front")).dtype == torch.uint8 and b.get(keys.depth("front")).dtype == torch.float32
+
+
+def test_rgb_only_windows_leave_depth_out(ds: Dataset) -> None:
+    b = make_window_buffer(ds, cfg=WindowConfig(batch_size=2, rgb_float=False, depth=False)).sample()
+    assert b.get(keys.rgb("wrist")).dtype == torch.uint8
+    assert not [k for k in b.keys(True, True) if isinstance(k, tuple) and k[0] == keys.DEPTH]
+
+
+def test_image_fed_recipes_sample_uint8_and_only_the_depth_they_read(ds: Dataset, tmp_path) -> None:
+    from di2_trl.train.distributed import DistInfo
+    from recipes.data import make_data
+    from tests.test_recipes import tiny_run
+
+    for variant, stage, depth in (("rgb", "pretrain", False), ("rgbd", "baseline", True)):
+        cfg = tiny_run(ds.root, tmp_path / variant, stage=stage, variant=variant, use_cache=False)
+        b = make_data(cfg, ds, None, DistInfo()).train.sample()
+        assert b.get(keys.rgb("front")).dtype == torch.uint8
+        assert (keys.depth("front") in b.keys(True)) == depth
