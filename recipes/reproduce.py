@@ -124,6 +124,12 @@ def _by_suite(tasks: list[str]) -> dict[str, list[str]]:
     return out
 
 
+def data_dir(cfg: ReproduceConfig) -> Path:
+    """The study's training dataset: the one suite's, or all suites' combined."""
+    suites = list(_by_suite(cfg.tasks))
+    return Path(cfg.out_dir) / "data" / (suites[0] if len(suites) == 1 else "all")
+
+
 def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
     from di2_trl.data.collect import CollectConfig, collect
     from di2_trl.data.combine import combine_datasets
@@ -134,10 +140,8 @@ def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
     for suite, tasks in _by_suite(cfg.tasks).items():
         ccfg = CollectConfig(suite=suite, tasks=tasks, demos=cfg.demos, size=size, seed=cfg.seed)
         parts.append(collect(ccfg, root / suite, workers=cfg.workers, progress=progress))
-    if len(parts) == 1:
-        return Path(parts[0])
-    combined = root / "all"
-    if not (combined / MANIFEST).is_file():
+    combined = data_dir(cfg)
+    if len(parts) > 1 and not (combined / MANIFEST).is_file():
         combine_datasets(parts, combined)
     return combined
 
@@ -284,11 +288,12 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
     from di2_trl.evaluation.runner import EvalConfig, evaluate
     from recipes.common import resolve_checkpoint
+    from recipes.reproduce_report import compare
 
     if factor < 1:
         raise ValueError(f"the budget factor must be >= 1, got {factor}")
     root = Path(cfg.out_dir) / f"probe_budget{factor}x"
-    data = Path(cfg.out_dir) / "data" / ("all" if len(_by_suite(cfg.tasks)) > 1 else cfg.tasks[0].split("/")[0])
+    data = data_dir(cfg)
     if not (data / "manifest.json").is_file():
         raise FileNotFoundError(f"{data}: the study's dataset is missing; run the study first")
     probe = cfg.replace(out_dir=str(root), warmup_steps=cfg.warmup_steps * factor, align_steps=cfg.align_steps * factor,
@@ -297,7 +302,6 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     ecfg = EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
                       progress=progress)
     res = {v: evaluate(ckpts[v], cfg.tasks, root / "eval" / "rgb" / v, ecfg) for v in ("rgb", "di2")}
-    from recipes.reproduce_report import compare
 
     out = {"factor": factor, "steps": {"warmup": probe.warmup_steps, "align": probe.align_steps,
                                        "codebook": probe.codebook_steps, "finetune": probe.finetune_steps,

@@ -204,47 +204,13 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
           "DCM for an MLP (`di2_mlp`), so that row compares like with unlike.", "",
           "Per-task tables, paired differences against DI² / Ours* and bar charts: [report.md](report.md).", "",
           "![RGB-only](report_rgb.png)", "", "![RGB-D](report_rgbd.png)", ""]
-    act = analyses.get("actions", {}).get("summary", {})
-    if act:
-        L += ["## Action error from predicted vs real depth (paper Fig. 4)", "",
-              "Replaying held-out demonstrations: the distance between the action from DCM-predicted depth and "
-              "the action from real depth, per step (lower is better).", "",
-              "| model | mean | median | last step | steps |", "|---|---|---|---|---|"]
-        L += [f"| {n} | {s['mean']:.4f} | {s['median']:.4f} | {s['final_step_mean']:.4f} | {s['steps']} |"
-              for n, s in act.items()]
-        L += ["", "![action error](analysis/actions/action_error.png)", ""]
-    feat = analyses.get("features", {})
-    if feat:
-        L += ["## Depth-token fidelity and codebook usage", "", "| camera | comparison | MSE | cosine |",
-              "|---|---|---|---|"]
-        for cam, e in feat.get("per_camera", {}).items():
-            for name, v in e.items():
-                if isinstance(v, dict):
-                    L.append(f"| {cam} | {name.replace('_', ' ')} | {v['mse']:.4g} | {v['cosine']:.4f} |")
-            if "code_agreement" in e:
-                L.append(f"| {cam} | same codeword, predicted vs real | – | {e['code_agreement']:.3f} |")
-        cb = feat.get("codebook")
-        if cb:
-            L += ["", f"Codebook of {cb['num_codes']} codes: real depth uses {cb['real_depth']['used_codes']} "
-                  f"(perplexity {cb['real_depth']['perplexity']:.1f}), predicted depth "
-                  f"{cb['predicted_depth']['used_codes']} (perplexity {cb['predicted_depth']['perplexity']:.1f})."]
-        L += ["", "![features](analysis/features/features.png)", ""]
-    noise = analyses.get("noise", {})
-    if noise:
-        sev = sorted({p["severity"] for pts in noise.values() for p in pts})
-        L += ["## Robustness to depth-sensor noise", "",
-              f"Tasks {', '.join(f'`{t}`' for t in cfg.tasks[: cfg.noise_tasks])}, {cfg.noise_trials} trials each; "
-              "RGB-only methods read no depth, so one evaluation holds at every severity.", "",
-              "| method | " + " | ".join(f"s = {s:g}" for s in sev) + " |", "|---|" + "---|" * len(sev)]
-        for name, pts in noise.items():
-            by = {p["severity"]: p for p in pts}
-            cells = []
-            for s in sev:
-                p = by.get(s) or (pts[0] if len(pts) == 1 else None)
-                cells.append("–" if p is None else
-                             rate_cell(Rate(int(p["successes"]), int(p["trials"]))))
-            L.append(f"| {name} | " + " | ".join(cells) + " |")
-        L += ["", "![noise](analysis/noise/noise.png)", ""]
+    an = out / "analysis"
+    L += _embed(an / "actions" / "action_error.md", out, "Action error from predicted vs real depth (paper Fig. 4)",
+                "Replaying held-out demonstrations: the distance between the action from DCM-predicted depth and "
+                "the action from real depth, per step.")
+    L += _embed(an / "features" / "features.md", out, "Depth-token fidelity and codebook usage")
+    L += _embed(an / "noise" / "noise.md", out, "Robustness to depth-sensor noise",
+                f"Tasks {', '.join(f'`{t}`' for t in cfg.tasks[: cfg.noise_tasks])}, {cfg.noise_trials} trials each.")
     probes = analyses.get("budget_probes") or []
     if probes:
         L += ["## Does the gap depend on the training budget?", "",
@@ -271,6 +237,17 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         L += ["## Rollouts", ""] + [f"- [{v.parent.parent.name}: {v.stem}]({v.relative_to(out).as_posix()})"
                                     for v in videos] + [""]
     return "\n".join(L)
+
+
+def _embed(path: Path, out: Path, title: str, intro: str = "") -> list[str]:
+    """An analysis's own Markdown under ``title`` (its first line, the file's title, dropped), with
+    its relative links re-rooted at ``out``; nothing when the analysis did not run."""
+    if not path.is_file():
+        return []
+    body = path.read_text().split("\n", 1)[-1].strip()
+    rel = path.parent.relative_to(out).as_posix()
+    body = re.sub(r"\]\((?!https?:|#|/)([^)]+)\)", lambda m: f"]({rel}/{m.group(1)})", body)
+    return [f"## {title}", "", *([intro, ""] if intro else []), body, ""]
 
 
 def publish(out_dir: str | Path, dest_md: str | Path, notes: str | Path | None = None) -> Path:
