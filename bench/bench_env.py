@@ -58,6 +58,30 @@ def run(env, steps: int) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
+def _alone(task: str, size: int, steps: int, out) -> None:  # noqa: ANN001 - an mp queue
+    import torch
+
+    torch.set_num_threads(1)
+    env = make(task, size)
+    out.put(steps / run(env, steps)[0])
+
+
+def independent(task: str, size: int, steps: int) -> float:
+    """Summed steps/s of two separate processes that each step their own env: what 2 cores give
+    with no communication at all."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_alone, args=(task, size, steps // 2, q)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    rates = [q.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return sum(rates)
+
+
 def main() -> int:
     import torch
 
@@ -85,15 +109,19 @@ def main() -> int:
         dt2, _ = run(penv, a.steps // 2)
         par[strings] = 2 * (a.steps // 2) / dt2
         penv.close()
+    ceiling = independent(a.task, a.size, a.steps)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
           f"{os.environ.get('MUJOCO_GL')}")
     print(f"task {a.task}, cameras front+wrist, RGB+depth {a.size}x{a.size}, expert acting")
     print(f"load average before: {load:.1f} (other processes share these cores)")
     print(f"one process:          {single:7.1f} env steps/s (per CPU-second: {single_cpu:.1f})")
     print(f"one process, no render: {physics_only:5.1f} env steps/s")
-    print(f"ParallelEnv 2 workers: {par[True]:7.1f} env steps/s ({par[True] / single:.2f}x one process)")
-    print(f"  without the strings: {par[False]:7.1f} env steps/s ({par[False] / single:.2f}x one process; "
-          "as `di2 collect` runs it)")
+    print(f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')} (llvmpipe rasteriser threads)")
+    for strings, label in ((True, "ParallelEnv 2 workers"), (False, "  without the strings")):
+        note = "; as `di2 collect` runs it" if not strings else ""
+        print(f"{label:22s} {par[strings]:7.1f} env steps/s ({par[strings] / single:.2f}x one process{note})")
+    print(f"2 independent processes: {ceiling:5.1f} env steps/s ({ceiling / single:.2f}x; no ParallelEnv: the "
+          "machine's ceiling)")
     return 0
 
 

@@ -6,9 +6,10 @@ import os
 
 # EGL renders headless with the machine's Mesa; must be set before mujoco is imported
 os.environ.setdefault("MUJOCO_GL", "egl")
-# Mesa's llvmpipe splits each frame over threads; at 128 px that costs more than it saves (measured
-# 138 -> 240 steps/s in one process) and oversubscribes the cores when envs run in parallel workers
-os.environ.setdefault("LP_NUM_THREADS", "1")
+# llvmpipe rasterises in the calling thread: its rasteriser threads cost more than they save at 128 px
+# (one process: 138 steps/s with Mesa's default, 200-240 with 1 thread, 260-300 with none) and
+# oversubscribe the cores when envs run in parallel workers
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
 from envs.experts import ExpertPolicy  # noqa: E402

@@ -49,6 +49,47 @@ def move_action(s: SceneState, target: np.ndarray, yaw: float, grip: float, spee
 
 OPEN, CLOSE = -1.0, 1.0
 
+# the palm box spans +-9 cm along the finger axis, just above the fingertips (envs/arm.py)
+_PALM_HALF = 0.09
+_CLEAR = 0.02  # below this the hand would touch a neighbour while descending
+
+
+def _footprint_distance(s: SceneState, name: str, pts: np.ndarray) -> float:
+    """Smallest horizontal distance from ``pts`` [N, 2] to the footprint of object ``name``."""
+    o = s.objects[name]
+    q = s.pos(name)[:2]
+    if o.kind in ("cabinet", "basket"):
+        c, sn = math.cos(s.yaw(name)), math.sin(s.yaw(name))
+        local = (pts - q) @ np.array([[c, -sn], [sn, c]])  # world -> body frame
+        if o.kind == "cabinet":
+            # an open drawer sticks out of the front (-x) by its opening
+            open_q = s.drawer(name)
+            half = np.array([CAB_HALF[0] + open_q / 2, CAB_HALF[1]])
+            local = local + np.array([open_q / 2, 0.0])
+        else:
+            half = np.full(2, o.extra["inner_half"] + 0.005)
+        out = np.maximum(np.abs(local) - half, 0.0)
+        inside = np.all(np.abs(local) < half, axis=1)
+        d = np.where(inside, -np.min(half - np.abs(local), axis=1), np.linalg.norm(out, axis=1))
+        return float(d.min())
+    return float((np.linalg.norm(pts - q, axis=1) - o.radius).min())
+
+
+def _grasp_yaw(s: SceneState, obj: str, yaw: float, alts: tuple[float, ...]) -> float:
+    """``yaw``, or when the hand would hit a neighbour (a basket wall, the cabinet) on the way down
+    there, whichever of ``yaw + alts`` (other grasp axes that close on the object) has most room."""
+
+    def clearance(a: float) -> float:
+        # hand y axis in the world for the fingers-down orientation at yaw a
+        axis = (_rz(a) @ _DOWN)[:2, 1]
+        pts = s.pos(obj)[:2] + np.linspace(-_PALM_HALF, _PALM_HALF, 9)[:, None] * axis
+        others = [n for n, o in s.objects.items() if n != obj and o.kind not in ("zone", "plate")]
+        return min((_footprint_distance(s, n, pts) for n in others), default=math.inf)
+
+    if clearance(yaw) >= _CLEAR:
+        return yaw
+    return max([yaw] + [_wrap(yaw + a, 2 * math.pi) for a in alts], key=clearance)
+
 
 class Skill:
     done = False
@@ -106,9 +147,11 @@ class PlaceSkill(Skill):
         if self.phase == "above":
             # close the fingers on flat faces: cube faces repeat every 90 deg, the bowl's octagon every 45
             if o.kind == "cube":
-                self.yaw = _wrap(s.yaw(self.st.obj), math.pi / 2)
+                self.yaw = _grasp_yaw(s, self.st.obj, _wrap(s.yaw(self.st.obj), math.pi / 2), (math.pi / 2,))
             elif o.kind == "bowl":
-                self.yaw = _wrap(s.yaw(self.st.obj), math.pi / 4)
+                self.yaw = _grasp_yaw(s, self.st.obj, _wrap(s.yaw(self.st.obj), math.pi / 4), (math.pi / 2,))
+            elif o.kind == "can":
+                self.yaw = _grasp_yaw(s, self.st.obj, 0.0, (math.pi / 2, math.pi / 4, -math.pi / 4))
             target = np.array([p[0], p[1], self._grasp_z(s) + 0.1])
             a = move_action(s, target, self.yaw, OPEN)
             if np.linalg.norm(target - ee) < 0.012 or self.timer > 60:

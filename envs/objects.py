@@ -69,7 +69,7 @@ def add_can(root: mjcf.RootElement, name: str, color: str) -> ObjectInfo:
     body = root.worldbody.add("body", name=name, pos=(0.5, 0, hh))
     body.add("freejoint", name=f"{name}_joint")
     body.add("geom", name=f"{name}_geom", type="cylinder", size=(r, hh), rgba=_color(color), mass=0.06,
-             friction=_GRIP_FRICTION, condim=4)
+             friction=_GRIP_FRICTION, condim=6)
     body.add("geom", type="cylinder", pos=(0, 0, hh), size=(r * 0.8, 0.002), rgba=COLORS["grey"], mass=0.001,
              contype=0, conaffinity=0)
     return ObjectInfo(name, "can", name, True, r + 0.006, hh, color, grasp_half_width=r, top=hh)

@@ -117,3 +117,26 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
     # noise-free collection stores no duplicate of the action
     assert keys.EXPERT_ACTION not in open_dataset(collect(CFG.replace(demos=1, size=16), tmp_path / "clean",
                                                           workers=1, progress=False)).data.keys()
+
+
+def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """All tasks of a round run in the same ParallelEnv (workers switch task envs between episodes),
+    and the stored arrays do not depend on how the episodes were spread over the workers."""
+    from envs import parallel
+
+    starts = []
+
+    class Counting(parallel.SleepyParallelEnv):
+        def __init__(self, *args, **kwargs):
+            starts.append(args[0])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(parallel, "SleepyParallelEnv", Counting)
+    cfg = CollectConfig(suite="goal", tasks=[TASK, "open_drawer", "close_drawer"], demos=1, seed=3, size=16)
+    two = collect(cfg, tmp_path / "two", workers=2, progress=False)
+    assert starts == [2]
+    ds = open_dataset(two, verify="full")
+    assert [e["task_index"] for e in ds.manifest["episodes"]] == [0, 1, 2]
+    assert ds.task_names == [f"goal/{t}" for t in cfg.tasks]
+    one = collect(cfg, tmp_path / "one", workers=1, progress=False)
+    assert _checksums(one) == _checksums(two)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -173,6 +175,37 @@ def test_parallel_env_and_collector():
     finally:
         if not penv.is_closed:
             penv.close()
+
+
+def test_sleepy_parallel_env_equals_serial_env():
+    """The blocking wait must never hand back a step before both workers wrote it."""
+    from torchrl.envs import SerialEnv
+
+    from envs.parallel import SleepyParallelEnv
+
+    def rollout(env):
+        env.set_seed(3)
+        td = env.reset()
+        frames = []
+        for _ in range(12):
+            td["action"] = td["expert_action"]
+            out, td = env.step_and_maybe_reset(td)
+            frames.append(out["next"].select(keys.rgb("front"), keys.PROPRIO).clone())
+        env.close()
+        return torch.stack(frames)
+
+    fns = [functools.partial(_small_without_strings, seed) for seed in (0, 1)]
+    par = rollout(SleepyParallelEnv(2, fns, mp_start_method="spawn"))
+    ser = rollout(SerialEnv(2, fns))
+    assert (par == ser).all()
+    assert not torch.equal(par[:, 0][keys.rgb("front")], par[:, 1][keys.rgb("front")])
+
+
+def _small_without_strings(seed: int):
+    from envs.parallel import without_strings
+
+    return without_strings(envs.make_env("goal/red_cube_on_plate", envs.EnvConfig(height=16, width=16),
+                                         init_seeds=[seed], expert=True))
 
 
 def test_expert_policy_noise_keeps_gripper():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 import envs
@@ -23,6 +25,38 @@ def test_expert_solves(name):
             break
     assert td[keys.SUCCESS].item(), f"{name}: expert failed on {t.eval_seeds[0]}"
     assert not td[keys.DIVERGED].item()
+
+
+# initial states the expert used to fail on: a can left precessing on its rim (no rolling friction),
+# and a grasp axis that drove the hand into a basket wall, the cabinet or its open drawer
+HARD = [("goal/push_can_to_mark", 1000026012), ("base/small_red_cube_in_basket", 1000047019),
+        ("base/orange_cube_in_brown_drawer", 1000051005), ("base/open_brown_drawer_put_green_cube_in", 1000058008),
+        ("object/white_can_in_basket", 1000014001)]
+
+
+@pytest.mark.parametrize(("name", "seed"), HARD)
+def test_expert_solves_hard_layouts(name, seed):
+    env = envs.make_env(name, envs.EnvConfig(render=False), init_seeds=[seed], expert=True)
+    env.reset()
+    ok, steps, diverged = env.expert_episode()
+    assert ok and not diverged, f"{name}: expert failed on {seed} after {steps} steps"
+
+
+def test_grasp_axis_turns_away_from_an_obstacle():
+    from envs.experts import _grasp_yaw
+
+    env = envs.make_env("base/small_red_cube_in_basket", envs.EnvConfig(render=False), init_seeds=[1000047019],
+                        expert=True)
+    env.reset()
+    s = env.state
+    face = _wrap_quarter(s.yaw("small_red_cube"))
+    turned = _grasp_yaw(s, "small_red_cube", face, (math.pi / 2,))
+    # the cube sits beside the basket wall: the default axis is blocked, the other is clear
+    assert abs(abs(turned - face) - math.pi / 2) < 1e-6, (face, turned)
+
+
+def _wrap_quarter(a: float) -> float:
+    return (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
 
 def test_fast_expert_path_equals_step_path():

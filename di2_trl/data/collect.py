@@ -163,28 +163,33 @@ def _collect(
     make = env_fn or envs.make_env
     total = len(tasks) * cfg.demos
     with tqdm(total=total, desc="collect", unit="ep", disable=not progress) as bar:
-        for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
-            cap = cfg.demos * cfg.max_attempts_factor + 10
-            while True:
+        # rounds: every task's missing attempts go to one set of workers, until each task has its demos
+        while True:
+            plan: list[tuple[int, int]] = []  # (task index, attempt)
+            have = 0
+            for ti, task in enumerate(tasks):
                 done = _done_attempts(chunks, ti)
                 kept, _, first_missing = _selection(done, cfg.demos, cfg.keep_failed)
-                bar.n = sum(min(cfg.demos, len(_selection(_done_attempts(chunks, j), cfg.demos,
-                                                           cfg.keep_failed)[0])) for j in range(ti + 1))
-                bar.refresh()
+                have += min(cfg.demos, len(kept))
                 if len(kept) >= cfg.demos:
-                    break
+                    continue
                 ok = sum(bool(d["success"]) for d in done.values())
                 rate = 1.0 if cfg.keep_failed or not done else max(ok / len(done), 0.2)
-                # idle workers cost the same wall time as busy ones: give each an attempt
-                count = max(workers, math.ceil((cfg.demos - len(kept)) / rate * 1.1))
+                count = math.ceil((cfg.demos - len(kept)) / rate * 1.1)
                 attempts = [k for k in range(first_missing, first_missing + 10 * count + len(done) + 1)
                             if k not in done][:count]
+                cap = cfg.demos * cfg.max_attempts_factor + 10
                 if attempts[-1] >= cap:
                     raise ValueError(
                         f"{task}: only {len(kept)} of {cfg.demos} demonstrations succeeded in {len(done)} attempts; "
                         "the scripted expert fails too often (check the task or use --keep-failed)"
                     )
-                _run_attempts(make, task, spec, ti, env_cfg, cfg, attempts, chunks, workers)
+                plan += [(ti, k) for k in attempts]
+            bar.n = have
+            bar.refresh()
+            if not plan:
+                break
+            _run_attempts(make, tasks, specs, env_cfg, cfg, plan, chunks, workers, bar)
     # every task complete: assemble in task order, attempts ascending
     paths, table = [], []
     for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
@@ -226,27 +231,34 @@ def _plain(v: Any) -> Any:
 
 def _run_attempts(
     make: Callable[..., Any],
-    task: str,
-    spec: Any,
-    task_index: int,
+    tasks: Sequence[str],
+    specs: Sequence[Any],
     env_cfg: Any,
     cfg: CollectConfig,
-    attempts: list[int],
+    plan: Sequence[tuple[int, int]],
     chunks: Path,
     workers: int,
+    bar: Any,
 ) -> None:
-    """Roll out ``attempts`` of one task in ``min(workers, len(attempts))`` ParallelEnv workers,
-    writing each finished episode as a chunk as soon as it ends."""
+    """Roll out the ``(task index, attempt)`` episodes of ``plan`` in ``min(workers, len(plan))``
+    ParallelEnv workers (each runs a contiguous share, switching task envs as it goes), writing each
+    finished episode as a chunk as soon as it ends."""
     from torchrl.envs.utils import step_mdp
 
     import envs
     from envs.parallel import SleepyParallelEnv
+    from envs.queue import EpisodeQueueEnv
 
-    w = max(1, min(workers, len(attempts)))
-    seeds = {k: episode_seed(cfg.seed, task, k, spec.eval_seeds) for k in attempts}
-    queues = [attempts[i::w] for i in range(w)]
-    fns = [functools.partial(_without_strings, make, task, env_cfg, init_seeds=[seeds[k] for k in q], expert=True)
-           for q in queues]
+    seeds = {(ti, k): episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan}
+    w = max(1, min(workers, len(plan)))
+    base, extra = divmod(len(plan), w)
+    queues, start = [], 0
+    for i in range(w):
+        queues.append(list(plan[start:start + base + (i < extra)]))
+        start += base + (i < extra)
+    factory = functools.partial(_expert_env, make, env_cfg)
+    fns = [functools.partial(EpisodeQueueEnv, [(tasks[ti], seeds[ti, k]) for ti, k in q], factory, strings=False,
+                             threads=1) for q in queues]
     penv = SleepyParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
     policy = envs.ExpertPolicy(noise_std=0.0)
     try:
@@ -267,17 +279,18 @@ def _run_attempts(
             for i in range(w):
                 if cur[i] >= len(queues[i]):
                     continue  # finished its queue: stepped along with the others, not recorded
-                bufs[i].append(td[i].exclude(keys.INSTRUCTION, keys.TASK_NAME, ("next", keys.INSTRUCTION),
-                                              ("next", keys.TASK_NAME)).clone())
+                bufs[i].append(td[i].clone())
                 if bool(done[i]):
-                    k = queues[i][cur[i]]
-                    _write_episode(chunks, task_index, k, seeds[k], bufs[i], env_cfg.cameras, cfg.keep_failed)
+                    ti, k = queues[i][cur[i]]
+                    ok = _write_episode(chunks, ti, k, seeds[ti, k], bufs[i], env_cfg.cameras, cfg.keep_failed)
+                    if (ok or cfg.keep_failed) and bar.n < bar.total:
+                        bar.update(1)
                     bufs[i] = []
                     cur[i] += 1
                     if cur[i] < len(queues[i]):
                         gens[i] = _noise_gen(seeds[queues[i][cur[i]]])
             td = step_mdp(td)
-            # reset only the workers with attempts left: their init-seed queues hold exactly those
+            # reset only the workers with attempts left: their queues hold exactly those
             need = torch.tensor([bool(done[i]) and cur[i] < len(queues[i]) for i in range(w)])
             if need.any():
                 td.set("_reset", need.unsqueeze(-1))
@@ -286,13 +299,13 @@ def _run_attempts(
         penv.close()
 
 
-def _without_strings(make: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-    """A worker env without its string observations: the dataset stores none per step, and
-    ParallelEnv would otherwise pickle them through a pipe every step (1.32x → 1.53x one process
-    with 2 workers, docs/BENCHMARKS.md)."""
+def _expert_env(make: Callable[..., Any], env_cfg: Any, task: str, init_seeds: Sequence[int]) -> Any:
+    """A worker's env of one task, expert on, without its string observations: the dataset stores
+    none per step, and ParallelEnv would otherwise pickle them through a pipe every step (1.32x →
+    1.53x one process with 2 workers, docs/BENCHMARKS.md)."""
     from envs.parallel import without_strings
 
-    return without_strings(make(*args, **kwargs))
+    return without_strings(make(task, env_cfg, init_seeds=list(init_seeds), expert=True))
 
 
 def _noise_gen(seed: int) -> torch.Generator:
@@ -302,7 +315,7 @@ def _noise_gen(seed: int) -> torch.Generator:
 def _write_episode(
     chunks: Path, task_index: int, attempt: int, seed: int, steps: list[TensorDictBase], cams: Sequence[str],
     keep_failed: bool,
-) -> None:
+) -> bool:
     ro = torch.stack(steps)
     got = int(ro.get(keys.INIT_SEED)[0])
     if got != seed:
@@ -320,9 +333,10 @@ def _write_episode(
     }
     path = chunks / chunk_name(task_index, attempt)
     if path.exists():  # written by an earlier run: results are identical by construction
-        return
+        return success
     if success or keep_failed:
         s, f = episode_to_steps(ro, cams, task_index=task_index)
         write_chunk(path, info, s, f)
     else:
         write_chunk(path, info, None, None)
+    return success

@@ -16,7 +16,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import NonTensor, Unbounded
 from torchrl.envs import (
     Compose,
     EnvBase,
@@ -30,6 +29,7 @@ from torchrl.envs.utils import ExplorationType
 
 from di2_trl import keys
 from envs.parallel import SleepyParallelEnv
+from envs.queue import EpisodeQueueEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -85,76 +85,18 @@ def make_task_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int],
     return env
 
 
-class TaskQueueEnv(EnvBase):
-    """Runs a queue of ``(task, init_seed)`` episodes, one per reset, switching task envs as the queue
-    moves on — so that one set of worker processes serves a whole multi-task evaluation.
-
-    After the queue, the last episode is repeated (the collector discards those). Specs are the
-    task-independent ones (depth bounds and instruction examples vary per task, shapes do not).
-    """
+class TaskQueueEnv(EpisodeQueueEnv):
+    """An :class:`~envs.queue.EpisodeQueueEnv` of task envs as the policy sees them (:func:`make_task_env`)."""
 
     def __init__(self, queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str,
                  depth_noise: float = 0.0, noise_seed: int = 0, threads: int | None = None) -> None:
-        super().__init__(device="cpu", batch_size=torch.Size([]))
-        if not queue:
-            raise ValueError("TaskQueueEnv needs at least one (task, init_seed)")
-        if threads is not None:  # in a worker process: several of them share the machine's cores
-            torch.set_num_threads(threads)
-        self._queue = [(str(t), int(s)) for t, s in queue]
-        self._pos = -1
-        self._args = (env_cfg, modality, depth_noise, noise_seed)
-        self._task: str | None = None
-        self._env: EnvBase | None = None
-        self._make_specs(self._open(self._queue[0][0], 0))
+        factory = functools.partial(_task_env, env_cfg, modality, depth_noise, noise_seed)
+        super().__init__(queue, factory, threads=threads)
 
-    def _open(self, task: str, pos: int) -> EnvBase:
-        """The env of ``task`` whose own init-seed queue is this task's remaining episodes from ``pos``."""
-        if self._task != task or self._env is None:
-            if self._env is not None:
-                self._env.close()
-            env_cfg, modality, depth_noise, noise_seed = self._args
-            seeds = [s for t, s in self._queue[pos:] if t == task]
-            self._env = make_task_env(task, env_cfg, seeds, modality, depth_noise, noise_seed)
-            self._task = task
-        return self._env
 
-    def _make_specs(self, env: EnvBase) -> None:
-        obs = env.observation_spec.clone()
-        for k in list(obs.keys(True, True)):
-            if isinstance(k, tuple) and k[0] == keys.DEPTH:
-                old = obs[k]
-                obs[k] = Unbounded(old.shape, dtype=old.dtype)
-        for k in (keys.INSTRUCTION, keys.TASK_NAME):
-            obs[k] = NonTensor(shape=(), example_data="")
-        self.observation_spec = obs
-        self.action_spec = env.action_spec.clone()
-        self.reward_spec = env.reward_spec.clone()
-        self.done_spec = env.done_spec.clone()
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        if self._pos + 1 < len(self._queue):
-            self._pos += 1
-        else:
-            self._task = None  # a repeat of the last episode: a fresh env with that one initial state
-        task, seed = self._queue[self._pos]
-        td = self._open(task, self._pos).reset()
-        got = int(td.get(keys.INIT_SEED))
-        if got != seed:  # the task env's queue and ours went out of step: never mislabel an episode
-            raise RuntimeError(f"{task}: expected initial state {seed}, the env reset to {got}")
-        return td
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        assert self._env is not None
-        return self._env._step(tensordict)
-
-    def _set_seed(self, seed: int | None) -> None:  # the queue fixes every initial state
-        return None
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if self._env is not None:
-            self._env.close()
-            self._env = None
-        super().close(raise_if_closed=raise_if_closed)
+def _task_env(env_cfg: dict[str, Any], modality: str, depth_noise: float, noise_seed: int, task: str,
+              init_seeds: Sequence[int]) -> EnvBase:
+    return make_task_env(task, env_cfg, init_seeds, modality, depth_noise, noise_seed)
 
 
 def make_queue_env(queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str, depth_noise: float,

@@ -1,0 +1,93 @@
+"""An env that runs a queue of ``(task, initial state)`` episodes, one per reset, switching task envs
+as the queue moves on — so that one set of worker processes serves many tasks (evaluation over a
+suite, demonstration collection) instead of a ``ParallelEnv`` per task."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from di2_trl import keys
+
+# (task, the initial states it will be reset to, in order) -> that task's env
+TaskEnvFactory = Callable[[str, Sequence[int]], EnvBase]
+
+
+class EpisodeQueueEnv(EnvBase):
+    """Runs ``queue`` through task envs made by ``factory``; after the queue, the last episode is
+    repeated (a collector or the caller discards those). Specs are the task-independent ones: depth
+    bounds and strings vary per task, shapes do not. ``strings=False`` for task envs that output no
+    instruction / task name (see :func:`envs.parallel.without_strings`)."""
+
+    def __init__(self, queue: Sequence[tuple[str, int]], factory: TaskEnvFactory, *, strings: bool = True,
+                 threads: int | None = None) -> None:
+        super().__init__(device="cpu", batch_size=torch.Size([]))
+        if not queue:
+            raise ValueError(f"{type(self).__name__} needs at least one (task, init_seed)")
+        if threads is not None:  # in a worker process: several of them share the machine's cores
+            torch.set_num_threads(threads)
+        self._queue = [(str(t), int(s)) for t, s in queue]
+        self._factory = factory
+        self._strings = strings
+        self._pos = -1
+        self._task: str | None = None
+        self._env: EnvBase | None = None
+        self._make_specs(self._open(self._queue[0][0], 0))
+
+    @property
+    def position(self) -> int:
+        """Index in the queue of the current episode (-1 before the first reset)."""
+        return self._pos
+
+    def _open(self, task: str, pos: int) -> EnvBase:
+        """The env of ``task`` whose own init-seed queue is this task's remaining episodes from ``pos``."""
+        if self._task != task or self._env is None:
+            if self._env is not None:
+                self._env.close()
+            self._env = self._factory(task, [s for t, s in self._queue[pos:] if t == task])
+            self._task = task
+        return self._env
+
+    def _make_specs(self, env: EnvBase) -> None:
+        obs = env.observation_spec.clone()
+        for k in list(obs.keys(True, True)):
+            if isinstance(k, tuple) and k[0] == keys.DEPTH:
+                old = obs[k]
+                obs[k] = Unbounded(old.shape, dtype=old.dtype)
+        if self._strings:
+            for k in (keys.INSTRUCTION, keys.TASK_NAME):
+                obs[k] = NonTensor(shape=(), example_data="")
+        self.observation_spec = obs
+        self.action_spec = env.action_spec.clone()
+        self.reward_spec = env.reward_spec.clone()
+        self.done_spec = env.done_spec.clone()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        if self._pos + 1 < len(self._queue):
+            self._pos += 1
+        else:
+            self._task = None  # a repeat of the last episode: a fresh env with that one initial state
+        task, seed = self._queue[self._pos]
+        td = self._open(task, self._pos).reset()
+        got = int(td.get(keys.INIT_SEED))
+        if got != seed:  # the task env's queue and ours went out of step: never mislabel an episode
+            raise RuntimeError(f"{task}: expected initial state {seed}, the env reset to {got}")
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        assert self._env is not None
+        return self._env._step(tensordict)
+
+    def _set_seed(self, seed: int | None) -> None:  # the queue fixes every initial state
+        return None
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+        super().close(raise_if_closed=raise_if_closed)
