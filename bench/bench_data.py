@@ -1,7 +1,9 @@
 """Data-layer benchmark: collection frames/s (2 workers), stored bytes per frame, and window sampling
 rate from the replay buffer with and without the frozen-feature cache.
 
-    python bench/bench_data.py [--size 128] [--demos 4] [--task goal/red_cube_on_plate] [--dataset DIR]
+    python bench/bench_data.py [--size 128] [--demos 4] [--task goal/red_cube_on_plate ...] [--dataset DIR]
+
+Several ``--task`` run in one collection (one set of workers for all of them, as `di2 collect` does).
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--demos", type=int, default=4)
-    ap.add_argument("--task", default="goal/red_cube_on_plate")
+    ap.add_argument("--task", nargs="+", default=["goal/red_cube_on_plate"], help="suite/task ...")
     ap.add_argument("--dataset", default=None, help="reuse an existing dataset (skips the collection timing)")
     ap.add_argument("--seconds", type=float, default=5.0)
     args = ap.parse_args()
@@ -79,15 +81,15 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}")
     if args.dataset is None:
-        suite, task = args.task.split("/", 1)
-        cfg = CollectConfig(suite=suite, tasks=[task], demos=args.demos, size=args.size, seed=0)
+        cfg = CollectConfig(suite=args.task[0].split("/", 1)[0], tasks=args.task, demos=args.demos, size=args.size,
+                            seed=0)
         t0 = time.perf_counter()
         print(f"load average before collection: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
         root = collect(cfg, tmp / "ds", workers=2, progress=False)
         dt = time.perf_counter() - t0
         n = open_dataset(root).num_steps
-        print(f"collection: {n} frames in {dt:.1f} s with 2 workers = {n / dt:.1f} frames/s "
-              f"({args.size}x{args.size}, 2 cameras, incl. worker start-up)")
+        print(f"collection: {n} frames of {len(args.task)} task(s) in {dt:.1f} s with 2 workers = {n / dt:.1f} "
+              f"frames/s ({args.size}x{args.size}, 2 cameras, incl. worker start-up)")
     else:
         root = Path(args.dataset)
     ds = open_dataset(root)

@@ -68,6 +68,8 @@ def add_can(root: mjcf.RootElement, name: str, color: str) -> ObjectInfo:
     r, hh = 0.024, 0.04
     body = root.worldbody.add("body", name=name, pos=(0.5, 0, hh))
     body.add("freejoint", name=f"{name}_joint")
+    # condim 6 adds rolling friction: without it a pushed can that tips onto its rim precesses there
+    # for ever, too fast for any "released" predicate
     body.add("geom", name=f"{name}_geom", type="cylinder", size=(r, hh), rgba=_color(color), mass=0.06,
              friction=_GRIP_FRICTION, condim=6)
     body.add("geom", type="cylinder", pos=(0, 0, hh), size=(r * 0.8, 0.002), rgba=COLORS["grey"], mass=0.001,

@@ -18,6 +18,18 @@ from di2_trl import keys
 TaskEnvFactory = Callable[[str, Sequence[int]], EnvBase]
 
 
+def split_queue(items: Sequence[Any], workers: int) -> list[list[Any]]:
+    """Contiguous, balanced shares, so that each worker switches task envs as rarely as possible."""
+    workers = max(1, min(workers, len(items)))
+    base, extra = divmod(len(items), workers)
+    out, start = [], 0
+    for w in range(workers):
+        n = base + (w < extra)
+        out.append(list(items[start:start + n]))
+        start += n
+    return out
+
+
 class EpisodeQueueEnv(EnvBase):
     """Runs ``queue`` through task envs made by ``factory``; after the queue, the last episode is
     repeated (a collector or the caller discards those). Specs are the task-independent ones: depth

@@ -247,15 +247,11 @@ def _run_attempts(
 
     import envs
     from envs.parallel import SleepyParallelEnv
-    from envs.queue import EpisodeQueueEnv
+    from envs.queue import EpisodeQueueEnv, split_queue
 
     seeds = {(ti, k): episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan}
-    w = max(1, min(workers, len(plan)))
-    base, extra = divmod(len(plan), w)
-    queues, start = [], 0
-    for i in range(w):
-        queues.append(list(plan[start:start + base + (i < extra)]))
-        start += base + (i < extra)
+    queues = split_queue(list(plan), workers)
+    w = len(queues)
     factory = functools.partial(_expert_env, make, env_cfg)
     fns = [functools.partial(EpisodeQueueEnv, [(tasks[ti], seeds[ti, k]) for ti, k in q], factory, strings=False,
                              threads=1) for q in queues]

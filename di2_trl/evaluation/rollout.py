@@ -29,7 +29,7 @@ from torchrl.envs.utils import ExplorationType
 
 from di2_trl import keys
 from envs.parallel import SleepyParallelEnv
-from envs.queue import EpisodeQueueEnv
+from envs.queue import EpisodeQueueEnv, split_queue
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -104,18 +104,6 @@ def make_queue_env(queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], mo
     """A :class:`TaskQueueEnv` with the policy's history primer, for collectors that build envs in workers."""
     env = TaskQueueEnv(queue, env_cfg, modality, depth_noise, noise_seed, threads=1)
     return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer(primer_spec, default_value=0.0)))
-
-
-def split_queue(items: Sequence[tuple[str, int]], workers: int) -> list[list[tuple[str, int]]]:
-    """Contiguous, balanced shares, so that each worker switches task envs as rarely as possible."""
-    workers = max(1, min(workers, len(items)))
-    base, extra = divmod(len(items), workers)
-    out, start = [], 0
-    for w in range(workers):
-        n = base + (w < extra)
-        out.append(list(items[start:start + n]))
-        start += n
-    return out
 
 
 def collect_episodes(

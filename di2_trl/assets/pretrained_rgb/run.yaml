@@ -1,7 +1,7 @@
 stage: pretrain
 variant: rgb
 datasets:
-- runs/ship/base20
+- runs/ship3/base20
 window:
   window: 12
   stride: 6
@@ -16,6 +16,7 @@ window:
   depth_noise: 0.0
   instruction: true
   rgb_float: true
+  depth: true
   prefetch: 0
 model:
   cameras:
@@ -121,4 +122,4 @@ init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: runs/ship/pretrain
+out_dir: runs/ship3/pretrain
