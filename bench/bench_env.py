@@ -1,7 +1,11 @@
 """Env speed: steps/s of one process (both cameras, RGB + depth at 128x128, expert acting) and
 ParallelEnv scaling with 2 workers.
 
-    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 400] [--size 128]
+    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 400] [--size 128] [--envs-per-worker 4]
+
+``--envs-per-worker K`` also runs each worker as a ``SerialEnv`` of K envs (ParallelEnv of 2 workers,
+batch [2, K]), against one process stepping a ``SerialEnv`` of K envs: one message then carries K
+env steps, so the parent's share of each step shrinks.
 """
 
 from __future__ import annotations
@@ -39,6 +43,18 @@ class _Factory:
         from envs.parallel import without_strings
 
         return without_strings(env)
+
+
+class _SerialFactory:
+    """A worker holding ``k`` envs (a ``SerialEnv``), without their strings."""
+
+    def __init__(self, k: int, task: str, size: int) -> None:
+        self.k, self.inner = k, _Factory(task, size, strings=False)
+
+    def __call__(self):
+        from torchrl.envs import SerialEnv
+
+        return SerialEnv(self.k, self.inner)
 
 
 def run(env, steps: int) -> tuple[float, float]:
@@ -93,6 +109,7 @@ def main() -> int:
     p.add_argument("--task", default="goal/red_cube_on_plate")
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--size", type=int, default=128)
+    p.add_argument("--envs-per-worker", type=int, default=4, help="K for the SerialEnv-per-worker rows; 0: skip")
     a = p.parse_args()
 
     env = make(a.task, a.size)
@@ -109,6 +126,16 @@ def main() -> int:
         dt2, _ = run(penv, a.steps // 2)
         par[strings] = 2 * (a.steps // 2) / dt2
         penv.close()
+    k = a.envs_per_worker
+    if k > 0:
+        ser = _SerialFactory(k, a.task, a.size)()
+        ser_rate = k * (a.steps // k) / run(ser, a.steps // k)[0]
+        ser.close()
+        penv = SleepyParallelEnv(2, _SerialFactory(k, a.task, a.size), mp_start_method="spawn")
+        penv.set_seed(0)
+        n = a.steps // (2 * k)
+        par_k = 2 * k * n / run(penv, n)[0]
+        penv.close()
     ceiling = independent(a.task, a.size, a.steps)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
           f"{os.environ.get('MUJOCO_GL')}")
@@ -120,6 +147,10 @@ def main() -> int:
     for strings, label in ((True, "ParallelEnv 2 workers"), (False, "  without the strings")):
         note = "; as `di2 collect` runs it" if not strings else ""
         print(f"{label:22s} {par[strings]:7.1f} env steps/s ({par[strings] / single:.2f}x one process{note})")
+    if k > 0:
+        print(f"one process, SerialEnv of {k}: {ser_rate:5.1f} env steps/s")
+        print(f"ParallelEnv 2 workers x SerialEnv of {k}, no strings: {par_k:5.1f} env steps/s "
+              f"({par_k / single:.2f}x one process, {par_k / ser_rate:.2f}x one process with the same {k} envs)")
     print(f"2 independent processes: {ceiling:5.1f} env steps/s ({ceiling / single:.2f}x; no ParallelEnv: the "
           "machine's ceiling)")
     return 0
