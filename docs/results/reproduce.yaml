@@ -1,5 +1,5 @@
 scale: small
-out_dir: runs/reproduce
+out_dir: runs/reproduce3
 tasks:
 - object/red_can_in_basket
 - spatial/bowl_behind_plate
