@@ -1,7 +1,9 @@
-"""Data-layer benchmark: collection frames/s (2 workers), stored bytes per frame, and window sampling
-rate from the replay buffer with and without the frozen-feature cache.
+"""Data-layer benchmark: collection frames/s (2 workers of ``--envs-per-worker`` envs each), stored
+bytes per frame, and window sampling rate from the replay buffer with and without the frozen-feature
+cache.
 
     python bench/bench_data.py [--size 128] [--demos 4] [--task goal/red_cube_on_plate ...] [--dataset DIR]
+                               [--envs-per-worker 1 4 1 4]
 
 Several ``--task`` run in one collection (one set of workers for all of them, as `di2 collect` does).
 """
@@ -75,6 +77,8 @@ def main() -> None:
     ap.add_argument("--task", nargs="+", default=["goal/red_cube_on_plate"], help="suite/task ...")
     ap.add_argument("--dataset", default=None, help="reuse an existing dataset (skips the collection timing)")
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[4],
+                    help="one collection per value, in turn (e.g. 1 4 1 4 to compare them in one run)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp(prefix="bench_data_"))
@@ -83,13 +87,14 @@ def main() -> None:
     if args.dataset is None:
         cfg = CollectConfig(suite=args.task[0].split("/", 1)[0], tasks=args.task, demos=args.demos, size=args.size,
                             seed=0)
-        t0 = time.perf_counter()
         print(f"load average before collection: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-        root = collect(cfg, tmp / "ds", workers=2, progress=False)
-        dt = time.perf_counter() - t0
-        n = open_dataset(root).num_steps
-        print(f"collection: {n} frames of {len(args.task)} task(s) in {dt:.1f} s with 2 workers = {n / dt:.1f} "
-              f"frames/s ({args.size}x{args.size}, 2 cameras, incl. worker start-up)")
+        for i, k in enumerate(args.envs_per_worker):
+            t0 = time.perf_counter()
+            root = collect(cfg, tmp / f"ds{i}", workers=2, envs_per_worker=k, progress=False)
+            dt = time.perf_counter() - t0
+            n = open_dataset(root).num_steps
+            print(f"collection: {n} frames of {len(args.task)} task(s) in {dt:.1f} s with 2 workers x {k} envs = "
+                  f"{n / dt:.1f} frames/s ({args.size}x{args.size}, 2 cameras, incl. worker start-up)")
     else:
         root = Path(args.dataset)
     ds = open_dataset(root)

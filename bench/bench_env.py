@@ -1,11 +1,17 @@
 """Env speed: steps/s of one process (both cameras, RGB + depth at 128x128, expert acting) and
 ParallelEnv scaling with 2 workers.
 
-    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 400] [--size 128] [--envs-per-worker 4]
+    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 320] [--rounds 5] [--size 128]
+                              [--envs-per-worker 4]
 
-``--envs-per-worker K`` also runs each worker as a ``SerialEnv`` of K envs (ParallelEnv of 2 workers,
-batch [2, K]), against one process stepping a ``SerialEnv`` of K envs: one message then carries K
-env steps, so the parent's share of each step shrinks.
+Every configuration is built first; then ``--rounds`` rounds each run ``--steps`` env steps of every
+configuration in turn, and each ratio is taken against "one process" in the same round (this
+machine's speed drifts by tens of percent from minute to minute; a round takes seconds). Printed:
+median steps/s and the median [min-max] of the per-round ratios.
+
+``--envs-per-worker K`` adds one process stepping ``K`` envs (``envs.VectorEnv``; TorchRL's
+``SerialEnv`` for comparison) and 2 ParallelEnv workers each holding such a batch (ParallelEnv batch
+``[2, K]``): one message then carries K env steps, so the parent's share of each step shrinks.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -20,15 +27,16 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def make(task: str, size: int, render: bool = True):
+def make(task: str, size: int, render: bool = True, strings: bool = True):
     import envs
 
-    return envs.make_env(task, envs.EnvConfig(height=size, width=size, render=render), expert=True)
+    return envs.make_env(task, envs.EnvConfig(height=size, width=size, render=render), expert=True,
+                         strings=strings)
 
 
 class _Factory:
     """Picklable env constructor for spawned ParallelEnv workers; ``strings=False`` drops the
-    instruction / task-name strings from the worker's output, as data collection does."""
+    instruction / task-name strings from the env's output, as data collection does."""
 
     def __init__(self, task: str, size: int, strings: bool = True) -> None:
         self.task, self.size, self.strings = task, size, strings
@@ -37,24 +45,22 @@ class _Factory:
         import torch
 
         torch.set_num_threads(1)
-        env = make(self.task, self.size)
-        if self.strings:
-            return env
-        from envs.parallel import without_strings
-
-        return without_strings(env)
+        return make(self.task, self.size, strings=self.strings)
 
 
-class _SerialFactory:
-    """A worker holding ``k`` envs (a ``SerialEnv``), without their strings."""
+class _BatchFactory:
+    """``k`` envs without their strings, as one env of batch ``[k]``: an ``envs.VectorEnv``, or
+    TorchRL's ``SerialEnv`` with ``serial=True``."""
 
-    def __init__(self, k: int, task: str, size: int) -> None:
-        self.k, self.inner = k, _Factory(task, size, strings=False)
+    def __init__(self, k: int, task: str, size: int, serial: bool = False) -> None:
+        self.k, self.serial, self.inner = k, serial, _Factory(task, size, strings=False)
 
     def __call__(self):
         from torchrl.envs import SerialEnv
 
-        return SerialEnv(self.k, self.inner)
+        from envs.vector import VectorEnv
+
+        return SerialEnv(self.k, self.inner) if self.serial else VectorEnv([self.inner] * self.k)
 
 
 def run(env, steps: int) -> tuple[float, float]:
@@ -98,6 +104,11 @@ def independent(task: str, size: int, steps: int) -> float:
     return sum(rates)
 
 
+def _rate(env, env_steps: int, width: int) -> float:
+    steps = max(1, env_steps // width)
+    return width * steps / run(env, steps)[0]
+
+
 def main() -> int:
     import torch
 
@@ -107,51 +118,68 @@ def main() -> int:
     load = os.getloadavg()[0]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="goal/red_cube_on_plate")
-    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--steps", type=int, default=320, help="env steps per configuration per round")
+    p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--size", type=int, default=128)
-    p.add_argument("--envs-per-worker", type=int, default=4, help="K for the SerialEnv-per-worker rows; 0: skip")
+    p.add_argument("--envs-per-worker", type=int, default=4, help="K for the batched rows; 0: skip")
     a = p.parse_args()
+    task, size, k = a.task, a.size, a.envs_per_worker
 
-    env = make(a.task, a.size)
-    dt, cpu = run(env, a.steps)
-    single, single_cpu = a.steps / dt, a.steps / cpu
-    env.close()
-    phys = make(a.task, a.size, render=False)
+    def par(fn, **kw):  # noqa: ANN001, ANN003, ANN202
+        env = SleepyParallelEnv(2, fn, mp_start_method="spawn", **kw)
+        env.set_seed(0)
+        return env
+
+    quiet = _Factory(task, size, strings=False)
+    # label -> (env, env steps per call); ParallelEnv workers run under SCHED_BATCH unless said otherwise
+    configs = {
+        "one process": (make(task, size), 1),
+        "one process, no strings": (make(task, size, strings=False), 1),
+        "ParallelEnv 2 workers": (par(_Factory(task, size)), 2),
+        "ParallelEnv 2 workers, no strings": (par(quiet), 2),
+        "  the same, workers not SCHED_BATCH": (par(quiet, batch_workers=False), 2),
+        "  the same, workers pinned": (par(quiet, pin_workers=True), 2),
+    }
+    if k > 0:
+        vec, ser = _BatchFactory(k, task, size), _BatchFactory(k, task, size, serial=True)
+        configs |= {
+            f"one process, VectorEnv of {k}": (vec(), k),
+            f"one process, SerialEnv of {k}": (ser(), k),
+            f"ParallelEnv 2 workers x VectorEnv of {k}": (par(vec), 2 * k),
+            f"ParallelEnv 2 workers x VectorEnv of {k}, pinned": (par(vec, pin_workers=True), 2 * k),
+            f"ParallelEnv 2 workers x SerialEnv of {k}": (par(ser), 2 * k),
+        }
+    rates: dict[str, list[float]] = {name: [] for name in configs}
+    try:
+        for _ in range(a.rounds):
+            for name, (env, width) in configs.items():
+                rates[name].append(_rate(env, a.steps, width))
+    finally:
+        for env, _ in configs.values():
+            env.close()
+    phys = make(task, size, render=False)
     physics_only = a.steps / run(phys, a.steps)[0]
+    phys.close()
+    ceiling = independent(task, size, a.steps)
 
-    par = {}
-    for strings in (True, False):
-        penv = SleepyParallelEnv(2, _Factory(a.task, a.size, strings), mp_start_method="spawn")
-        penv.set_seed(0)
-        dt2, _ = run(penv, a.steps // 2)
-        par[strings] = 2 * (a.steps // 2) / dt2
-        penv.close()
-    k = a.envs_per_worker
-    if k > 0:
-        ser = _SerialFactory(k, a.task, a.size)()
-        ser_rate = k * (a.steps // k) / run(ser, a.steps // k)[0]
-        ser.close()
-        penv = SleepyParallelEnv(2, _SerialFactory(k, a.task, a.size), mp_start_method="spawn")
-        penv.set_seed(0)
-        n = a.steps // (2 * k)
-        par_k = 2 * k * n / run(penv, n)[0]
-        penv.close()
-    ceiling = independent(a.task, a.size, a.steps)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
-          f"{os.environ.get('MUJOCO_GL')}")
-    print(f"task {a.task}, cameras front+wrist, RGB+depth {a.size}x{a.size}, expert acting")
-    print(f"load average before: {load:.1f} (other processes share these cores)")
-    print(f"one process:          {single:7.1f} env steps/s (per CPU-second: {single_cpu:.1f})")
-    print(f"one process, no render: {physics_only:5.1f} env steps/s")
-    print(f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')} (llvmpipe rasteriser threads)")
-    for strings, label in ((True, "ParallelEnv 2 workers"), (False, "  without the strings")):
-        note = "; as `di2 collect` runs it" if not strings else ""
-        print(f"{label:22s} {par[strings]:7.1f} env steps/s ({par[strings] / single:.2f}x one process{note})")
-    if k > 0:
-        print(f"one process, SerialEnv of {k}: {ser_rate:5.1f} env steps/s")
-        print(f"ParallelEnv 2 workers x SerialEnv of {k}, no strings: {par_k:5.1f} env steps/s "
-              f"({par_k / single:.2f}x one process, {par_k / ser_rate:.2f}x one process with the same {k} envs)")
-    print(f"2 independent processes: {ceiling:5.1f} env steps/s ({ceiling / single:.2f}x; no ParallelEnv: the "
+          f"{os.environ.get('MUJOCO_GL')}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}")
+    print(f"task {task}, cameras front+wrist, RGB+depth {size}x{size}, expert acting")
+    print(f"load average before: {load:.1f}; {a.rounds} rounds of {a.steps} env steps per configuration")
+    base = rates["one process"]
+
+    def ratio(num: list[float], den: list[float]) -> str:
+        r = [x / y for x, y in zip(num, den, strict=True)]
+        return f"{statistics.median(r):.2f}x [{min(r):.2f}-{max(r):.2f}]"
+
+    for name, v in rates.items():
+        extra = ""
+        if k > 0 and name.startswith("ParallelEnv 2 workers x"):
+            same = rates[name.replace("ParallelEnv 2 workers x", "one process,").removesuffix(", pinned")]
+            extra = f"; {ratio(v, same)} one process with the same {k} envs"
+        print(f"{name:50s} {statistics.median(v):6.1f} env steps/s  {ratio(v, base)} one process{extra}")
+    print(f"{'one process, no rendering':50s} {physics_only:6.1f} env steps/s (measured once)")
+    print(f"{'2 independent processes':50s} {ceiling:6.1f} env steps/s (measured once; no ParallelEnv: the "
           "machine's ceiling)")
     return 0
 

@@ -74,12 +74,16 @@ class TabletopEnv(EnvBase):
         seed: int | None = None,
         init_seeds: Sequence[int] | None = None,
         expert: bool = False,
+        strings: bool = True,
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         self.task = get_task(task) if isinstance(task, str) else task
         self.config = config or EnvConfig()
         cfg = self.config
         self.expert_enabled = expert
+        # False: no instruction / task-name entries. A string makes ParallelEnv pickle it through a pipe
+        # every step; a worker whose task the parent knows (data collection) need not send it.
+        self.strings = strings
         self.max_steps = cfg.max_steps or self.task.max_steps
         self.world = build_world(self.task.objects, height=cfg.height, width=cfg.width,
                                  timestep=1.0 / cfg.control_hz / cfg.substeps, use_meshes=cfg.use_meshes,
@@ -116,8 +120,8 @@ class TabletopEnv(EnvBase):
             keys.RGB: Composite({c: Bounded(0, 255, (3, h, w), dtype=torch.uint8) for c in cfg.cameras}),
             keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras}),
             keys.PROPRIO: Unbounded((PROPRIO_DIM,), dtype=torch.float32),
-            keys.INSTRUCTION: NonTensor(shape=(), example_data=self.task.instruction),
-            keys.TASK_NAME: NonTensor(shape=(), example_data=self.task.name),
+            **({keys.INSTRUCTION: NonTensor(shape=(), example_data=self.task.instruction),
+                keys.TASK_NAME: NonTensor(shape=(), example_data=self.task.name)} if self.strings else {}),
             keys.INIT_SEED: Unbounded((), dtype=torch.int64),
             keys.SUCCESS: Categorical(2, (1,), dtype=torch.bool),
             keys.DIVERGED: Categorical(2, (1,), dtype=torch.bool),
@@ -294,8 +298,9 @@ class TabletopEnv(EnvBase):
             },
             batch_size=[],
         )
-        out.set_non_tensor(keys.INSTRUCTION, self.task.instruction)
-        out.set_non_tensor(keys.TASK_NAME, self.task.name)
+        if self.strings:
+            out.set_non_tensor(keys.INSTRUCTION, self.task.instruction)
+            out.set_non_tensor(keys.TASK_NAME, self.task.name)
         if self._expert is not None:
             act = self._expert.act(self.state) if not self._diverged else np.zeros(7, np.float32)
             self._expert_act = act
@@ -316,8 +321,9 @@ def make_env(
     seed: int | None = None,
     init_seeds: Sequence[int] | None = None,
     expert: bool = False,
+    strings: bool = True,
 ) -> TabletopEnv:
     """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`)."""
-    return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert)
+    return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings)
 
 

@@ -5,11 +5,18 @@ cores (2 here) the spinning parent takes a core from the workers, so 2 workers r
 process; polling with short sleeps still woke the parent thousands of times a second on a core a
 worker was using. Here each worker's done flag also releases a semaphore, so the parent sleeps in
 the kernel until a worker finishes (see docs/BENCHMARKS.md, "Env").
+
+The parent wakes its workers one after the other through pipes. Linux treats a pipe write as a
+"sync" wake-up (the writer is expected to sleep next), so a woken worker lands on, and preempts,
+the parent's own core while it still has the other workers to wake. Workers therefore run under
+``SCHED_BATCH`` (which never preempts on wake-up and keeps their share of the CPU); optionally each
+is pinned to its own core, so that two never queue on one core while another idles.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 
 from torchrl.envs import ParallelEnv
@@ -39,7 +46,35 @@ class WakingFlags:
             self.wake[i].release()
 
 
-class SleepyParallelEnv(ParallelEnv):
+class _SleepyMeta(type(ParallelEnv)):
+    def __call__(cls, *args, **kwargs):  # noqa: ANN204 - torchrl's metaclass signature
+        n = kwargs.get("num_workers", args[0] if args else None)
+        if kwargs.get("serial_for_single") and n == 1:  # torchrl builds a SerialEnv: no worker processes
+            kwargs.pop("batch_workers", None)
+            kwargs.pop("pin_workers", None)
+        return super().__call__(*args, **kwargs)
+
+
+class SleepyParallelEnv(ParallelEnv, metaclass=_SleepyMeta):
+    """``ParallelEnv`` with a blocking wait (:class:`WakingFlags`). ``batch_workers``: run the workers
+    under ``SCHED_BATCH`` (Linux; ignored elsewhere). ``pin_workers``: pin worker ``i`` to the
+    ``i``-th core this process may use (modulo their number); best with no more workers than cores
+    and nothing else busy, so it is off by default."""
+
+    def __init__(self, *args, batch_workers: bool = True, pin_workers: bool = False, **kwargs) -> None:
+        self._batch_workers, self._pin_workers = batch_workers, pin_workers
+        super().__init__(*args, **kwargs)
+
+    def _start_workers(self) -> None:
+        super()._start_workers()
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        for i, proc in enumerate(self._workers):
+            # the worker's env steps in its main thread, whose pid this is
+            if self._batch_workers and hasattr(os, "SCHED_BATCH"):
+                os.sched_setscheduler(proc.pid, os.SCHED_BATCH, os.sched_param(0))
+            if self._pin_workers and cpus:
+                os.sched_setaffinity(proc.pid, {cpus[i % len(cpus)]})
+
     @property
     def _shm_done_flags(self) -> WakingFlags | None:
         return self.__dict__.get("_waking_flags")
@@ -71,14 +106,3 @@ class SleepyParallelEnv(ParallelEnv):
                     )
         for i in workers_range:
             flags[index[i]] = 0
-
-
-def without_strings(env):  # noqa: ANN001, ANN201 - any TorchRL env
-    """``env`` without its string observations. A NonTensor entry makes ``ParallelEnv`` pickle it
-    through a pipe on every step, in both directions; a worker whose strings are known to the parent
-    (data collection: one task per worker) does not need to send them."""
-    from torchrl.envs import ExcludeTransform, TransformedEnv
-
-    from di2_trl import keys
-
-    return TransformedEnv(env, ExcludeTransform(keys.INSTRUCTION, keys.TASK_NAME))

@@ -34,7 +34,7 @@ class EpisodeQueueEnv(EnvBase):
     """Runs ``queue`` through task envs made by ``factory``; after the queue, the last episode is
     repeated (a collector or the caller discards those). Specs are the task-independent ones: depth
     bounds and strings vary per task, shapes do not. ``strings=False`` for task envs that output no
-    instruction / task name (see :func:`envs.parallel.without_strings`)."""
+    instruction / task name (``envs.make_env(..., strings=False)``)."""
 
     def __init__(self, queue: Sequence[tuple[str, int]], factory: TaskEnvFactory, *, strings: bool = True,
                  threads: int | None = None) -> None:

@@ -120,8 +120,8 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
 
 
 def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """All tasks of a round run in the same ParallelEnv (workers switch task envs between episodes),
-    and the stored arrays do not depend on how the episodes were spread over the workers."""
+    """All tasks of a round run in the same ParallelEnv (its envs switch task envs between episodes),
+    and the stored arrays do not depend on how the episodes were spread over workers and envs."""
     from envs import parallel
 
     starts = []
@@ -133,10 +133,16 @@ def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pyt
 
     monkeypatch.setattr(parallel, "SleepyParallelEnv", Counting)
     cfg = CollectConfig(suite="goal", tasks=[TASK, "open_drawer", "close_drawer"], demos=1, seed=3, size=16)
-    two = collect(cfg, tmp_path / "two", workers=2, progress=False)
+    two = collect(cfg, tmp_path / "two", workers=2, envs_per_worker=3, progress=False)  # 2 x 3 envs
     assert starts == [2]
     ds = open_dataset(two, verify="full")
     assert [e["task_index"] for e in ds.manifest["episodes"]] == [0, 1, 2]
     assert ds.task_names == [f"goal/{t}" for t in cfg.tasks]
-    one = collect(cfg, tmp_path / "one", workers=1, progress=False)
+    one = collect(cfg, tmp_path / "one", workers=1, envs_per_worker=1, progress=False)
     assert _checksums(one) == _checksums(two)
+
+
+def test_worker_counts_must_be_positive(tmp_path: Path) -> None:
+    for kw in ({"workers": 0}, {"envs_per_worker": 0}):
+        with pytest.raises(ValueError, match="must be >= 1"):
+            collect(CFG, tmp_path / "x", progress=False, **kw)

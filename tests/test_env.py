@@ -194,18 +194,12 @@ def test_sleepy_parallel_env_equals_serial_env():
         env.close()
         return torch.stack(frames)
 
-    fns = [functools.partial(_small_without_strings, seed) for seed in (0, 1)]
+    fns = [functools.partial(envs.make_env, "goal/red_cube_on_plate", envs.EnvConfig(height=16, width=16),
+                             init_seeds=[seed], expert=True, strings=False) for seed in (0, 1)]
     par = rollout(SleepyParallelEnv(2, fns, mp_start_method="spawn"))
     ser = rollout(SerialEnv(2, fns))
     assert (par == ser).all()
     assert not torch.equal(par[:, 0][keys.rgb("front")], par[:, 1][keys.rgb("front")])
-
-
-def _small_without_strings(seed: int):
-    from envs.parallel import without_strings
-
-    return without_strings(envs.make_env("goal/red_cube_on_plate", envs.EnvConfig(height=16, width=16),
-                                         init_seeds=[seed], expert=True))
 
 
 def test_expert_policy_noise_keeps_gripper():

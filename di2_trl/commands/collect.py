@@ -15,6 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output dataset directory (new, or the same run to resume)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="parallel env workers (results do not depend on it)")
+    p.add_argument("--envs-per-worker", type=int, default=None,
+                   help="envs each worker steps in turn (default 4; results do not depend on it)")
     p.add_argument("--size", type=int, default=128, help="image height = width in pixels")
     p.add_argument("--keep-failed", action="store_true", help="keep unsuccessful episodes too")
     p.add_argument("--expert-noise", type=float, default=0.0, help="std of noise on the expert's pose actions")
@@ -22,11 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from di2_trl.data.collect import CollectConfig, collect
+    from di2_trl.data.collect import ENVS_PER_WORKER, CollectConfig, collect
     from di2_trl.data.storage import describe, open_dataset
 
     cfg = CollectConfig(suite=args.suite, tasks=list(args.task), demos=args.demos, seed=args.seed, size=args.size,
                         keep_failed=args.keep_failed, expert_noise=args.expert_noise)
-    out = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
+    k = ENVS_PER_WORKER if args.envs_per_worker is None else args.envs_per_worker
+    out = collect(cfg, args.out, workers=args.workers, envs_per_worker=k, progress=not args.no_progress)
     print(describe(open_dataset(out, verify="size").manifest))
     return 0

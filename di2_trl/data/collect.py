@@ -32,6 +32,8 @@ from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, final
 from di2_trl.io import atomic_write_json, read_json
 
 COLLECT_INFO = "collect.json"
+# envs per worker process: 2 workers x 4 envs step 1.7x one env in one process, 1 env each 1.4x (BENCHMARKS.md)
+ENVS_PER_WORKER = 4
 DEMO_SEED_LIMIT = 1_000_000_000  # envs.tasks.spec.EVAL_SEED_BASE: evaluation seeds start here
 
 
@@ -124,10 +126,16 @@ def collect(
     out: str | Path,
     *,
     workers: int = 1,
+    envs_per_worker: int = ENVS_PER_WORKER,
     progress: bool = True,
     env_fn: Callable[..., Any] | None = None,
 ) -> Path:
-    """Run the collection (or resume it) and finalise the dataset at ``out``."""
+    """Run the collection (or resume it) and finalise the dataset at ``out``. Each of ``workers``
+    processes steps up to ``envs_per_worker`` envs (an ``envs.VectorEnv``), so that one message to a
+    worker carries several env steps; the stored data do not depend on either number.
+    ``env_fn(task, env_cfg, init_seeds=..., expert=True, strings=False)`` replaces ``envs.make_env``."""
+    if workers < 1 or envs_per_worker < 1:
+        raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
     out = Path(out)
     if prepare_output(out, cfg):
         shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
@@ -135,7 +143,8 @@ def collect(
     with _exclusive(out):
         if (out / mf.MANIFEST).is_file():  # finished by a concurrent run while we waited
             return out
-        return _collect(cfg, out, workers=workers, progress=progress, env_fn=env_fn)
+        return _collect(cfg, out, workers=workers, envs_per_worker=envs_per_worker, progress=progress,
+                        env_fn=env_fn)
 
 
 @contextlib.contextmanager
@@ -150,7 +159,8 @@ def _exclusive(out: Path) -> Iterator[None]:
 
 
 def _collect(
-    cfg: CollectConfig, out: Path, *, workers: int, progress: bool, env_fn: Callable[..., Any] | None
+    cfg: CollectConfig, out: Path, *, workers: int, envs_per_worker: int, progress: bool,
+    env_fn: Callable[..., Any] | None,
 ) -> Path:
     import envs  # the simulator is needed only here
 
@@ -189,7 +199,7 @@ def _collect(
             bar.refresh()
             if not plan:
                 break
-            _run_attempts(make, tasks, specs, env_cfg, cfg, plan, chunks, workers, bar)
+            _run_attempts(make, tasks, specs, env_cfg, cfg, plan, chunks, workers, envs_per_worker, bar)
     # every task complete: assemble in task order, attempts ascending
     paths, table = [], []
     for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
@@ -238,47 +248,53 @@ def _run_attempts(
     plan: Sequence[tuple[int, int]],
     chunks: Path,
     workers: int,
+    envs_per_worker: int,
     bar: Any,
 ) -> None:
-    """Roll out the ``(task index, attempt)`` episodes of ``plan`` in ``min(workers, len(plan))``
-    ParallelEnv workers (each runs a contiguous share, switching task envs as it goes), writing each
-    finished episode as a chunk as soon as it ends."""
+    """Roll out the ``(task index, attempt)`` episodes of ``plan`` in ``w = min(workers, len(plan))``
+    ParallelEnv workers of ``k`` envs each (``w * k <= len(plan)``, so that no env idles from the
+    start). Each env runs a contiguous share of the plan, switching task envs as it goes; each
+    finished episode is written as a chunk as soon as it ends."""
     from torchrl.envs.utils import step_mdp
 
     import envs
     from envs.parallel import SleepyParallelEnv
-    from envs.queue import EpisodeQueueEnv, split_queue
+    from envs.queue import split_queue
 
     seeds = {(ti, k): episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan}
-    queues = split_queue(list(plan), workers)
-    w = len(queues)
+    w = min(workers, len(plan))
+    k = max(1, min(envs_per_worker, len(plan) // w))
+    queues = split_queue(list(plan), w * k)  # slot s = worker s // k, env s % k
+    n = len(queues)
     factory = functools.partial(_expert_env, make, env_cfg)
-    fns = [functools.partial(EpisodeQueueEnv, [(tasks[ti], seeds[ti, k]) for ti, k in q], factory, strings=False,
-                             threads=1) for q in queues]
+    slots = [[(tasks[ti], seeds[ti, a]) for ti, a in q] for q in queues]
+    fns = [functools.partial(_worker_env, slots[j * k:(j + 1) * k], factory) for j in range(w)]
     penv = SleepyParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
     policy = envs.ExpertPolicy(noise_std=0.0)
     try:
         td = penv.reset()
-        cur = [0] * w  # position in each worker's queue
-        bufs: list[list[TensorDictBase]] = [[] for _ in range(w)]
+        cur = [0] * n  # position in each slot's queue
+        bufs: list[list[TensorDictBase]] = [[] for _ in range(n)]
         gens = [_noise_gen(seeds[q[0]]) for q in queues]
-        while any(cur[i] < len(queues[i]) for i in range(w)):
+        while any(cur[i] < len(queues[i]) for i in range(n)):
             td = policy(td)
             if cfg.expert_noise > 0:
                 act = td.get(keys.ACTION).clone()
-                for i in range(w):
+                flat_act = act.view(n, -1)
+                for i in range(n):
                     noise = torch.randn(keys.POSE_DIM, generator=gens[i]) * cfg.expert_noise
-                    act[i, : keys.POSE_DIM] = (act[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
+                    flat_act[i, : keys.POSE_DIM] = (flat_act[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
                 td.set(keys.ACTION, act)
             td = penv.step(td)
-            done = td.get(("next", keys.DONE)).reshape(w)
-            for i in range(w):
+            flat = td.reshape(n)
+            done = flat.get(("next", keys.DONE)).reshape(n)
+            for i in range(n):
                 if cur[i] >= len(queues[i]):
                     continue  # finished its queue: stepped along with the others, not recorded
-                bufs[i].append(td[i].clone())
+                bufs[i].append(flat[i].clone())
                 if bool(done[i]):
-                    ti, k = queues[i][cur[i]]
-                    ok = _write_episode(chunks, ti, k, seeds[ti, k], bufs[i], env_cfg.cameras, cfg.keep_failed)
+                    ti, a = queues[i][cur[i]]
+                    ok = _write_episode(chunks, ti, a, seeds[ti, a], bufs[i], env_cfg.cameras, cfg.keep_failed)
                     if (ok or cfg.keep_failed) and bar.n < bar.total:
                         bar.update(1)
                     bufs[i] = []
@@ -286,22 +302,27 @@ def _run_attempts(
                     if cur[i] < len(queues[i]):
                         gens[i] = _noise_gen(seeds[queues[i][cur[i]]])
             td = step_mdp(td)
-            # reset only the workers with attempts left: their queues hold exactly those
-            need = torch.tensor([bool(done[i]) and cur[i] < len(queues[i]) for i in range(w)])
+            # reset only the envs with attempts left: their queues hold exactly those
+            need = torch.tensor([bool(done[i]) and cur[i] < len(queues[i]) for i in range(n)])
             if need.any():
-                td.set("_reset", need.unsqueeze(-1))
+                td.set("_reset", need.view(*td.batch_size, 1))
                 td = penv.reset(td)
     finally:
         penv.close()
 
 
-def _expert_env(make: Callable[..., Any], env_cfg: Any, task: str, init_seeds: Sequence[int]) -> Any:
-    """A worker's env of one task, expert on, without its string observations: the dataset stores
-    none per step, and ParallelEnv would otherwise pickle them through a pipe every step (1.32x →
-    1.53x one process with 2 workers, docs/BENCHMARKS.md)."""
-    from envs.parallel import without_strings
+def _worker_env(queues: Sequence[Sequence[tuple[str, int]]], factory: Callable[..., Any]) -> Any:
+    """One worker's envs: a ``VectorEnv`` of one ``EpisodeQueueEnv`` per queue."""
+    from envs.queue import EpisodeQueueEnv
+    from envs.vector import VectorEnv
 
-    return without_strings(make(task, env_cfg, init_seeds=list(init_seeds), expert=True))
+    return VectorEnv([functools.partial(EpisodeQueueEnv, q, factory, strings=False, threads=1) for q in queues])
+
+
+def _expert_env(make: Callable[..., Any], env_cfg: Any, task: str, init_seeds: Sequence[int]) -> Any:
+    """An env of one task, expert on, without its string observations: the dataset stores none per
+    step, and ParallelEnv would otherwise pickle them through a pipe every step (docs/BENCHMARKS.md)."""
+    return make(task, env_cfg, init_seeds=list(init_seeds), expert=True, strings=False)
 
 
 def _noise_gen(seed: int) -> torch.Generator:
