@@ -1,13 +1,15 @@
 """Env speed: steps/s of one process (both cameras, RGB + depth at 128x128, expert acting) and
 ParallelEnv scaling with 2 workers.
 
-    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 320] [--rounds 5] [--size 128]
+    python bench/bench_env.py [--task goal/red_cube_on_plate] [--steps 320] [--rounds 8] [--size 128]
                               [--envs-per-worker 4]
 
 Every configuration is built first; then ``--rounds`` rounds each run ``--steps`` env steps of every
 configuration in turn, and each ratio is taken against "one process" in the same round (this
-machine's speed drifts by tens of percent from minute to minute; a round takes seconds). Printed:
-median steps/s and the median [min-max] of the per-round ratios.
+machine's speed drifts by tens of percent from minute to minute; a round takes seconds). Each round
+also runs two independent processes stepping their own envs, the most 2 cores give at that moment
+(on this shared VM it ranged from 1.6x to 2.1x one process). Printed: median steps/s and the median
+[min-max] of the per-round ratios.
 
 ``--envs-per-worker K`` adds one process stepping ``K`` envs (``envs.VectorEnv``; TorchRL's
 ``SerialEnv`` for comparison) and 2 ParallelEnv workers each holding such a batch (ParallelEnv batch
@@ -80,28 +82,41 @@ def run(env, steps: int) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def _alone(task: str, size: int, steps: int, out) -> None:  # noqa: ANN001 - an mp queue
+def _alone(task: str, size: int, todo, out) -> None:  # noqa: ANN001 - mp queues
     import torch
 
     torch.set_num_threads(1)
     env = make(task, size)
-    out.put(steps / run(env, steps)[0])
+    run(env, 5)
+    while (steps := todo.get()) is not None:
+        out.put(steps / run(env, steps)[0])
+    env.close()
 
 
-def independent(task: str, size: int, steps: int) -> float:
-    """Summed steps/s of two separate processes that each step their own env: what 2 cores give
-    with no communication at all."""
-    import multiprocessing as mp
+class Independent:
+    """Two separate processes that each step their own env, on command: what the 2 cores give with
+    no communication at all (the machine's ceiling for 2 workers), measured in every round."""
 
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    procs = [ctx.Process(target=_alone, args=(task, size, steps // 2, q)) for _ in range(2)]
-    for p in procs:
-        p.start()
-    rates = [q.get() for _ in procs]
-    for p in procs:
-        p.join()
-    return sum(rates)
+    def __init__(self, task: str, size: int) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._todo = [ctx.Queue() for _ in range(2)]
+        self._out = ctx.Queue()
+        self._procs = [ctx.Process(target=_alone, args=(task, size, q, self._out)) for q in self._todo]
+        for p in self._procs:
+            p.start()
+
+    def rate(self, env_steps: int) -> float:
+        for q in self._todo:
+            q.put(env_steps // 2)
+        return sum(self._out.get() for _ in self._procs)
+
+    def close(self) -> None:
+        for q in self._todo:
+            q.put(None)
+        for p in self._procs:
+            p.join()
 
 
 def _rate(env, env_steps: int, width: int) -> float:
@@ -119,7 +134,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="goal/red_cube_on_plate")
     p.add_argument("--steps", type=int, default=320, help="env steps per configuration per round")
-    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--envs-per-worker", type=int, default=4, help="K for the batched rows; 0: skip")
     a = p.parse_args()
@@ -137,8 +152,8 @@ def main() -> int:
         "one process, no strings": (make(task, size, strings=False), 1),
         "ParallelEnv 2 workers": (par(_Factory(task, size)), 2),
         "ParallelEnv 2 workers, no strings": (par(quiet), 2),
-        "  the same, workers not SCHED_BATCH": (par(quiet, batch_workers=False), 2),
-        "  the same, workers pinned": (par(quiet, pin_workers=True), 2),
+        "ParallelEnv 2 workers, no strings, not SCHED_BATCH": (par(quiet, batch_workers=False), 2),
+        "ParallelEnv 2 workers, no strings, pinned": (par(quiet, pin_workers=True), 2),
     }
     if k > 0:
         vec, ser = _BatchFactory(k, task, size), _BatchFactory(k, task, size, serial=True)
@@ -149,18 +164,21 @@ def main() -> int:
             f"ParallelEnv 2 workers x VectorEnv of {k}, pinned": (par(vec, pin_workers=True), 2 * k),
             f"ParallelEnv 2 workers x SerialEnv of {k}": (par(ser), 2 * k),
         }
-    rates: dict[str, list[float]] = {name: [] for name in configs}
+    ceiling = "2 independent processes, no ParallelEnv (the ceiling)"
+    pair = Independent(task, size)
+    rates: dict[str, list[float]] = {name: [] for name in [*configs, ceiling]}
     try:
         for _ in range(a.rounds):
             for name, (env, width) in configs.items():
                 rates[name].append(_rate(env, a.steps, width))
+            rates[ceiling].append(pair.rate(a.steps))
     finally:
         for env, _ in configs.values():
             env.close()
+        pair.close()
     phys = make(task, size, render=False)
     physics_only = a.steps / run(phys, a.steps)[0]
     phys.close()
-    ceiling = independent(task, size, a.steps)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, MUJOCO_GL="
           f"{os.environ.get('MUJOCO_GL')}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}")
@@ -174,13 +192,13 @@ def main() -> int:
 
     for name, v in rates.items():
         extra = ""
+        if name.startswith("ParallelEnv"):
+            extra = f"; {ratio(v, rates[ceiling])} the ceiling"
         if k > 0 and name.startswith("ParallelEnv 2 workers x"):
             same = rates[name.replace("ParallelEnv 2 workers x", "one process,").removesuffix(", pinned")]
-            extra = f"; {ratio(v, same)} one process with the same {k} envs"
-        print(f"{name:50s} {statistics.median(v):6.1f} env steps/s  {ratio(v, base)} one process{extra}")
-    print(f"{'one process, no rendering':50s} {physics_only:6.1f} env steps/s (measured once)")
-    print(f"{'2 independent processes':50s} {ceiling:6.1f} env steps/s (measured once; no ParallelEnv: the "
-          "machine's ceiling)")
+            extra += f"; {ratio(v, same)} one process with the same {k} envs"
+        print(f"{name:54s} {statistics.median(v):6.1f} env steps/s  {ratio(v, base)} one process{extra}")
+    print(f"{'one process, no rendering':54s} {physics_only:6.1f} env steps/s (measured once)")
     return 0
 
 

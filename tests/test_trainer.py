@@ -59,3 +59,45 @@ def test_ddp_two_processes_average_gradients(tmp_path):
     assert torch.equal(r0["params"], r1["params"]) and torch.equal(r0["grads"], r1["grads"])
     assert (tmp_path / "checkpoints" / "latest.json").is_file()
     assert not list(tmp_path.glob("logs/*/scalars/*.csv.tmp"))
+
+
+class _GatherLoss(torch.nn.Module):
+    """Advanced indexing, whose backward (CPU ``index_put_`` with accumulation) adds atomically in
+    thread order when more than one thread runs it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.randn(64, 256))
+
+    def forward(self, td):
+        from tensordict import TensorDict
+
+        return TensorDict({"loss_g": ((self.w[td["idx"]] - td["v"]) ** 2).mean()}, [])
+
+
+def _gather_run(out: Path, deterministic: bool = True) -> torch.Tensor:
+    from tensordict import TensorDict
+
+    from di2_trl.train import Trainer
+
+    torch.manual_seed(0)
+    model = _GatherLoss()
+    cfg = TrainConfig(steps=4, ckpt_every=100, val_every=100, log_every=1, num_threads=2, logger="none")
+    cfg = cfg.replace(optim={"lr": 1e-2, "warmup_steps": 0}, deterministic=deterministic)
+
+    def sample() -> TensorDict:
+        return TensorDict({"idx": torch.randint(0, 64, (4096,)), "v": torch.randn(4096, 256)}, [4096])
+
+    Trainer(model, list(model.parameters()), sample, cfg, out, save_model=lambda d: None,
+            load_model=lambda d: None, val_batches=lambda: [sample()]).fit()
+    return model.w.detach().clone()
+
+
+def test_training_is_reproducible_with_two_threads(tmp_path):
+    threads = torch.get_num_threads()
+    try:
+        runs = [_gather_run(tmp_path / f"r{i}") for i in range(3)]
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(runs[0], r) for r in runs[1:])
+    assert not torch.are_deterministic_algorithms_enabled()  # the caller's setting is back after fit

@@ -308,7 +308,8 @@ def _run_attempts(
                 td.set("_reset", need.view(*td.batch_size, 1))
                 td = penv.reset(td)
     finally:
-        penv.close()
+        if not penv.is_closed:  # a worker that failed to start leaves it closed: keep its error
+            penv.close()
 
 
 def _worker_env(queues: Sequence[Sequence[tuple[str, int]]], factory: Callable[..., Any]) -> Any:

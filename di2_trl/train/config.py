@@ -36,6 +36,8 @@ class TrainConfig(Config):
     logger: Literal["csv", "tensorboard", "none"] = "csv"
     seed: int = 0
     num_threads: int = 0  # 0 leaves torch's default
+    # same data, seed and thread count -> the same weights (torch.use_deterministic_algorithms, warn_only)
+    deterministic: bool = True
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def __post_init__(self) -> None:

@@ -3,6 +3,7 @@ atomic checkpoints and exact resumption."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -71,6 +72,24 @@ def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.
     if o.name == "adamw":
         return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay, betas=o.betas)
     return torch.optim.Adam(params, lr=o.lr, weight_decay=0.0, betas=o.betas)
+
+
+@contextlib.contextmanager
+def deterministic_algorithms(on: bool) -> Any:
+    """``torch.use_deterministic_algorithms`` for the duration, then the caller's setting again.
+
+    With more than one intra-op thread, CPU ``index_put_(accumulate=True)`` (the backward of
+    advanced indexing) adds floats atomically in thread order, so two runs of the same training
+    differed after the first step; the deterministic kernel is serial. ``warn_only``: an op with
+    no deterministic kernel (or cuBLAS without ``CUBLAS_WORKSPACE_CONFIG``) warns, never fails."""
+    prev = torch.are_deterministic_algorithms_enabled()
+    prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    if on:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
 
 
 class Trainer:
@@ -193,6 +212,10 @@ class Trainer:
         return {f"val/{k}": all_reduce_mean(v / max(1, n), self.dist) for k, v in sums.items()}
 
     def fit(self, resume: bool = False) -> dict[str, Any]:
+        with deterministic_algorithms(self.cfg.deterministic):
+            return self._fit(resume)
+
+    def _fit(self, resume: bool) -> dict[str, Any]:
         if self.cfg.num_threads:
             torch.set_num_threads(self.cfg.num_threads)
         resumed = self.resume() if resume else False
