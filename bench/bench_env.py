@@ -11,6 +11,7 @@ also runs two independent processes stepping their own envs, the most 2 cores gi
 (on this shared VM it ranged from 1.6x to 2.1x one process). Printed: median steps/s and the median
 [min-max] of the per-round ratios.
 
+The ParallelEnv rows are also compared with the same ParallelEnv of 1 worker (its scaling).
 ``--envs-per-worker K`` adds one process stepping ``K`` envs (``envs.VectorEnv``; TorchRL's
 ``SerialEnv`` for comparison) and 2 ParallelEnv workers each holding such a batch (ParallelEnv batch
 ``[2, K]``): one message then carries K env steps, so the parent's share of each step shrinks.
@@ -140,8 +141,8 @@ def main() -> int:
     a = p.parse_args()
     task, size, k = a.task, a.size, a.envs_per_worker
 
-    def par(fn, **kw):  # noqa: ANN001, ANN003, ANN202
-        env = SleepyParallelEnv(2, fn, mp_start_method="spawn", **kw)
+    def par(fn, n: int = 2, **kw):  # noqa: ANN001, ANN003, ANN202
+        env = SleepyParallelEnv(n, fn, mp_start_method="spawn", **kw)
         env.set_seed(0)
         return env
 
@@ -151,6 +152,7 @@ def main() -> int:
         "one process": (make(task, size), 1),
         "one process, no strings": (make(task, size, strings=False), 1),
         "ParallelEnv 2 workers": (par(_Factory(task, size)), 2),
+        "ParallelEnv 1 worker, no strings": (par(quiet, 1), 1),
         "ParallelEnv 2 workers, no strings": (par(quiet), 2),
         "ParallelEnv 2 workers, no strings, not SCHED_BATCH": (par(quiet, batch_workers=False), 2),
         "ParallelEnv 2 workers, no strings, pinned": (par(quiet, pin_workers=True), 2),
@@ -160,6 +162,7 @@ def main() -> int:
         configs |= {
             f"one process, VectorEnv of {k}": (vec(), k),
             f"one process, SerialEnv of {k}": (ser(), k),
+            f"ParallelEnv 1 worker x VectorEnv of {k}": (par(vec, 1), k),
             f"ParallelEnv 2 workers x VectorEnv of {k}": (par(vec), 2 * k),
             f"ParallelEnv 2 workers x VectorEnv of {k}, pinned": (par(vec, pin_workers=True), 2 * k),
             f"ParallelEnv 2 workers x SerialEnv of {k}": (par(ser), 2 * k),
@@ -197,6 +200,9 @@ def main() -> int:
         if k > 0 and name.startswith("ParallelEnv 2 workers x"):
             same = rates[name.replace("ParallelEnv 2 workers x", "one process,").removesuffix(", pinned")]
             extra += f"; {ratio(v, same)} one process with the same {k} envs"
+        one_worker = name.replace("2 workers", "1 worker").removesuffix(", pinned")
+        if name.startswith("ParallelEnv 2 workers") and one_worker in rates:
+            extra += f"; {ratio(v, rates[one_worker])} 1 worker (scaling)"
         print(f"{name:54s} {statistics.median(v):6.1f} env steps/s  {ratio(v, base)} one process{extra}")
     print(f"{'one process, no rendering':54s} {physics_only:6.1f} env steps/s (measured once)")
     return 0
