@@ -2,7 +2,7 @@
 workers, on one task's fixed initial states, a randomly initialised policy at the default CPU size.
 
     python bench/bench_eval.py [--variant di2] [--trials 8] [--max-steps 50] [--workers 1 2]
-                               [--backend parallel_env process] [--size 128]
+                               [--backend parallel_env process] [--size 128] [--envs-per-worker 1 4]
 
 Episodes run to ``--max-steps`` (a random policy never succeeds), so episodes/min scales with
 1/max-steps; steps/s is the length-independent figure. "total" includes starting the env (and, for
@@ -23,7 +23,8 @@ from pathlib import Path
 import torch
 
 
-def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, backend: str) -> dict[str, float]:
+def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, backend: str,
+             envs_per_worker: int = 1) -> dict[str, float]:
     import envs
     from di2_trl.evaluation.loading import load_for_eval, make_env_config
     from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes
@@ -37,16 +38,17 @@ def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, bac
     stamps, steps = [], 0
     for traj in collect_episodes(items, loaded.chains.make_tensordict_primer(), DeployedPolicy(loaded.chain),
                                  env_cfg=env_cfg.to_dict(), max_steps=max_steps, modality="rgb", depth_noise=0.0,
-                                 noise_seed=0, workers=workers, backend=backend,
+                                 noise_seed=0, workers=workers, backend=backend, envs_per_worker=envs_per_worker,
                                  policy_factory=functools.partial(make_policy, str(ck), "rgb", ())):
         stamps.append(time.perf_counter())
         steps += traj.shape[0]
     total = stamps[-1] - t0
     out = {"episodes": len(stamps), "steps": steps, "total_s": total, "total_epm": 60 * len(stamps) / total,
            "total_sps": steps / total, "startup_s": stamps[0] - t0}
-    if len(stamps) > workers:
-        span = stamps[-1] - stamps[workers - 1]  # from the first round of episodes to the end
-        n_after = len(stamps) - workers
+    first = workers * (envs_per_worker if backend == "parallel_env" else 1)  # envs stepping at once
+    if len(stamps) > first:
+        span = stamps[-1] - stamps[first - 1]  # from the first round of episodes to the end
+        n_after = len(stamps) - first
         out["steady_epm"] = 60 * n_after / span
         out["steady_sps"] = steps * n_after / len(stamps) / span
     return out
@@ -62,6 +64,8 @@ def main() -> None:
     ap.add_argument("--backend", nargs="+", default=["parallel_env"], choices=["parallel_env", "process"])
     ap.add_argument("--size", type=int, default=128, help="env image size (the model's ViT size is 128)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the policy process")
+    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1],
+                    help="parallel_env: envs per worker (a VectorEnv); one run per value")
     args = ap.parse_args()
 
     from di2_trl.checkpoint import save_checkpoint
@@ -80,13 +84,15 @@ def main() -> None:
             for w in args.workers:
                 if w == 1 and backend != args.backend[0]:
                     continue  # one worker is in-process whatever the backend
-                r = run_once(ck, args.task, args.trials, args.max_steps, w, backend)
-                steady = (f"steady {r['steady_epm']:6.2f} episodes/min, {r['steady_sps']:6.1f} steps/s"
-                          if "steady_epm" in r else "steady n/a")
-                print(f"workers {w} ({backend if w > 1 else 'in-process'}): {r['episodes']} episodes in "
-                      f"{r['total_s']:6.1f} s -> total {r['total_epm']:6.2f} episodes/min, "
-                      f"{r['total_sps']:6.1f} steps/s; first episode after {r['startup_s']:5.1f} s; {steady}; "
-                      f"load {os.getloadavg()[0]:.1f}")
+                for k in args.envs_per_worker if backend == "parallel_env" else [1]:
+                    r = run_once(ck, args.task, args.trials, args.max_steps, w, backend, k)
+                    steady = (f"steady {r['steady_epm']:6.2f} episodes/min, {r['steady_sps']:6.1f} steps/s"
+                              if "steady_epm" in r else "steady n/a")
+                    where = backend if w > 1 else "in-process"
+                    print(f"workers {w} x {k} envs ({where}): {r['episodes']} episodes in "
+                          f"{r['total_s']:6.1f} s -> total {r['total_epm']:6.2f} episodes/min, "
+                          f"{r['total_sps']:6.1f} steps/s; first episode after {r['startup_s']:5.1f} s; {steady}; "
+                          f"load {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -118,6 +118,14 @@ def test_parallel_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path
     assert res2.episodes == res.episodes
 
 
+def test_vector_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path):
+    """2 workers x 2 envs: the policy runs on a [2, 2] batch, each env on its own queue."""
+    _, res = serial_run
+    res4 = evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], tmp_path / "w2x2",
+                    EvalConfig(trials=2, max_steps=4, workers=2, envs_per_worker=2, progress=False))
+    assert res4.episodes == res.episodes
+
+
 def test_parallel_env_workers_switch_tasks(ckpts, tmp_path):
     # 3 tasks over 2 workers: one worker switches task envs mid-queue
     tasks = [TASK, "goal/open_drawer", "object/red_can_in_basket"]

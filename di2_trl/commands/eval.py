@@ -19,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=["process", "parallel_env"], default="parallel_env",
                    help="with --workers > 1: process = a collector process (env + policy) per worker; "
                         "parallel_env = one batched policy over a ParallelEnv")
+    p.add_argument("--envs-per-worker", type=int, default=1, metavar="K",
+                   help="parallel_env: envs each worker steps in turn; the policy batch is workers x K")
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")
     p.add_argument("--video", type=int, default=0, metavar="K", help="write K episodes as MP4")
     p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step limit")
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.evaluation.summary import results_markdown
 
     cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, backend=args.backend,
-                     depth_noise=args.depth_noise,
+                     envs_per_worker=args.envs_per_worker, depth_noise=args.depth_noise,
                      video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label,
                      progress=not args.no_progress)
     tasks = resolve_tasks(args.task, args.suite)

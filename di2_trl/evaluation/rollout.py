@@ -30,6 +30,7 @@ from torchrl.envs.utils import ExplorationType
 from di2_trl import keys
 from envs.parallel import SleepyParallelEnv
 from envs.queue import EpisodeQueueEnv, split_queue
+from envs.vector import VectorEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -49,11 +50,13 @@ class DeployedPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        out = self.chain(td.copy())
+        # the chain's modules expect one batch dim; a ParallelEnv of VectorEnvs gives [workers, envs]
+        shape = td.batch_size
+        out = self.chain(td.reshape(-1).copy() if len(shape) > 1 else td.copy())
         for k in self.out_keys:
             v = out.get(k, None)
             if v is not None:
-                td.set(k, v)
+                td.set(k, v.reshape(*shape, *v.shape[1:]) if len(shape) > 1 else v)
         return td
 
 
@@ -119,13 +122,18 @@ def collect_episodes(
     workers: int = 1,
     backend: str = "process",
     policy_factory: Callable[[], Any] | None = None,
+    envs_per_worker: int = 1,
 ) -> Iterator[TensorDictBase]:
     """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
-    exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is."""
+    exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is. With the
+    ``parallel_env`` backend each worker steps up to ``envs_per_worker`` envs (a ``VectorEnv``), so the
+    policy runs on batches of ``workers * envs_per_worker``."""
     pending = {(str(t), int(s)) for t, s in items}
     if not pending:
         return
-    shares = split_queue(list(items), workers)
+    w = max(1, min(workers, len(items)))
+    k = 1 if backend == "process" else max(1, min(envs_per_worker, len(items) // w))
+    shares = split_queue(list(items), w * k)  # share s: worker s // k, env s % k
     primer_spec = chains_primer.primers.clone()
     per_batch = min(16, max_steps)
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
@@ -148,13 +156,15 @@ def collect_episodes(
                               frames_per_batch=per_batch, **common)
     else:
         threads = 1 if len(shares) > 1 else None
-        fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w,
-                                 threads) for w, share in enumerate(shares)]
+        fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * s,
+                                 threads) for s, share in enumerate(shares)]
+        if k > 1:
+            fns = [functools.partial(VectorEnv, fns[j * k:(j + 1) * k]) for j in range(len(fns) // k)]
         base: EnvBase = fns[0]() if len(fns) == 1 else SleepyParallelEnv(len(fns), fns, mp_start_method="spawn")
         # a fresh primer per env (a transform has one parent), expanded to the batch of workers
         primer = TensorDictPrimer(primer_spec, default_value=0.0, expand_specs=True)
         env = TransformedEnv(base, Compose(InitTracker(), primer))
-        collector = Collector(env, policy, frames_per_batch=len(fns) * per_batch, **common)
+        collector = Collector(env, policy, frames_per_batch=len(shares) * per_batch, **common)
     try:
         for traj in collector:
             key = (traj_task(traj), int(traj.get(keys.INIT_SEED)[0]))

@@ -44,6 +44,8 @@ class EvalConfig(Config):
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
     # env and policy copy — refused when a worker would have to switch tasks (it hangs there)
     backend: Literal["process", "parallel_env"] = "parallel_env"
+    # parallel_env only: envs per worker (a VectorEnv), so the policy runs on larger batches
+    envs_per_worker: int = 1
     depth_noise: float = 0.0  # severity of di2_trl.data.noise.DepthNoise on the env's depth (rgbd only)
     video: int = 0  # episodes written as MP4
     seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
@@ -57,6 +59,8 @@ class EvalConfig(Config):
                              f"got {self.trials}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.envs_per_worker < 1:
+            raise ValueError(f"envs_per_worker must be >= 1, got {self.envs_per_worker}")
         if self.depth_noise < 0:
             raise ValueError(f"depth_noise must be >= 0, got {self.depth_noise}")
         if self.depth_noise > 0 and self.modality == "rgb":
@@ -187,7 +191,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
     episodes = collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
                                 modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
-                                workers=cfg.workers, backend=cfg.backend,
+                                workers=cfg.workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
                                 policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
                                                                  tuple(token_keys)))
     # closing() shuts the collector and its workers down at once on an interruption, not at GC
