@@ -69,7 +69,7 @@ class VectorEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         ins = tensordict.select(*self._in_keys, strict=False).unbind(0)
-        return torch.stack([e._step(td) for e, td in zip(self._envs, ins, strict=True)])
+        return self._stack([e._step(td) for e, td in zip(self._envs, ins, strict=True)])
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         k = len(self._envs)
@@ -80,7 +80,13 @@ class VectorEnv(EnvBase):
             if todo[i] or self._last_reset[i] is None:
                 self._last_reset[i] = e.reset(**kwargs)
             outs.append(self._last_reset[i])
-        return torch.stack(outs)
+        return self._stack(outs)
+
+    def _stack(self, outs: list[TensorDictBase]) -> TensorDictBase:
+        # a sub-env's _step output has no device and its reset output has the env's: stack both alike,
+        # or a ParallelEnv that caches one and merges the other (string entries) refuses to mix them
+        out = torch.stack(outs)
+        return out.to(self.device) if self.device is not None else out.clear_device_()
 
     def _set_seed(self, seed: int | None) -> None:
         for e in self._envs:

@@ -119,7 +119,8 @@ def test_parallel_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path
 
 
 def test_vector_env_workers_give_the_same_episodes(serial_run, ckpts, tmp_path):
-    """2 workers x 2 envs: the policy runs on a [2, 2] batch, each env on its own queue."""
+    """2 workers x 2 envs: the policy runs on a [2, 2] batch, each env on its own queue (a tiny policy
+    over 4 steps, so batched rounding has no room to change an episode)."""
     _, res = serial_run
     res4 = evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], tmp_path / "w2x2",
                     EvalConfig(trials=2, max_steps=4, workers=2, envs_per_worker=2, progress=False))

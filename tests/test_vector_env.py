@@ -86,3 +86,25 @@ def test_bad_input():
     td["action"] = torch.full((2, 7), float("nan"))
     with pytest.raises(ValueError, match="NaN"):
         env.step(td)
+
+
+def test_parallel_partial_reset_with_strings():
+    """A partial reset through ParallelEnv merges the reset envs' strings with the cached ones of the
+    others; the VectorEnv's step and reset outputs must therefore stack alike (same device)."""
+    from torchrl.envs.utils import step_mdp
+
+    fns = [functools.partial(VectorEnv, [functools.partial(_env, 3, list(range(10)), True),
+                                         functools.partial(_env, 5, list(range(10, 20)), True)])
+           for _ in range(2)]
+    env = envs.SleepyParallelEnv(2, fns, mp_start_method="spawn")
+    try:
+        td = env.reset()
+        for _ in range(3):
+            td["action"] = td["expert_action"]
+            td = step_mdp(env.step(td))
+        td["_reset"] = torch.tensor([[True, False], [False, False]]).unsqueeze(-1)
+        out = env.reset(td)
+        assert out[keys.INSTRUCTION].tolist() == [[envs.get_task(TASK).instruction] * 2] * 2
+        assert out[keys.INIT_SEED].tolist() == [[1, 10], [0, 10]]
+    finally:
+        env.close()
