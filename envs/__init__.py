@@ -16,6 +16,7 @@ from envs.experts import ExpertPolicy  # noqa: E402
 from envs.parallel import SleepyParallelEnv  # noqa: E402
 from envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
 from envs.tasks.spec import TaskSpec  # noqa: E402
+from envs.vector import VectorEnv, make_vector_env  # noqa: E402
 
 __all__ = [
     "EnvConfig",
@@ -23,8 +24,10 @@ __all__ = [
     "SleepyParallelEnv",
     "TabletopEnv",
     "TaskSpec",
+    "VectorEnv",
     "get_task",
     "list_suites",
     "list_tasks",
     "make_env",
+    "make_vector_env",
 ]

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 import envs
 from di2_trl import keys
-from envs.vector import VectorEnv, make_vector_env
+from envs import VectorEnv, make_vector_env
 
 TASK = "goal/red_cube_on_plate"
 
