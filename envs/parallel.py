@@ -15,6 +15,7 @@ is pinned to its own core, so that two never queue on one core while another idl
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -69,11 +70,13 @@ class SleepyParallelEnv(ParallelEnv, metaclass=_SleepyMeta):
         super()._start_workers()
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         for i, proc in enumerate(self._workers):
-            # the worker's env steps in its main thread, whose pid this is
-            if self._batch_workers and hasattr(os, "SCHED_BATCH"):
-                os.sched_setscheduler(proc.pid, os.SCHED_BATCH, os.sched_param(0))
-            if self._pin_workers and cpus:
-                os.sched_setaffinity(proc.pid, {cpus[i % len(cpus)]})
+            # the worker's env steps in its main thread, whose pid this is; a sandbox that forbids
+            # these calls only loses the speed-up
+            with contextlib.suppress(OSError):
+                if self._batch_workers and hasattr(os, "SCHED_BATCH"):
+                    os.sched_setscheduler(proc.pid, os.SCHED_BATCH, os.sched_param(0))
+                if self._pin_workers and cpus:
+                    os.sched_setaffinity(proc.pid, {cpus[i % len(cpus)]})
 
     @property
     def _shm_done_flags(self) -> WakingFlags | None:

@@ -8,7 +8,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +75,7 @@ def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.
 
 
 @contextlib.contextmanager
-def deterministic_algorithms(on: bool) -> Any:
+def deterministic_algorithms(on: bool) -> Iterator[None]:
     """``torch.use_deterministic_algorithms`` for the duration, then the caller's setting again.
 
     With more than one intra-op thread, CPU ``index_put_(accumulate=True)`` (the backward of
