@@ -30,6 +30,15 @@ def split_queue(items: Sequence[Any], workers: int) -> list[list[Any]]:
     return out
 
 
+def split_slots(items: Sequence[Any], workers: int, envs_per_worker: int) -> tuple[int, list[list[Any]]]:
+    """``(k, shares)`` for ``min(workers, len(items))`` workers of ``k`` envs each, with ``k`` at most
+    ``envs_per_worker`` and small enough that every env gets a share from the start; share ``s``
+    goes to worker ``s // k``, env ``s % k``."""
+    w = max(1, min(workers, len(items)))
+    k = max(1, min(envs_per_worker, len(items) // w))
+    return k, split_queue(items, w * k)
+
+
 class EpisodeQueueEnv(EnvBase):
     """Runs ``queue`` through task envs made by ``factory``; after the queue, the last episode is
     repeated (a collector or the caller discards those). Specs are the task-independent ones: depth

@@ -11,10 +11,11 @@ from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
 from di2_trl.evaluation.loading import is_depth_key
 from di2_trl.evaluation.results import EvalResults
-from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, split_queue, traj_task
+from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, traj_task
 from di2_trl.evaluation.runner import EvalConfig, evaluate
 from di2_trl.modules.config import tiny_config
 from di2_trl.policies import build_policy
+from envs.queue import split_queue, split_slots
 
 TASK = "spatial/bowl_behind_plate"
 ENV = {"height": 32, "width": 32}
@@ -156,6 +157,9 @@ def test_eval_config_validation():
         EvalConfig(depth_noise=0.5)
     q = [("a", 1), ("a", 2), ("b", 3)]
     assert split_queue(q, 2) == [[("a", 1), ("a", 2)], [("b", 3)]] and split_queue(q[:1], 4) == [[("a", 1)]]
+    # workers x envs: never more envs than items, so no env starts idle
+    assert split_slots(q, 2, 4) == (1, [[("a", 1), ("a", 2)], [("b", 3)]])
+    assert split_slots(q * 2, 2, 4) == (3, [[x] for x in q * 2])
 
 
 def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):

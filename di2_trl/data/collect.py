@@ -32,7 +32,8 @@ from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, final
 from di2_trl.io import atomic_write_json, read_json
 
 COLLECT_INFO = "collect.json"
-# envs per worker process: 2 workers x 4 envs step 1.7x one env in one process, 1 env each 1.4x (BENCHMARKS.md)
+# envs per worker process: 2 workers x 4 envs stepped 1.25-1.8x one env in one process here, 1 env each
+# 1.1-1.5x (docs/BENCHMARKS.md "Env")
 ENVS_PER_WORKER = 4
 DEMO_SEED_LIMIT = 1_000_000_000  # envs.tasks.spec.EVAL_SEED_BASE: evaluation seeds start here
 
@@ -259,13 +260,12 @@ def _run_attempts(
 
     import envs
     from envs.parallel import SleepyParallelEnv
-    from envs.queue import split_queue
+    from envs.queue import split_slots
 
     seeds = {(ti, k): episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan}
-    w = min(workers, len(plan))
-    k = max(1, min(envs_per_worker, len(plan) // w))
-    queues = split_queue(list(plan), w * k)  # slot s = worker s // k, env s % k
+    k, queues = split_slots(list(plan), workers, envs_per_worker)
     n = len(queues)
+    w = n // k
     factory = functools.partial(_expert_env, make, env_cfg)
     slots = [[(tasks[ti], seeds[ti, a]) for ti, a in q] for q in queues]
     fns = [functools.partial(_worker_env, slots[j * k:(j + 1) * k], factory) for j in range(w)]

@@ -29,7 +29,7 @@ from torchrl.envs.utils import ExplorationType
 
 from di2_trl import keys
 from envs.parallel import SleepyParallelEnv
-from envs.queue import EpisodeQueueEnv, split_queue
+from envs.queue import EpisodeQueueEnv, split_slots
 from envs.vector import VectorEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
@@ -131,9 +131,7 @@ def collect_episodes(
     pending = {(str(t), int(s)) for t, s in items}
     if not pending:
         return
-    w = max(1, min(workers, len(items)))
-    k = 1 if backend == "process" else max(1, min(envs_per_worker, len(items) // w))
-    shares = split_queue(list(items), w * k)  # share s: worker s // k, env s % k
+    k, shares = split_slots(list(items), workers, 1 if backend == "process" else envs_per_worker)
     primer_spec = chains_primer.primers.clone()
     per_batch = min(16, max_steps)
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
