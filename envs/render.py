@@ -98,9 +98,20 @@ class CameraRenderer:
         return out
 
     def close(self) -> None:
+        # mjr_freeContext deletes GL objects by name in whichever context is current, and every
+        # context numbers its objects alike: freeing ours while another env's context is current
+        # deleted that env's offscreen buffers (its front and wrist images then came out equal)
         if self._ctx is not None:
+            self._gl.make_current()
             self._ctx.free()
             self._ctx = None
         if self._gl is not None:
             self._gl.free()
             self._gl = None
+
+    def __del__(self) -> None:
+        # an env dropped without close(): free in our own context, not in whichever is current
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown may already have torn down EGL
+            pass
