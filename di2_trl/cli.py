@@ -24,8 +24,9 @@ COMMANDS: dict[str, str] = {
     "reproduce": "di2_trl.commands.reproduce",
 }
 
-# errors that carry a message meant for the user: printed without a traceback
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileNotFoundError, FileExistsError)
+# errors that carry a message meant for the user: printed without a traceback (OSError: a full disk,
+# a permission, a missing file — its message names the file)
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, OSError, MemoryError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except USER_ERRORS as err:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        if isinstance(err, MemoryError):
+            msg = f"out of memory ({err or 'allocation failed'}); use a smaller size, batch or fewer workers"
         print(f"di2 {args.command}: error: {msg}", file=sys.stderr)
         return 2
 

@@ -2,18 +2,22 @@
 
 Every area declares its own ``@dataclass`` subclass of :class:`Config`; nested configs compose.
 Loading is strict: an unknown key or a value of the wrong type raises :class:`ConfigError` naming
-the file, the dotted key and what was expected. The same config is saved (``save_yaml``) beside
-every dataset and checkpoint.
+the file, the dotted key and what was expected. Every config checks its values when it is made,
+however it is made: no float may be NaN or infinite, and each class declares the intervals of its
+numeric fields in ``BOUNDS``. The same config is saved (``save_yaml``) beside every dataset and
+checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
+import re
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+from typing import Any, ClassVar, Literal, TypeVar, Union, get_args, get_origin
 
 import yaml
 
@@ -28,7 +32,20 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass
 class Config:
-    """Base class of every config dataclass."""
+    """Base class of every config dataclass. A subclass that defines ``__post_init__`` calls
+    ``super().__post_init__()``."""
+
+    # field -> interval its value must lie in: "[1, inf)", "(0, 1)", "[0, 1]"; None values are not checked
+    BOUNDS: ClassVar[dict[str, str]] = {}
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for f in dataclasses.fields(self):
+            _check_finite(getattr(self, f.name), f"{name}.{f.name}")
+        for field_name, interval in self.BOUNDS.items():
+            value = getattr(self, field_name)
+            if value is not None and not _in_interval(value, interval):
+                raise ConfigError(f"{name}.{field_name} = {value!r} is outside {interval}")
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -105,6 +122,30 @@ def load_yaml(cls: type[C], path: str | Path, overrides: list[str] | tuple[str, 
 
 def save_yaml(cfg: Config, path: str | Path) -> None:
     atomic_write_text(Path(path), yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+_INTERVAL = re.compile(r"^([\[(])\s*([^,\s]+)\s*,\s*([^\])\s]+)\s*([\])])$")
+
+
+def _in_interval(value: float, interval: str) -> bool:
+    m = _INTERVAL.match(interval)
+    if m is None:
+        raise ValueError(f"bad interval {interval!r} (want e.g. '[1, inf)')")
+    lo, hi = float(m.group(2)), float(m.group(3))
+    above = value >= lo if m.group(1) == "[" else value > lo
+    below = value <= hi if m.group(4) == "]" else value < hi
+    return above and below
+
+
+def _check_finite(value: Any, where: str) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where} = {value!r}: NaN and infinite values are not allowed")
+    if isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{where}[{i}]")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{where}.{k}")
 
 
 def _join(prefix: str, key: str) -> str:

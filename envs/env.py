@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -28,6 +29,15 @@ PROPRIO_DIM = 15  # ee pos (3), ee quat wxyz (4), gripper opening (1), joint pos
 
 @dataclass
 class EnvConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "height": "[8, 2048]",
+        "width": "[8, 2048]",
+        "control_hz": "(0, 1000]",
+        "substeps": "[1, 1000]",
+        "pos_scale": "(0, 1]",
+        "rot_scale": "(0, 10]",
+        "max_steps": "[0, 100000]",
+    }
     height: int = 128
     width: int = 128
     cameras: tuple[str, ...] = CAMERA_NAMES
@@ -47,6 +57,7 @@ class EnvConfig(Config):
     layout_yaw_jitter: float = 0.25  # radians
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         self.cameras = tuple(self.cameras)
         bad = [c for c in self.cameras if c not in CAMERA_NAMES]
         if bad or not self.cameras:

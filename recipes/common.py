@@ -24,6 +24,7 @@ from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import VARIANTS, PolicyChains, build_policy, set_trainable, stage_modules
 from di2_trl.train import TrainConfig, Trainer
 from di2_trl.train.distributed import DistInfo, barrier, init_distributed
+from di2_trl.train.rundir import own_run_dir
 
 # re-exported: the pieces a recipe is made of
 from recipes.data import (  # noqa: F401
@@ -89,6 +90,7 @@ class RunConfig(Config):
     out_dir: str = "runs/train"
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' is not one of {sorted(VARIANTS)}")
         if self.stage in ("warmup", "align", "codebook", "finetune") and self.variant not in DI2_VARIANTS:
@@ -260,9 +262,15 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
     return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))
 
 
-def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
-    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/)."""
+def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False) -> Path:
+    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/).
+    An ``out_dir`` holding a run needs ``resume`` (continue it) or ``overwrite`` (replace it)."""
     dist = init_distributed()
+    with own_run_dir(cfg.out_dir, resume=resume, overwrite=overwrite, is_main=dist.is_main):
+        return _run_stage(cfg, resume, dist)
+
+
+def _run_stage(cfg: RunConfig, resume: bool, dist: DistInfo) -> Path:
     out = Path(cfg.out_dir)
     st = prepare_stage(cfg, dist)
     chains, data, loss, params, loss_params, extra, saved = (st.chains, st.data, st.loss, st.params,
@@ -314,7 +322,8 @@ def cli(stage: str, argv: list[str] | None = None) -> Path:
     p = argparse.ArgumentParser(prog=f"recipes/{stage}.py", description=f"train the '{stage}' stage")
     p.add_argument("--config", default=None, help=f"YAML run config (default: recipes/configs/{stage}.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in out_dir")
     p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. train.steps=100")
     args = p.parse_args(argv)
     cfg = load_run_config(args.config, args.overrides, stage=stage)
-    return run_stage(cfg, resume=args.resume)
+    return run_stage(cfg, resume=args.resume, overwrite=args.overwrite)

@@ -56,13 +56,13 @@ def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
         if not Path(d).is_dir():
             raise FileNotFoundError(f"datasets: dataset directory not found: {d}")
     if len(cfg.datasets) == 1:
-        return open_dataset(cfg.datasets[0], verify="size")
+        return open_dataset(cfg.datasets[0], verify="auto")  # fully verified once, then by size
     # several suites: one combined dataset, made once beside the run
     out = Path(cfg.out_dir) / "combined_data"
     if dist.is_main and not (out / "manifest.json").is_file():
         combine_datasets(cfg.datasets, out)
     barrier(dist)
-    return open_dataset(out, verify="size")
+    return open_dataset(out, verify="auto")
 
 
 def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,

@@ -69,6 +69,7 @@ class ReproduceConfig(Config):
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         import envs
 
         if not self.tasks:

@@ -16,6 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"one of {', '.join(CHOICES)} (a baseline name = stage 'baseline' with that variant)")
     p.add_argument("--config", default=None, help="YAML config (default: the stage's recipes/configs/<stage>.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in out_dir")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     # REMAINDER: options may come before or after the overrides (split again in _split)
     p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
@@ -23,12 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _split(args: argparse.Namespace) -> None:
-    """Move --resume / --print-config / --config FILE given among the overrides to their attributes."""
+    """Move --resume / --overwrite / --print-config / --config FILE given among the overrides to their attributes."""
     rest, items = [], list(args.overrides)
     while items:
         item = items.pop(0)
         if item == "--resume":
             args.resume = True
+        elif item == "--overwrite":
+            args.overwrite = True
         elif item == "--print-config":
             args.print_config = True
         elif item == "--config":
@@ -58,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         if args.print_config:
             print(yaml.safe_dump(pcfg.to_dict(), sort_keys=False), end="")
             return 0
-        for name, path in pipeline.main(pcfg, resume=args.resume).items():
+        for name, path in pipeline.main(pcfg, resume=args.resume, overwrite=args.overwrite).items():
             print(f"{name}: {path}")
         return 0
 
@@ -72,5 +75,5 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
         return 0
-    print(run_stage(cfg, resume=args.resume))
+    print(run_stage(cfg, resume=args.resume, overwrite=args.overwrite))
     return 0

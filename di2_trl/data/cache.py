@@ -19,6 +19,7 @@ from di2_trl.data import manifest as mf
 from di2_trl.data.storage import Dataset
 from di2_trl.data.transforms import DecodeFrames
 from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
+from di2_trl.resources import check_disk, exclusive_dir, memmap_like_allocated, remove_stale_temporaries
 
 CACHE_DIR = "cache"
 CACHE_INFO = "cache.json"
@@ -83,6 +84,17 @@ def build_feature_cache(
     if (path / CACHE_INFO).is_file():
         load_feature_cache(ds, encoder, preprocess=preprocess)  # validates
         return path
+    with exclusive_dir(ds.root / CACHE_DIR, "feature-cache build"):
+        if (path / CACHE_INFO).is_file():  # built by a concurrent run while we waited
+            load_feature_cache(ds, encoder, preprocess=preprocess)
+            return path
+        remove_stale_temporaries(ds.root / CACHE_DIR)
+        return _build(ds, encoder, key, path, batch_size=batch_size, preprocess=preprocess, device=device,
+                      dtype=dtype, progress=progress)
+
+
+def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, batch_size: int,
+           preprocess: Preprocess, device: str | torch.device, dtype: torch.dtype, progress: bool) -> Path:
     encoder = encoder.to(device).eval()
     n = ds.num_steps
     in_keys = list(encoder.in_keys)
@@ -99,7 +111,10 @@ def build_feature_cache(
                 raise ValueError(f"encoder {type(encoder).__name__} did not write its out_keys {missing}")
             res = res.apply(lambda t: t.to("cpu", dtype) if t.is_floating_point() else t.cpu())
             if out is None:
-                out = res[0].expand(n).memmap_like(prefix=tmp / "features")
+                row = res[0]
+                need = sum(t.numel() * t.element_size() for t in row.values(True, True)) * n
+                check_disk(tmp, need, f"the feature cache of {n} frames")
+                out = memmap_like_allocated(row.expand(n), tmp / "features")
             out[start:end] = res
         assert out is not None
         del out

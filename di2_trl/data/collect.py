@@ -10,16 +10,14 @@ them are counted as discarded.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import fcntl
 import functools
 import hashlib
 import math
 import shutil
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
@@ -30,6 +28,7 @@ from di2_trl.config import Config, save_yaml
 from di2_trl.data import manifest as mf
 from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, finalize, read_chunk_info, write_chunk
 from di2_trl.io import atomic_write_json, read_json
+from di2_trl.resources import check_disk, check_memory, exclusive_dir, remove_stale_temporaries
 
 COLLECT_INFO = "collect.json"
 # envs per worker process: 2 workers x 4 envs stepped 1.25-1.8x one env in one process here, 1 env each
@@ -40,6 +39,12 @@ DEMO_SEED_LIMIT = 1_000_000_000  # envs.tasks.spec.EVAL_SEED_BASE: evaluation se
 
 @dataclasses.dataclass
 class CollectConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "demos": "[1, inf)",
+        "size": "[8, 2048]",
+        "expert_noise": "[0, 1]",
+        "max_attempts_factor": "[1, inf)",
+    }
     suite: str = ""
     tasks: list[str] = dataclasses.field(default_factory=list)  # empty: every task of the suite
     demos: int = 50  # episodes kept per task
@@ -51,6 +56,7 @@ class CollectConfig(Config):
     env: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra EnvConfig fields
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.demos < 1:
             raise ValueError(f"demos must be >= 1, got {self.demos}")
         if self.size < 8:
@@ -141,22 +147,11 @@ def collect(
     if prepare_output(out, cfg):
         shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
         return out
-    with _exclusive(out):
+    with exclusive_dir(out, "`di2 collect`"):
         if (out / mf.MANIFEST).is_file():  # finished by a concurrent run while we waited
             return out
         return _collect(cfg, out, workers=workers, envs_per_worker=envs_per_worker, progress=progress,
                         env_fn=env_fn)
-
-
-@contextlib.contextmanager
-def _exclusive(out: Path) -> Iterator[None]:
-    """One collection per directory at a time; the OS drops the lock when the process dies (kill -9)."""
-    with open(out / ".lock", "w") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as err:
-            raise FileExistsError(f"{out}: another `di2 collect` is writing this directory") from err
-        yield
 
 
 def _collect(
@@ -170,7 +165,11 @@ def _collect(
     specs = [envs.get_task(t) for t in tasks]  # raises listing the valid names
     env_cfg = envs.EnvConfig(**{"height": cfg.size, "width": cfg.size, **cfg.env})
     chunks = out / CHUNKS_DIR
+    # under the lock: a temporary here was left by a run that died mid-write
+    remove_stale_temporaries(out)
+    remove_stale_temporaries(chunks)
     chunks.mkdir(exist_ok=True)
+    _check_plan(out, cfg, specs, env_cfg, min(workers * envs_per_worker, len(tasks) * cfg.demos))
     make = env_fn or envs.make_env
     total = len(tasks) * cfg.demos
     with tqdm(total=total, desc="collect", unit="ep", disable=not progress) as bar:
@@ -226,6 +225,30 @@ def _collect(
     finalize(out, paths, tasks=table, cameras=cameras, extra=extra)
     shutil.rmtree(chunks, ignore_errors=True)
     return out
+
+
+# the scripted experts finish in 35-45 % of a task's step limit (docs/EXPERTS.md): plan disk for half
+EXPECTED_LENGTH_FRACTION = 0.5
+
+
+def _check_plan(out: Path, cfg: CollectConfig, specs: Sequence[Any], env_cfg: Any, num_envs: int) -> None:
+    """Refuse up front a collection that cannot fit: the disk (the chunks, then the dataset built from
+    them, side by side until the chunks are removed) and the memory (each env holds its episode's
+    steps, observation and next observation, until the episode ends)."""
+    pixels = env_cfg.height * env_cfg.width * len(env_cfg.cameras)
+    stored = pixels * (3 + 2) + 256  # uint8 RGB + uint16 depth + the small per-step columns
+    in_memory = 2 * pixels * (3 + 4) + 512  # float32 depth, root and "next" observations
+    total = sum(cfg.demos * s.max_steps for s in specs)
+    kept = [len(_selection(_done_attempts(out / CHUNKS_DIR, ti), cfg.demos, cfg.keep_failed)[0])
+            for ti in range(len(specs))]
+    left = sum(max(0, cfg.demos - k) * s.max_steps for k, s in zip(kept, specs, strict=True))
+    size = f"{env_cfg.height}x{env_cfg.width}"
+    check_disk(out, int(stored * EXPECTED_LENGTH_FRACTION * (left + total)),
+               f"collecting {len(specs)} task(s) x {cfg.demos} demos at {size} (new chunks, then the dataset)")
+    longest = max(s.max_steps for s in specs)
+    check_memory(num_envs * longest * in_memory,
+                 f"collecting with {num_envs} env(s) at {size} (episodes of up to {longest} steps held in memory)",
+                 hint="use fewer --workers / --envs-per-worker or a smaller --size")
 
 
 def _plain(v: Any) -> Any:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
-from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, DatasetError
+from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, VERIFIED, DatasetError
 from di2_trl.data.storage import Dataset, open_dataset, write_dataset
 
 
@@ -27,7 +27,7 @@ def _prepare(out: Path) -> None:
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     if not names:
         return
-    if MANIFEST in names or not names <= {CONFIG, DATA_DIR, FINAL_DIR}:
+    if MANIFEST in names or not names <= {CONFIG, DATA_DIR, FINAL_DIR, VERIFIED}:
         raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite")
     try:
         load_yaml(CombineConfig, out / CONFIG)
@@ -35,6 +35,7 @@ def _prepare(out: Path) -> None:
         raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite") from err
     for sub in (DATA_DIR, FINAL_DIR):
         shutil.rmtree(out / sub, ignore_errors=True)
+    (out / VERIFIED).unlink(missing_ok=True)
 
 
 def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -> Dataset:

@@ -17,6 +17,7 @@ MANIFEST = "manifest.json"
 DATA_DIR = "data"  # the TED memmap TensorDict, one row per step
 FINAL_DIR = "final"  # the observation after the last step of each episode, one row per episode
 CONFIG = "config.yaml"
+VERIFIED = "verified.json"  # the last full verification and what it saw (see storage.open_dataset)
 IMAGE_ORIENTATION = "row 0 is the top of the image; channels first [C, H, W]; RGB order"
 
 _PACKAGES = ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy", "di2-trl")
@@ -84,7 +85,60 @@ def read_manifest(root: Path) -> dict[str, Any]:
     for field in ("arrays", "episodes", "tasks", "num_steps", "cameras"):
         if field not in man:
             raise DatasetError(f"{path}: manifest lacks the field '{field}'")
+    validate_manifest(man, path)
     return man
+
+
+def _need(ok: bool, path: Path, field: str, value: Any, want: str) -> None:
+    if not ok:
+        raise DatasetError(f"{path}: field '{field}' is {value!r}; expected {want}")
+
+
+def _is_int(v: Any, low: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+def validate_manifest(man: dict[str, Any], path: Path) -> None:
+    """Types, ranges and consistency of every field a reader relies on: the array table, the task
+    table and the episode table (contiguous offsets from 0, lengths >= 1, task indices in range)."""
+    arrays, tasks, episodes, cameras = man["arrays"], man["tasks"], man["episodes"], man["cameras"]
+    _need(isinstance(arrays, dict) and len(arrays) > 0, path, "arrays", arrays, "a non-empty mapping")
+    for name, e in arrays.items():
+        f = f"arrays.{name}"
+        _need(isinstance(e, dict), path, f, e, "a mapping")
+        _need(isinstance(e.get("file"), str) and e["file"] and not Path(e["file"]).is_absolute()
+              and ".." not in Path(e["file"]).parts, path, f"{f}.file", e.get("file"),
+              "a relative path inside the dataset")
+        _need(isinstance(e.get("dtype"), str), path, f"{f}.dtype", e.get("dtype"), "a dtype name")
+        _need(isinstance(e.get("shape"), list) and all(_is_int(d) for d in e["shape"]) and len(e["shape"]) >= 1,
+              path, f"{f}.shape", e.get("shape"), "a list of non-negative integers")
+        _need(_is_int(e.get("bytes")), path, f"{f}.bytes", e.get("bytes"), "a non-negative integer")
+        if "sha256" in e:
+            _need(isinstance(e["sha256"], str) and len(e["sha256"]) == 64, path, f"{f}.sha256", e["sha256"],
+                  "a sha256 hex digest")
+    _need(isinstance(cameras, dict) and len(cameras) > 0 and all(isinstance(c, str) for c in cameras), path,
+          "cameras", cameras, "a non-empty mapping of camera names")
+    _need(isinstance(tasks, list) and len(tasks) > 0, path, "tasks", tasks, "a non-empty list")
+    for i, t in enumerate(tasks):
+        _need(isinstance(t, dict), path, f"tasks[{i}]", t, "a mapping")
+        _need(t.get("index") == i and _is_int(t.get("index")), path, f"tasks[{i}].index", t.get("index"), str(i))
+        for k in ("name", "instruction"):
+            _need(isinstance(t.get(k), str) and t[k] != "", path, f"tasks[{i}].{k}", t.get(k), "a non-empty string")
+    _need(_is_int(man["num_steps"]), path, "num_steps", man["num_steps"], "a non-negative integer")
+    _need(isinstance(episodes, list) and len(episodes) > 0, path, "episodes", episodes, "a non-empty list")
+    start = 0
+    for i, e in enumerate(episodes):
+        f = f"episodes[{i}]"
+        _need(isinstance(e, dict), path, f, e, "a mapping")
+        _need(_is_int(e.get("start")) and e["start"] == start, path, f"{f}.start", e.get("start"),
+              f"{start} (episodes are stored back to back from step 0)")
+        _need(_is_int(e.get("length"), 1), path, f"{f}.length", e.get("length"), "an integer >= 1")
+        _need(_is_int(e.get("task_index")) and e["task_index"] < len(tasks), path, f"{f}.task_index",
+              e.get("task_index"), f"an integer in [0, {len(tasks)})")
+        if "success" in e:
+            _need(isinstance(e["success"], bool), path, f"{f}.success", e["success"], "true or false")
+        start += e["length"]
+    _need(start == man["num_steps"], path, "num_steps", man["num_steps"], f"{start} (the sum of the episode lengths)")
 
 
 def check_arrays(root: Path, arrays: dict[str, dict[str, Any]], *, checksums: bool) -> None:

@@ -15,6 +15,7 @@ uint8 RGB + uint16 depth.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from di2_trl import keys
 from di2_trl.data import manifest as mf
 from di2_trl.data.depth_codec import DEPTH_DTYPE, decode_depth, encode_depth
-from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
+from di2_trl.resources import memmap_allocated, memmap_like_allocated
 
 CHUNKS_DIR = "chunks"
 CHUNK_INFO = "episode.json"
@@ -78,8 +80,8 @@ def write_chunk(path: Path, info: dict[str, Any], steps: TensorDict | None, fina
     Discarded (failed) episodes are written without arrays so that a resumed run skips them too."""
     with atomic_dir(path) as tmp:
         if steps is not None and final is not None:
-            steps.memmap(prefix=tmp / "steps")
-            final.memmap(prefix=tmp / "final")
+            memmap_allocated(steps, tmp / "steps")
+            memmap_allocated(final, tmp / "final")
         atomic_write_json(tmp / CHUNK_INFO, info)
 
 
@@ -140,7 +142,7 @@ def write_dataset(
         shutil.rmtree(root / sub, ignore_errors=True)
     table = []
     with atomic_dir(root / mf.DATA_DIR) as tmp:
-        data = ref_steps[0].expand(n).memmap_like(prefix=tmp)
+        data = memmap_like_allocated(ref_steps[0].expand(n), tmp)
         start = 0
         for i, (s, _, info) in enumerate(episodes):
             end = start + s.shape[0]
@@ -151,7 +153,7 @@ def write_dataset(
             start = end
         del data
     with atomic_dir(root / mf.FINAL_DIR) as tmp:
-        fin = ref_final[0].expand(len(episodes)).memmap_like(prefix=tmp)
+        fin = memmap_like_allocated(ref_final[0].expand(len(episodes)), tmp)
         for i, (_, f, _) in enumerate(episodes):
             fin[i : i + 1] = f
         del fin
@@ -177,7 +179,7 @@ def write_dataset(
     return man
 
 
-_OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR}
+_OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR, mf.VERIFIED}
 
 
 def _check_writable(root: Path) -> None:
@@ -259,7 +261,9 @@ class Dataset:
 
 def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
     """Open and check a dataset. ``verify``: ``"size"`` (files exist with the manifest's sizes, shapes,
-    dtypes, episode table), ``"full"`` (also every sha256), ``"auto"`` (full below 1 GiB)."""
+    dtypes, episode table), ``"full"`` (also every sha256 and every frame, see :func:`check_frames`),
+    ``"auto"`` (full once: the result is remembered in ``verified.json`` beside the manifest, and
+    later opens check sizes only while the manifest and the array files are unchanged since)."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset directory not found: {root}")
@@ -267,8 +271,9 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
         raise ValueError(f"verify must be 'auto', 'size' or 'full', got {verify!r}")
     man = mf.read_manifest(root)
     arrays = man["arrays"]
-    total = sum(int(a["bytes"]) for a in arrays.values())
-    mf.check_arrays(root, arrays, checksums=verify == "full" or (verify == "auto" and total < (1 << 30)))
+    stamp = _file_stamp(root, arrays)
+    full = verify == "full" or (verify == "auto" and not _verified(root, stamp))
+    mf.check_arrays(root, arrays, checksums=full)
     tds = {}
     for sub in (mf.DATA_DIR, mf.FINAL_DIR):
         try:
@@ -278,7 +283,58 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
         _check_against_manifest(root, sub, tds[sub], arrays)
     ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR])
     _check_episode_table(ds)
+    if full:
+        check_frames(ds)
+        with contextlib.suppress(OSError):  # a read-only dataset is verified again next time
+            atomic_write_json(root / mf.VERIFIED, stamp)
     return ds
+
+
+def _file_stamp(root: Path, arrays: dict[str, Any]) -> dict[str, Any]:
+    """What a full verification vouches for: the manifest's bytes and each array file's size and mtime."""
+    files = {}
+    for e in arrays.values():
+        with contextlib.suppress(OSError):
+            st = (root / e["file"]).stat()
+            files[e["file"]] = [st.st_size, st.st_mtime_ns]
+    return {"manifest_sha256": sha256_file(root / mf.MANIFEST), "files": files,
+            "checks": ["sizes", "sha256", "shapes", "episode table", "frames"]}
+
+
+def _verified(root: Path, stamp: dict[str, Any]) -> bool:
+    try:
+        return read_json(root / mf.VERIFIED, "verification record") == stamp
+    except (OSError, ValueError):
+        return False
+
+
+def check_frames(ds: Dataset, rows: int = 2048) -> None:
+    """Refuse frames no correct render produces: two cameras' RGB images byte-identical, or a depth
+    image at the near plane everywhere (nothing drawn). Both are what a damaged GL context gives
+    (the render-context bug fixed in session 5: a collection with several envs per process stored
+    the wrist image as the front one, or a 10 mm constant depth)."""
+    cams = ds.cameras
+    near_mm = {c: int(round(float(ds.manifest["cameras"][c].get("near", 0.0)) * 1000)) for c in cams}
+    bad: dict[str, list[int]] = {}
+    for start in range(0, ds.num_steps, rows):
+        part = ds.data[start:start + rows]
+        rgb = {c: part.get(keys.rgb(c)).flatten(1) for c in cams}
+        for i, a in enumerate(cams):
+            for b in cams[i + 1:]:
+                same = (rgb[a] == rgb[b]).all(1).nonzero().flatten()
+                bad.setdefault(f"'{a}' and '{b}' RGB identical", []).extend((same + start).tolist())
+        for c in cams:
+            d = part.get(keys.depth(c)).flatten(1).to(torch.int32)  # no uint16 reductions in torch
+            flat = (d.amax(1) <= near_mm[c] + 1).nonzero().flatten()
+            bad.setdefault(f"'{c}' depth at the near plane everywhere", []).extend((flat + start).tolist())
+    bad = {k: v for k, v in bad.items() if v}
+    if bad:
+        starts, _ = ds.episode_bounds()
+        def where(steps: list[int]) -> str:
+            eps = sorted({int(torch.searchsorted(starts, s, right=True)) - 1 for s in steps})
+            return f"{len(steps)} frames in episodes {eps[:10]}{' ...' if len(eps) > 10 else ''}"
+        lines = "; ".join(f"{k}: {where(v)}" for k, v in bad.items())
+        raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: corrupted renders ({lines}); recollect this dataset")
 
 
 def _check_against_manifest(root: Path, sub: str, td: TensorDictBase, arrays: dict[str, Any]) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -22,6 +22,12 @@ from di2_trl.data.transforms import DecodeFrames, DepthPreprocess
 
 @dataclasses.dataclass
 class WindowConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "pad": "[0, inf)",
+        "val_fraction": "[0, 1)",
+        "depth_noise": "[0, 10]",
+        "prefetch": "[0, 64]",
+    }
     window: int = 12  # T: steps per window
     stride: int = 6  # steps between successive window starts (release: starts 0, 6, 12, ...)
     pad: int = 11  # episode-start padding: extra windows start at -stride, -2*stride, ... >= -pad
@@ -39,6 +45,7 @@ class WindowConfig(Config):
     prefetch: int = 0  # batches sampled ahead in background threads (torchrl ReplayBuffer prefetch)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("window", "stride", "frame_skip", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -50,7 +50,7 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
 
     if not checkpoints:
         raise ValueError("give at least one checkpoint to the action-prediction error")
-    ds = open_dataset(dataset, verify="size")
+    ds = open_dataset(dataset, verify="auto")
     models, headers = [], []
     for ck in checkpoints:  # every input is checked before anything is computed or written
         chains, header = load_completion_checkpoint(ck, "the action-prediction error")

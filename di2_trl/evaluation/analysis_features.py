@@ -45,7 +45,7 @@ def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str |
     """Write ``features.json``, ``features.md`` and ``features.png`` into ``out_dir``."""
     from di2_trl.data.storage import open_dataset
 
-    ds = open_dataset(dataset, verify="size")
+    ds = open_dataset(dataset, verify="auto")
     chains, header = load_completion_checkpoint(checkpoint, "the depth-feature fidelity")
     check_dataset_env(ds, header, Path(checkpoint))
     idx = heldout_episodes(ds, episodes, max_episodes, *training_split(header))

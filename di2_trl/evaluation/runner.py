@@ -16,7 +16,7 @@ import dataclasses
 import functools
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from tqdm import tqdm
@@ -37,6 +37,13 @@ MAX_TRIALS = 50
 
 @dataclasses.dataclass
 class EvalConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "depth_noise": "[0, 10]",
+        "max_steps": "[1, 100000]",
+        "workers": "[1, 512]",
+        "envs_per_worker": "[1, 256]",
+        "video": "[0, 100000]",
+    }
     modality: Literal["rgb", "rgbd"] = "rgb"
     trials: int = MAX_TRIALS  # initial states per task: the first `trials` of the task's fixed 50
     workers: int = 1  # env processes; 1 = in-process
@@ -54,6 +61,7 @@ class EvalConfig(Config):
     progress: bool = True
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not 1 <= self.trials <= MAX_TRIALS:
             raise ValueError(f"trials must be in [1, {MAX_TRIALS}] (the fixed evaluation initial states), "
                              f"got {self.trials}")

@@ -7,7 +7,7 @@ sizes of the authors' release (OpenCLIP ViT-L/14 at 224², 6-layer perceivers wi
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import ClassVar, Literal
 
 from di2_trl.config import Config
 from di2_trl.keys import CAMERAS
@@ -15,6 +15,14 @@ from di2_trl.keys import CAMERAS
 
 @dataclasses.dataclass
 class ViTConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "image_size": "[8, inf)",
+        "patch": "[1, inf)",
+        "width": "[1, inf)",
+        "depth": "[1, inf)",
+        "heads": "[1, inf)",
+        "mlp_ratio": "(0, inf)",
+    }
     image_size: int = 128
     patch: int = 16
     width: int = 128
@@ -27,18 +35,40 @@ class ViTConfig(Config):
     # cache and a later image-fed policy get the same encoder
     init_seed: int = 0
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.image_size % self.patch:
+            raise ValueError(f"vit.image_size {self.image_size} is not a multiple of vit.patch {self.patch}")
+        if self.width % self.heads:
+            raise ValueError(f"vit.width {self.width} is not divisible by vit.heads {self.heads}")
+
 
 @dataclasses.dataclass
 class PreprocessConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "depth_min": "(0, inf)",
+        "depth_max": "(0, inf)",
+    }
     # OpenCLIP's RGB normalisation (release); depth gets the same one after being made 3-channel
     mean: tuple[float, float, float] = (0.48145466, 0.4578275, 0.40821073)
     std: tuple[float, float, float] = (0.26862954, 0.26130258, 0.27577711)
     depth_min: float = 0.01
     depth_max: float = 5.0
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.depth_min >= self.depth_max:
+            raise ValueError(f"need preprocess.depth_min < depth_max, got {self.depth_min} and {self.depth_max}")
+        if any(v <= 0 for v in self.std):
+            raise ValueError(f"preprocess.std must be > 0, got {list(self.std)}")
+
 
 @dataclasses.dataclass
 class TextConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "max_len": "[1, inf)",
+        "vocab_size": "[1, inf)",
+    }
     kind: Literal["hashed", "minilm"] = "hashed"
     max_len: int = 16
     vocab_size: int = 4096  # hashed fallback: number of word buckets
@@ -47,6 +77,13 @@ class TextConfig(Config):
 
 @dataclasses.dataclass
 class PerceiverConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "layers": "[1, inf)",
+        "latents": "[1, inf)",
+        "heads": "[1, inf)",
+        "dim_head": "[1, inf)",
+        "ff_mult": "[1, inf)",
+    }
     layers: int = 2
     latents: int = 16
     heads: int = 4
@@ -56,6 +93,13 @@ class PerceiverConfig(Config):
 
 @dataclasses.dataclass
 class DCMConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "tokens": "[1, inf)",
+        "layers": "[1, inf)",
+        "heads": "[1, inf)",
+        "dim_head": "[1, inf)",
+        "ff_mult": "[1, inf)",
+    }
     kind: Literal["dcm", "mlp"] = "dcm"
     tokens: int | None = None  # k; None = the perceiver's latent count
     layers: int = 2
@@ -68,6 +112,12 @@ class DCMConfig(Config):
 
 @dataclasses.dataclass
 class CodebookConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "num_codes": "[2, inf)",
+        "decay": "[0, 1)",
+        "beta": "[0, inf)",
+        "dead_threshold": "[0, inf)",
+    }
     num_codes: int = 512
     distance: Literal["cosine", "l2"] = "cosine"
     decay: float = 0.99  # λ of the usage running average
@@ -79,6 +129,13 @@ class CodebookConfig(Config):
 
 @dataclasses.dataclass
 class FusionConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "layers": "[1, inf)",
+        "heads": "[1, inf)",
+        "dim_head": "[1, inf)",
+        "ff_mult": "[1, inf)",
+        "gate_init": "[-10, 10]",
+    }
     layers: int = 2
     heads: int = 4
     dim_head: int = 32
@@ -90,6 +147,13 @@ class FusionConfig(Config):
 
 @dataclasses.dataclass
 class HeadConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "hidden": "[1, inf)",
+        "layers": "[1, inf)",
+        "dropout": "[0, 1)",
+        "proprio_dim": "[1, inf)",
+        "window": "[1, inf)",
+    }
     hidden: int = 256
     # one layer at the CPU size: re-running a 2-layer LSTM over the 12-step window each control step
     # cost ~0.9 ms of a 10 ms budget (docs/BENCHMARKS.md, "Policy"); the release uses 4 (release_config)
@@ -102,6 +166,11 @@ class HeadConfig(Config):
 
 @dataclasses.dataclass
 class ModelConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "width": "[1, inf)",
+        "dropout_p_rgb": "[0, 1]",
+        "dropout_p_depth": "[0, 1]",
+    }
     cameras: tuple[str, ...] = CAMERAS
     width: int = 128  # the shared token width (perceivers, DCM, codebook, fusion)
     vit: ViTConfig = dataclasses.field(default_factory=ViTConfig)
@@ -121,6 +190,16 @@ class ModelConfig(Config):
     di2_train_depth: Literal["real", "pred"] = "real"
     # component overrides: {"dcm": "my_pkg.my_mod:MyDCM"} or a registry name (see docs/MODULES.md)
     components: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.cameras = tuple(self.cameras)
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras must be distinct names from {list(CAMERAS)}, got {list(self.cameras)}")
+        if self.dropout_p_rgb + self.dropout_p_depth > 1:
+            raise ValueError(f"dropout_p_rgb + dropout_p_depth must be <= 1, got {self.dropout_p_rgb} + "
+                             f"{self.dropout_p_depth}")
 
 
 def tiny_config() -> ModelConfig:

@@ -1,13 +1,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 from di2_trl.config import Config
 
 
 @dataclass
 class OptimConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "lr": "(0, 10]",
+        "weight_decay": "[0, 10]",
+        "warmup_steps": "[0, inf)",
+        "grad_clip": "[0, inf)",
+    }
     name: Literal["adamw", "adam"] = "adamw"
     lr: float = 1e-4
     weight_decay: float = 0.1
@@ -18,14 +24,21 @@ class OptimConfig(Config):
     grad_clip: float = 1.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.lr <= 0:
             raise ValueError(f"optim.lr must be > 0, got {self.lr}")
         if self.warmup_steps < 0:
             raise ValueError(f"optim.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"optim.betas must lie in [0, 1), got {list(self.betas)}")
 
 
 @dataclass
 class TrainConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {
+        "num_threads": "[0, 1024]",
+        "val_batches": "[0, inf)",
+    }
     steps: int = 1000
     batch_size: int = 32
     ckpt_every: int = 250
@@ -41,6 +54,7 @@ class TrainConfig(Config):
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")

@@ -220,6 +220,8 @@ class Trainer:
             torch.set_num_threads(self.cfg.num_threads)
         resumed = self.resume() if resume else False
         if not resumed:
+            if self.dist.is_main:  # a fresh start (or a resume before any checkpoint): no old rows
+                truncate_csv_logs(self.out_dir / "logs", -1)
             torch.manual_seed(self.cfg.seed)
             broadcast_parameters(self.params, self.dist)
             torch.manual_seed(self.cfg.seed + 1000 * self.dist.rank)

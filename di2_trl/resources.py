@@ -1,0 +1,127 @@
+"""Disk, memory and lock checks shared by every writer (collection, the feature cache, training, evaluation).
+
+A memory-mapped file is created sparse: writing its pages on a full disk kills the process with
+SIGBUS, without a message. Every memmap the project writes is therefore allocated first
+(``posix_fallocate``), which turns a full disk into an ``OSError`` (ENOSPC) naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+from tensordict import TensorDict, TensorDictBase
+
+MiB = float(1 << 20)
+
+
+class InsufficientResources(ValueError):
+    """The plan needs more disk or memory than the machine has free; the message gives the numbers."""
+
+
+def free_disk_bytes(path: str | Path) -> int:
+    """Free bytes on the filesystem that holds ``path`` (or its nearest existing parent)."""
+    p = Path(path).absolute()
+    while not p.exists():
+        p = p.parent
+    return shutil.disk_usage(p).free
+
+
+def available_memory_bytes() -> int:
+    """MemAvailable of /proc/meminfo (what can be allocated without swapping)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def check_disk(path: str | Path, need: int, what: str) -> None:
+    free = free_disk_bytes(path)
+    if need > free:
+        raise InsufficientResources(
+            f"{what} needs about {need / MiB:.1f} MiB of disk at {path}, but only {free / MiB:.1f} MiB are free; "
+            "free some space or write elsewhere"
+        )
+
+
+def check_memory(need: int, what: str, hint: str = "") -> None:
+    avail = available_memory_bytes()
+    if need > avail:
+        raise InsufficientResources(
+            f"{what} needs about {need / MiB:.0f} MiB of memory, but only {avail / MiB:.0f} MiB are available"
+            + (f"; {hint}" if hint else "")
+        )
+
+
+def allocate_files(td: TensorDictBase, where: str | Path) -> None:
+    """Reserve the blocks of every memory-mapped file of ``td`` (ENOSPC here, not SIGBUS later)."""
+    for key in td.keys(include_nested=True, leaves_only=True):
+        name = getattr(td.get(key), "filename", None)
+        if not name:
+            continue
+        size = os.path.getsize(name)
+        fd = os.open(name, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise OSError(err.errno, f"no space left on device for {size / MiB:.1f} MiB while writing {where} "
+                              f"({free_disk_bytes(name) / MiB:.1f} MiB free)", str(name)) from err
+            if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a filesystem without fallocate
+                raise
+        finally:
+            os.close(fd)
+
+
+def memmap_like_allocated(td: TensorDictBase, prefix: str | Path) -> TensorDict:
+    """``td.memmap_like(prefix)`` with its files' blocks reserved."""
+    out = td.memmap_like(prefix=prefix)
+    allocate_files(out, prefix)
+    return out
+
+
+def memmap_allocated(td: TensorDictBase, prefix: str | Path) -> TensorDict:
+    """``td.memmap(prefix)``, but a full disk raises ``OSError`` instead of killing the process."""
+    out = memmap_like_allocated(td, prefix)
+    out.update_(td)
+    return out
+
+
+def remove_stale_temporaries(directory: str | Path) -> list[Path]:
+    """Delete the ``.NAME.*.tmp`` files and directories that an interrupted atomic write left in
+    ``directory``. Only call it while holding the directory's lock: a live writer's temporaries
+    look the same."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    gone = []
+    for p in d.glob(".*.tmp"):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+        gone.append(p)
+    return gone
+
+
+@contextlib.contextmanager
+def exclusive_dir(directory: str | Path, what: str) -> Iterator[None]:
+    """Hold ``directory/.lock`` for the block: one writer per directory. The OS drops the lock when
+    the process dies (kill -9), so a crashed run never blocks the next one."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / ".lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            raise FileExistsError(f"{d}: another {what} is writing this directory") from err
+        yield
