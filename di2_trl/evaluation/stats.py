@@ -20,9 +20,11 @@ class Rate:
     def ci95(self) -> tuple[float, float]:
         return wilson_interval(self.successes, self.trials)
 
-    def to_dict(self) -> dict[str, float | int | list[float]]:
+    def to_dict(self) -> dict[str, float | int | list[float] | None]:
         lo, hi = self.ci95
-        return {"successes": self.successes, "trials": self.trials, "rate": self.rate, "ci95": [lo, hi]}
+        # no trials: the rate is undefined (null in JSON, which has no NaN)
+        rate = self.rate if self.trials else None
+        return {"successes": self.successes, "trials": self.trials, "rate": rate, "ci95": [lo, hi]}
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
