@@ -4,14 +4,15 @@
 windows, a deployment chain on ``[B]`` frames with the rolling history, and (where the variant can
 use it) an RGB-D deployment chain. All chains share one set of components (``.modules``).
 Components are resolved through a registry or an import path (``cfg.components``), so replacing
-one (e.g. the DCM) is one line of config.
+one (e.g. the DCM) is one line of config. An import path runs code named by the config, so it is only
+imported with ``trust_code=True`` (:class:`UntrustedCodeError` otherwise); registry names always work.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -121,6 +122,40 @@ def _default_name(kind: str, cfg: ModelConfig, spec: VariantSpec) -> str:
     return next(iter(REGISTRY[kind]))
 
 
+class UntrustedCodeError(ValueError):
+    """A config names code by import path (``pkg.mod:Obj``) and the caller did not opt in to importing it."""
+
+    def __init__(self, paths: Mapping[str, str], source: str | None = None) -> None:
+        self.paths = dict(paths)
+        self.source = source
+        where = f"{source}: " if source else ""
+        listed = "\n  ".join(f"components.{slot} = '{path}'" for slot, path in sorted(self.paths.items()))
+        super().__init__(
+            f"{where}refusing to import code named by import path in the model config "
+            f"({len(self.paths)} untrusted):\n  {listed}\n"
+            "Importing a path runs whatever code it names. If you trust where this config comes from, opt in with "
+            "trust_code=True (Python) or --trust-code (di2 train / eval / analyze); registry names "
+            "(register_component) need no opt-in."
+        )
+
+
+def is_import_path(name: str) -> bool:
+    """Whether a ``components`` value is an import path (``pkg.mod:Obj``) rather than a registry name."""
+    return ":" in name
+
+
+def import_paths(cfg: ModelConfig) -> dict[str, str]:
+    """The ``components`` slots of ``cfg`` given as import paths: ``{slot: "pkg.mod:Obj"}``."""
+    return {slot: name for slot, name in cfg.components.items() if is_import_path(str(name))}
+
+
+def check_trusted(cfg: ModelConfig, trust_code: bool, source: str | None = None) -> None:
+    """Raise :class:`UntrustedCodeError` listing every import path of ``cfg`` unless ``trust_code``."""
+    paths = import_paths(cfg)
+    if paths and not trust_code:
+        raise UntrustedCodeError(paths, source)
+
+
 def _import(path: str) -> Any:
     mod_name, _, attr = path.partition(":")
     try:
@@ -134,12 +169,17 @@ def _import(path: str) -> Any:
     return obj
 
 
-def build_component(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec()) -> nn.Module:
-    """The component ``kind``: ``cfg.components[kind]`` (registry name or ``pkg.mod:Obj``) or the default."""
+def build_component(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec(), *,
+                    trust_code: bool = False) -> nn.Module:
+    """The component ``kind``: ``cfg.components[kind]`` (registry name or ``pkg.mod:Obj``) or the default.
+
+    An import path is imported only with ``trust_code=True`` (:class:`UntrustedCodeError` otherwise)."""
     if kind not in REGISTRY:
         raise KeyError(f"unknown component kind '{kind}'; kinds: {sorted(REGISTRY)}")
     name = cfg.components.get(kind) or _default_name(kind, cfg, spec)
-    if ":" in name:
+    if is_import_path(name):
+        if not trust_code:
+            raise UntrustedCodeError({kind: name})
         factory = _import(name)
     elif name in REGISTRY[kind]:
         factory = REGISTRY[kind][name]
@@ -191,28 +231,33 @@ class PolicyChains:
         return self.modules.parameters()
 
 
-def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool = False) -> PolicyChains:
-    """Build the training / deployment chains of ``variant`` (see :data:`VARIANTS`)."""
+def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool = False, *,
+                 trust_code: bool = False) -> PolicyChains:
+    """Build the training / deployment chains of ``variant`` (see :data:`VARIANTS`).
+
+    ``cfg.components`` given as import paths (``pkg.mod:Obj``) are imported only with ``trust_code=True``;
+    otherwise :class:`UntrustedCodeError` lists them all before anything is imported or built."""
     if variant not in VARIANTS:
         raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)}")
     cfg = cfg or ModelConfig()
+    check_trusted(cfg, trust_code)
     spec = VARIANTS[variant]
     if spec.completion and (spec.dcm_kind or cfg.dcm.kind) == "mlp" and cfg.dcm.input == "vit":
         raise ValueError("dcm.kind='mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
     mods: dict[str, nn.Module] = {}
     if not from_cache:
-        mods["vit"] = build_component("vit", cfg, spec)
-    mods["text"] = build_component("text", cfg, spec)
-    mods["proj_rgb"] = build_component("proj_rgb", cfg, spec)
+        mods["vit"] = build_component("vit", cfg, spec, trust_code=trust_code)
+    mods["text"] = build_component("text", cfg, spec, trust_code=trust_code)
+    mods["proj_rgb"] = build_component("proj_rgb", cfg, spec, trust_code=trust_code)
     if spec.depth_branch:
-        mods["proj_depth"] = build_component("proj_depth", cfg, spec)
+        mods["proj_depth"] = build_component("proj_depth", cfg, spec, trust_code=trust_code)
     if spec.completion:
-        mods["dcm"] = build_component("dcm", cfg, spec)
+        mods["dcm"] = build_component("dcm", cfg, spec, trust_code=trust_code)
     if spec.codebook:
-        mods["codebook"] = build_component("codebook", cfg, spec)
+        mods["codebook"] = build_component("codebook", cfg, spec, trust_code=trust_code)
     mods["visual"] = VisualTokens(_slots(cfg, spec), cfg.width, prompts=spec.prompts)
-    mods["fusion"] = build_component("fusion", cfg, spec)
-    mods["head"] = build_component("head", cfg, spec)
+    mods["fusion"] = build_component("fusion", cfg, spec, trust_code=trust_code)
+    mods["head"] = build_component("head", cfg, spec, trust_code=trust_code)
     modules = nn.ModuleDict(mods)
     if spec.codebook and spec.completion:
         train_depth: DepthSource = "q_pred" if cfg.di2_train_depth == "pred" else "q_real"
@@ -309,7 +354,7 @@ def _per_cam(kind: str, modules: nn.ModuleDict, wrapper: Callable, src: Callable
 
 
 def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
-                      vit: nn.Module | None = None) -> TensorDictSequential:
+                      vit: nn.Module | None = None, *, trust_code: bool = False) -> TensorDictSequential:
     """The frozen image → ViT-feature chain (preprocessing + shared ViT) that the feature cache stores.
 
     Images ``rgb(cam)`` (and ``depth(cam)``) → ``vit_rgb(cam)`` (and ``vit_depth(cam)``); a policy
@@ -317,7 +362,7 @@ def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
     """
     cfg = cfg or ModelConfig()
     cams, size = list(cfg.cameras), cfg.vit.image_size
-    vit = vit if vit is not None else build_component("vit", cfg)
+    vit = vit if vit is not None else build_component("vit", cfg, trust_code=trust_code)
     steps = [rgb_preprocess_module(cfg.preprocess, size, cams),
              vit_module(vit, [keys.rgb_in(c) for c in cams], [keys.vit_rgb(c) for c in cams])]
     if depth:
@@ -385,7 +430,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "STAGES", "REGISTRY", "PolicyChains", "VariantSpec", "build_policy", "build_component",
-    "build_vit_encoder",
+    "VARIANTS", "STAGES", "REGISTRY", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
+    "build_component", "build_vit_encoder", "check_trusted", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "count_parameters", "head_in_dim",
 ]

@@ -14,11 +14,11 @@ from pathlib import Path
 from recipes.common import BASELINE_VARIANTS, RunConfig, cli, run_stage
 
 
-def main(cfg: RunConfig, resume: bool = False) -> Path:
+def main(cfg: RunConfig, resume: bool = False, *, trust_code: bool = False) -> Path:
     if cfg.stage != "baseline" or cfg.variant not in BASELINE_VARIANTS:
         raise ValueError(f"recipes/baseline.py trains one of {list(BASELINE_VARIANTS)} at stage 'baseline', "
                          f"got {cfg.variant}/{cfg.stage}")
-    return run_stage(cfg, resume=resume)
+    return run_stage(cfg, resume=resume, trust_code=trust_code)
 
 
 if __name__ == "__main__":

@@ -12,10 +12,10 @@ from pathlib import Path
 from recipes.common import RunConfig, cli, run_stage
 
 
-def main(cfg: RunConfig, resume: bool = False) -> Path:
+def main(cfg: RunConfig, resume: bool = False, *, trust_code: bool = False) -> Path:
     if cfg.stage != "codebook":
         raise ValueError(f"recipes/codebook.py runs stage 'codebook', got '{cfg.stage}'")
-    return run_stage(cfg, resume=resume)
+    return run_stage(cfg, resume=resume, trust_code=trust_code)
 
 
 if __name__ == "__main__":

@@ -8,18 +8,18 @@ does the rest so the recipe files stay short and readable.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
 from torch import nn
 
-from di2_trl.checkpoint import save_checkpoint
+from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, save_checkpoint, write_tensor_file
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.windows import WindowConfig
-from di2_trl.io import atomic_dir
+from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import VARIANTS, PolicyChains, build_policy, set_trainable, stage_modules
 from di2_trl.train import TrainConfig, Trainer
@@ -41,6 +41,7 @@ from recipes.weights import (  # noqa: F401
     MODEL_DIR,
     SHIPPED,
     SHIPPED_DIR,
+    check_init_code,
     effective_model_config,
     full_chains,
     init_weights,
@@ -53,6 +54,8 @@ STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune"
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 LOSS_STATE = "loss_state.safetensors"  # parameters owned by the loss (CRD projections), for resume
+LOSS_STATE_JSON = "loss_state.json"  # its checksums, verified on resume
+LOSS_STATE_FORMAT = "di2-loss-state/1"
 
 DI2_VARIANTS = ("di2", "di2_mlp", "di2_no_dac", "di2_gt")
 BASELINE_VARIANTS = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
@@ -212,12 +215,16 @@ class StageSetup:
     saved: PolicyChains
 
 
-def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
-    """Build the stage's model (initialised from ``init_from``), data and loss."""
+def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: bool = False) -> StageSetup:
+    """Build the stage's model (initialised from ``init_from``), data and loss.
+
+    Import paths among the model's components that come from the ``init_from`` checkpoint are imported
+    only with ``trust_code=True``; those of the run's own ``model`` / ``model_overrides`` always are."""
     dist = dist or DistInfo()
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     model_cfg = effective_model_config(cfg)
+    check_init_code(cfg, model_cfg, trust_code)
     check_config(cfg, model_cfg)
     variant = chains_variant(cfg)
     init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
@@ -226,7 +233,8 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
     from di2_trl.modules.vit import make_vit
 
     vit = make_vit(model_cfg.vit)
-    chains = build_policy(variant, model_cfg, from_cache=cfg.use_cache)
+    # every import path left is the user's own (the run config) or was allowed by check_init_code
+    chains = build_policy(variant, model_cfg, from_cache=cfg.use_cache, trust_code=True)
     if not cfg.use_cache:
         vit = chains.modules["vit"]
     loaded = init_weights(chains, init, vit) if init is not None else []
@@ -260,11 +268,31 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None) -> StageSetup:
     return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))
 
 
-def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
-    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/)."""
+def save_loss_state(d: Path, loss: nn.Module) -> None:
+    """The loss's own parameters (CRD's projections) and, in ``loss_state.json``, their checksums."""
+    sums = write_tensor_file(d / LOSS_STATE, loss.state_dict())
+    atomic_write_json(d / LOSS_STATE_JSON, {"format": LOSS_STATE_FORMAT, "file": LOSS_STATE, **sums})
+
+
+def load_loss_state(d: Path) -> dict[str, torch.Tensor]:
+    """The loss state of checkpoint ``d``, verified against ``loss_state.json`` (a checkpoint written
+    before the record existed is read unverified, with a warning)."""
+    if not (d / LOSS_STATE_JSON).is_file() and (d / LOSS_STATE).is_file():
+        warnings.warn(f"{d}: no {LOSS_STATE_JSON} (written before checksums were recorded); "
+                      f"resuming from {d / LOSS_STATE} unverified", stacklevel=2)
+        return parse_tensors((d / LOSS_STATE).read_bytes(), d / LOSS_STATE)
+    record = read_json(d / LOSS_STATE_JSON, "loss state record")
+    if not isinstance(record, dict) or record.get("format") != LOSS_STATE_FORMAT:
+        raise CheckpointError(f"{d / LOSS_STATE_JSON}: not a loss state record of format {LOSS_STATE_FORMAT!r}")
+    return read_tensor_file(d / LOSS_STATE, record, recorded_in=d / LOSS_STATE_JSON, what="loss state")
+
+
+def run_stage(cfg: RunConfig, resume: bool = False, *, trust_code: bool = False) -> Path:
+    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/).
+    ``trust_code``: see :func:`prepare_stage`."""
     dist = init_distributed()
     out = Path(cfg.out_dir)
-    st = prepare_stage(cfg, dist)
+    st = prepare_stage(cfg, dist, trust_code=trust_code)
     chains, data, loss, params, loss_params, extra, saved = (st.chains, st.data, st.loss, st.params,
                                                              st.loss_params, st.extra, st.saved)
 
@@ -272,13 +300,13 @@ def run_stage(cfg: RunConfig, resume: bool = False) -> Path:
         save_checkpoint(d, saved, extra=extra)
         save_yaml(cfg, d / RUN_YAML)
         if loss_params:
-            save_file({k: v.detach().contiguous() for k, v in loss.loss.state_dict().items()}, str(d / LOSS_STATE))
+            save_loss_state(d, loss.loss)
 
     def load_model(d: Path) -> None:
-        state = read_state(d)
+        state = read_state(d)  # verified against the checkpoint's header
         chains.modules.load_state_dict({k: v for k, v in state.items() if not k.startswith("vit.")}, strict=False)
         if loss_params:
-            loss.loss.load_state_dict(load_file(str(d / LOSS_STATE)))
+            loss.loss.load_state_dict(load_loss_state(d))
 
     trainer = Trainer(
         loss, params, data.train.sample, cfg.train, out, save_model=save_model, load_model=load_model,
@@ -314,7 +342,9 @@ def cli(stage: str, argv: list[str] | None = None) -> Path:
     p = argparse.ArgumentParser(prog=f"recipes/{stage}.py", description=f"train the '{stage}' stage")
     p.add_argument("--config", default=None, help=f"YAML run config (default: recipes/configs/{stage}.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the init_from checkpoint's config names by import path")
     p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. train.steps=100")
     args = p.parse_args(argv)
     cfg = load_run_config(args.config, args.overrides, stage=stage)
-    return run_stage(cfg, resume=args.resume)
+    return run_stage(cfg, resume=args.resume, trust_code=args.trust_code)

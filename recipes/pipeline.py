@@ -68,8 +68,9 @@ def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig
                      teacher_from=teacher, use_cache=p.use_cache, out_dir=str(out))
 
 
-def main(p: PipelineConfig, resume: bool = False) -> dict[str, Path]:
-    """Returns {stage or baseline name: final checkpoint dir}."""
+def main(p: PipelineConfig, resume: bool = False, *, trust_code: bool = False) -> dict[str, Path]:
+    """Returns {stage or baseline name: final checkpoint dir}. ``trust_code``: import the components that
+    ``init_from``'s config names by import path (see :func:`recipes.common.prepare_stage`)."""
     root = Path(p.out_dir)
     results: dict[str, Path] = {}
     init = p.init_from
@@ -77,7 +78,8 @@ def main(p: PipelineConfig, resume: bool = False) -> dict[str, Path]:
         out = root / stage
         train = getattr(p, stage)
         if not (resume and _finished(out, train.steps)):
-            run_stage(stage_config(p, stage, p.variant, train, init, out), resume=resume and out.exists())
+            run_stage(stage_config(p, stage, p.variant, train, init, out), resume=resume and out.exists(),
+                      trust_code=trust_code)
         results[stage] = out / MODEL_DIR
         init = str(out / MODEL_DIR)
     budget = p.baseline or p.warmup.replace(steps=p.warmup.steps + p.finetune.steps)
@@ -86,7 +88,7 @@ def main(p: PipelineConfig, resume: bool = False) -> dict[str, Path]:
         teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
         if not (resume and _finished(out, budget.steps)):
             rc = stage_config(p, "baseline", name, budget, p.init_from, out, teacher)
-            run_stage(rc, resume=resume and out.exists())
+            run_stage(rc, resume=resume and out.exists(), trust_code=trust_code)
         results[name] = out / MODEL_DIR
     return results
 
@@ -100,9 +102,12 @@ def cli(argv: list[str] | None = None) -> dict[str, Path]:
     ap = argparse.ArgumentParser(prog="recipes/pipeline.py", description="run the whole DI² sequence")
     ap.add_argument("--config", default=str(CONFIG_DIR / "pipeline.yaml"))
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--trust-code", action="store_true",
+                    help="import the components that the init_from checkpoint's config names by import path")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args(argv)
-    return main(load_yaml(PipelineConfig, args.config, args.overrides), resume=args.resume)
+    return main(load_yaml(PipelineConfig, args.config, args.overrides), resume=args.resume,
+                trust_code=args.trust_code)
 
 
 if __name__ == "__main__":

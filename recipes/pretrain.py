@@ -16,11 +16,11 @@ from pathlib import Path
 from recipes.common import RunConfig, cli, run_stage
 
 
-def main(cfg: RunConfig, resume: bool = False) -> Path:
+def main(cfg: RunConfig, resume: bool = False, *, trust_code: bool = False) -> Path:
     if cfg.stage != "pretrain" or cfg.variant != "rgb":
         raise ValueError(f"recipes/pretrain.py trains stage 'pretrain' of variant 'rgb', got {cfg.stage}/{cfg.variant}")
     # a fresh model from cfg.model unless init_from names a checkpoint to continue from
-    return run_stage(cfg, resume=resume)
+    return run_stage(cfg, resume=resume, trust_code=trust_code)
 
 
 if __name__ == "__main__":

@@ -9,14 +9,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
-from safetensors.torch import load_file
+import yaml
 from torch import nn
 
 import di2_trl
-from di2_trl.checkpoint import HEADER, WEIGHTS, read_header
+from di2_trl.checkpoint import HEADER, checkpoint_dir, read_header, read_weights
 from di2_trl.io import read_json
 from di2_trl.modules.config import ModelConfig
-from di2_trl.policies import PolicyChains
+from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
 
 if TYPE_CHECKING:
     from recipes.common import RunConfig
@@ -30,6 +30,10 @@ MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the nex
 def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
     """A checkpoint directory from ``spec``: "shipped", a checkpoint dir, or a run dir (its model/)."""
     path = SHIPPED_DIR if spec == SHIPPED else Path(spec)
+    try:
+        checkpoint_dir(path)
+    except ValueError as err:
+        raise ValueError(f"{what} = '{spec}': {err}") from err
     for cand in (path, path / MODEL_DIR):
         if (cand / HEADER).is_file():
             return cand
@@ -42,10 +46,8 @@ def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
 
 
 def read_state(ckpt: Path) -> dict[str, torch.Tensor]:
-    f = ckpt / WEIGHTS
-    if not f.is_file():
-        raise FileNotFoundError(f"checkpoint weights not found: {f}")
-    return load_file(str(f))
+    """The checkpoint's weights, verified against its header (:func:`di2_trl.checkpoint.read_weights`)."""
+    return read_weights(ckpt)
 
 
 def effective_model_config(cfg: RunConfig) -> ModelConfig:
@@ -58,6 +60,33 @@ def effective_model_config(cfg: RunConfig) -> ModelConfig:
         # only pre-training may train the ViT (model.vit.freeze=false); every later stage keeps it frozen
         model = model.replace(vit={**model.vit.to_dict(), "freeze": True})
     return model.with_overrides(cfg.model_overrides, source="model_overrides")
+
+
+def _override_slots(overrides: list[str]) -> set[str]:
+    """The ``components`` slots that ``model_overrides`` set (``components={dcm: ...}`` or ``components.dcm=...``)."""
+    slots: set[str] = set()
+    for item in overrides:
+        key, _, raw = item.partition("=")
+        key = key.strip()
+        if key == "components":
+            value = yaml.safe_load(raw) if raw else {}
+            slots |= set(value) if isinstance(value, dict) else set()
+        elif key.startswith("components."):
+            slots.add(key.split(".", 1)[1])
+    return slots
+
+
+def check_init_code(cfg: RunConfig, model: ModelConfig, trust_code: bool) -> None:
+    """Refuse import paths that the model config inherits from the ``init_from`` checkpoint (a file, not the
+    user's config) unless ``trust_code``. The run's own ``model`` and ``model_overrides`` are the user's:
+    the paths they set are imported without the opt-in."""
+    if trust_code or not cfg.init_from:
+        return
+    user = _override_slots(cfg.model_overrides)
+    inherited = {slot: path for slot, path in import_paths(model).items() if slot not in user}
+    if inherited:
+        source = resolve_checkpoint(cfg.init_from) / HEADER
+        raise UntrustedCodeError(inherited, f"init_from = '{cfg.init_from}' ({source})")
 
 
 def init_weights(chains: PolicyChains, ckpt: Path, vit: nn.Module | None, *, only: set[str] | None = None) -> list[str]:

@@ -146,6 +146,28 @@ def test_cli_analyze(setup, tmp_path, capsys):
     assert "predicts no depth" in capsys.readouterr().err
 
 
+def test_cli_analyze_refuses_import_paths_unless_trusted(setup, tmp_path, monkeypatch, capsys):
+    from di2_trl.cli import main
+    from tests.helpers.untrusted import MODULE, marker_module, with_components
+
+    _, cks, ds = setup
+    marker = marker_module(tmp_path / "code", monkeypatch)
+    ck = with_components(cks["di2"], tmp_path / "ck", {"head": f"{MODULE}:head"})
+    for analysis in ("actions", "features"):
+        assert main(["analyze", analysis, str(ck), "--data", str(ds), "--episodes", "0",
+                     "--out", str(tmp_path / analysis), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert f"components.head = '{MODULE}:head'" in err and "--trust-code" in err
+    assert not marker.exists()
+    for analysis in ("actions", "features"):
+        assert main(["analyze", analysis, str(ck), "--data", str(ds), "--episodes", "0",
+                     "--out", str(tmp_path / analysis), "--no-progress", "--trust-code"]) == 0
+    assert marker.exists()
+    assert main(["analyze", "noise-sweep", f"{ck}@rgb", "--suite", "spatial", "--task", "bowl_behind_plate",
+                 "--trials", "1", "--max-steps", "2", "--out", str(tmp_path / "n"), "--no-progress"]) == 2
+    assert f"components.head = '{MODULE}:head'" in capsys.readouterr().err
+
+
 def test_heldout_split_comes_from_the_training_run(setup):
     from di2_trl.data.storage import open_dataset
     from di2_trl.evaluation.analysis_replay import heldout_episodes, training_split

@@ -237,3 +237,70 @@ def test_checkpoint_without_env_config_uses_its_image_size(tmp_path):
     with pytest.warns(UserWarning, match="does not record the env config"):
         loaded = load_for_eval(ck, "rgb")
     assert loaded.env == {"height": 24, "width": 24} and not loaded.env_recorded
+
+
+def test_cli_eval_refuses_import_paths_unless_trusted(ckpts, tmp_path, monkeypatch, capsys):
+    from di2_trl import policies
+    from di2_trl.cli import main
+    from tests.helpers.untrusted import MODULE, marker_module, with_components
+
+    marker = marker_module(tmp_path / "code", monkeypatch)
+    bad = with_components(ckpts["rgb"], tmp_path / "bad", {"head": "builtins:print", "fusion": f"{MODULE}:fusion"})
+    args = ["--suite", "spatial", "--task", "bowl_behind_plate", "--trials", "1", "--max-steps", "2", "--no-progress"]
+    with monkeypatch.context() as m:
+        m.setattr(policies, "_import", lambda p: pytest.fail(f"imported {p}"))
+        assert main(["eval", str(bad), *args, "--out", str(tmp_path / "a")]) == 2
+    cap = capsys.readouterr()
+    assert "components.head = 'builtins:print'" in cap.err and f"components.fusion = '{MODULE}:fusion'" in cap.err
+    assert "--trust-code" in cap.err and str(bad / HEADER) in cap.err
+    assert not marker.exists() and "ModelConfig(" not in cap.out and not (tmp_path / "a").exists()
+    good = with_components(ckpts["rgb"], tmp_path / "good", {"head": f"{MODULE}:head"})
+    assert main(["eval", str(good), *args, "--out", str(tmp_path / "b")]) == 2
+    assert not marker.exists()
+    assert main(["eval", str(good), *args, "--out", str(tmp_path / "c"), "--trust-code"]) == 0
+    assert marker.exists() and (tmp_path / "c" / "results.json").is_file()
+
+
+def test_process_backend_workers_get_the_trust_code_opt_in(ckpts, tmp_path, monkeypatch):
+    from di2_trl.evaluation import runner
+    from di2_trl.policies import UntrustedCodeError
+    from tests.helpers.untrusted import MODULE, marker_module, with_components
+
+    marker_module(tmp_path / "code", monkeypatch)
+    good = with_components(ckpts["rgb"], tmp_path / "good", {"head": f"{MODULE}:head"})
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(UntrustedCodeError):
+            runner.make_policy(str(good), "rgb", ())
+        assert runner.make_policy(str(good), "rgb", (), trust_code=True) is not None
+    finally:
+        torch.set_num_threads(threads)
+    factories = []
+
+    class NoEpisodes:  # what the collector would yield, without running it
+        def __iter__(self):
+            return iter(())
+
+        def close(self):
+            pass
+
+    def fake_collect(*args, policy_factory, **kw):
+        factories.append(policy_factory)
+        return NoEpisodes()
+
+    monkeypatch.setattr(runner, "collect_episodes", fake_collect)
+    with pytest.raises(UntrustedCodeError):
+        evaluate(good, [TASK], tmp_path / "x", EvalConfig(trials=1, progress=False))
+    evaluate(good, [TASK], tmp_path / "y", EvalConfig(trials=1, workers=2, backend="process", progress=False,
+                                                     trust_code=True))
+    assert len(factories) == 1 and factories[0].keywords == {"trust_code": True}
+
+
+def test_eval_of_a_weights_file_names_its_directory(ckpts, tmp_path, capsys):
+    from di2_trl.checkpoint import WEIGHTS
+    from di2_trl.cli import main
+
+    f = ckpts["rgb"] / WEIGHTS
+    assert main(["eval", str(f), "--suite", "spatial", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert f"{f} is a file" in err and f"pass its directory {ckpts['rgb']}" in err

@@ -9,10 +9,18 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from di2_trl import keys
+from di2_trl import keys, policies
 from di2_trl.modules import tiny_config
 from di2_trl.objectives import make_loss, total_loss
-from di2_trl.policies import VARIANTS, build_policy, register_component, set_trainable, stage_modules
+from di2_trl.policies import (
+    VARIANTS,
+    UntrustedCodeError,
+    build_component,
+    build_policy,
+    register_component,
+    set_trainable,
+    stage_modules,
+)
 from tests._di2_batch import ToyEnv, frame_batch, open_gates, window_batch
 
 CFG = tiny_config()
@@ -170,11 +178,38 @@ def test_component_override_by_import_path(tmp_path, monkeypatch):
                 return self.lin(rgb_tokens.detach())
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
-    ch = build_policy("di2", CFG.replace(components={"dcm": "my_pkg.my_mod:MyDCM"}))
+    ch = build_policy("di2", CFG.replace(components={"dcm": "my_pkg.my_mod:MyDCM"}), trust_code=True)
     assert type(ch.modules["dcm"]).__name__ == "MyDCM"
     assert ch.train(window_batch(CFG, 2, 4))[keys.depth_pred_tokens("front")].shape == (2, 4, 4, CFG.width)
     with pytest.raises(ImportError, match="no attribute"):
-        build_policy("di2", CFG.replace(components={"dcm": "my_pkg.my_mod:Missing"}))
+        build_policy("di2", CFG.replace(components={"dcm": "my_pkg.my_mod:Missing"}), trust_code=True)
+
+
+def test_import_paths_need_trust_code(tmp_path, monkeypatch):
+    from tests.helpers.untrusted import MODULE, marker_module
+
+    marker = marker_module(tmp_path, monkeypatch)
+
+    def no_import(path):
+        raise AssertionError(f"imported {path} without trust_code")
+
+    monkeypatch.setattr(policies, "_import", no_import)
+    cfg = CFG.replace(components={"head": "builtins:print", "fusion": f"{MODULE}:fusion", "text": "hashed"})
+    with pytest.raises(UntrustedCodeError) as err:
+        build_policy("rgb", cfg)
+    msg = str(err.value)
+    # every import path is listed (the registry name is not), with how to opt in
+    assert "components.head = 'builtins:print'" in msg and f"components.fusion = '{MODULE}:fusion'" in msg
+    assert "hashed" not in msg and "trust_code=True" in msg and "--trust-code" in msg
+    assert err.value.paths == {"head": "builtins:print", "fusion": f"{MODULE}:fusion"}
+    assert isinstance(err.value, ValueError)
+    with pytest.raises(UntrustedCodeError, match="components.head = 'builtins:print'"):
+        build_component("head", cfg)
+    assert not marker.exists()
+    monkeypatch.undo()
+    marker = marker_module(tmp_path, monkeypatch)
+    ch = build_policy("rgb", cfg.replace(components={"head": f"{MODULE}:head"}), trust_code=True)
+    assert marker.exists() and type(ch.modules["head"]).__name__ == "ActionHead"
 
 
 def test_component_override_by_registry_and_tensordict_module():

@@ -227,3 +227,105 @@ def test_pretrain_can_train_the_vit_on_images_and_later_stages_cache_it(data, tm
     after = _state(warm)
     assert torch.equal(before["vit.pos"], after["vit.pos"])  # the pre-trained ViT, frozen, fed the cache
     assert read_header(warm)["config"]["vit"]["freeze"] is True
+
+
+def test_init_from_a_corrupted_checkpoint_is_refused(data, pretrained, tmp_path):
+    import shutil
+
+    from di2_trl.checkpoint import WEIGHTS, CheckpointError
+    from tests.helpers.untrusted import flip_byte
+
+    bad = tmp_path / "bad"
+    shutil.copytree(pretrained, bad)
+    flip_byte(bad / WEIGHTS)  # a valid safetensors file with one changed weight
+    out = tmp_path / "o"
+    with pytest.raises(CheckpointError, match=f"{bad / WEIGHTS}: checksum does not match"):
+        run_stage(tiny_run(data, out, stage="baseline", variant="rgb", init_from=str(bad), train={"steps": 1}))
+    assert not (out / "model").exists()
+    with pytest.raises(ValueError, match=f"init_from = '{bad / WEIGHTS}': .* is a file; .* pass its directory"):
+        run_stage(tiny_run(data, out, stage="baseline", variant="rgb", init_from=str(bad / WEIGHTS)))
+    # the teacher's weights are read the same way
+    with pytest.raises(CheckpointError, match="checksum does not match"):
+        run_stage(tiny_run(data, out, stage="baseline", variant="cmkd", init_from=str(pretrained),
+                           teacher_from=str(bad), train={"steps": 1}))
+
+
+def test_resume_refuses_a_corrupted_step_checkpoint(data, pretrained, tmp_path):
+    from di2_trl.checkpoint import WEIGHTS, CheckpointError
+    from di2_trl.train.state import STATE_TENSORS
+    from tests.helpers.untrusted import flip_byte
+
+    cfg = tiny_run(data, tmp_path, stage="baseline", variant="rgb", init_from=str(pretrained),
+                   train={"steps": 2, "ckpt_every": 2})
+    run_stage(cfg)
+    step = tmp_path / "checkpoints" / "step_0000002"
+    longer = cfg.replace(train={**cfg.train.to_dict(), "steps": 3})
+    for name in (STATE_TENSORS, WEIGHTS):
+        good = (step / name).read_bytes()
+        flip_byte(step / name)
+        with pytest.raises(CheckpointError, match=f"{step / name}: checksum does not match"):
+            run_stage(longer, resume=True)
+        (step / name).write_bytes(b"not safetensors")
+        with pytest.raises(CheckpointError, match=f"{step / name}"):
+            run_stage(longer, resume=True)
+        (step / name).write_bytes(good)
+    run_stage(longer, resume=True)  # intact again: resumes
+    assert read_header(tmp_path / "model")["extra"]["steps"] == 3
+
+
+def test_loss_state_is_verified(tmp_path):
+    from di2_trl.checkpoint import CheckpointError
+    from tests.helpers.untrusted import flip_byte
+
+    lin = torch.nn.Linear(4, 3)
+    common.save_loss_state(tmp_path, lin)
+    back = common.load_loss_state(tmp_path)
+    assert torch.equal(back["weight"], lin.weight.detach())
+    flip_byte(tmp_path / common.LOSS_STATE)
+    with pytest.raises(CheckpointError, match=f"{tmp_path / common.LOSS_STATE}: checksum does not match"):
+        common.load_loss_state(tmp_path)
+
+
+def test_import_paths_inherited_from_init_from_need_trust_code(data, pretrained, tmp_path, monkeypatch):
+    from di2_trl import policies
+    from di2_trl.policies import UntrustedCodeError
+    from tests.helpers.untrusted import MODULE, marker_module, with_components
+
+    marker = marker_module(tmp_path / "code", monkeypatch)
+    bad = with_components(pretrained, tmp_path / "bad", {"head": "builtins:print"})
+
+    def run(init, out, trust_code=False, **kw):
+        return run_stage(tiny_run(data, tmp_path / out, stage="baseline", variant="rgb", init_from=str(init),
+                                  train={"steps": 1}, **kw), trust_code=trust_code)
+
+    with monkeypatch.context() as m:
+        m.setattr(policies, "_import", lambda p: pytest.fail(f"imported {p}"))
+        with pytest.raises(UntrustedCodeError, match=f"(?s)init_from = '{bad}'.*components.head = 'builtins:print'"):
+            run(bad, "a")
+        # the user's own override replaces the inherited path: nothing to trust
+        run(bad, "b", model_overrides=["components={head: lstm}"])
+    with pytest.raises(TypeError, match="builtins:print' built a NoneType"):  # trusted: imported
+        run(bad, "c", trust_code=True)
+    # an import path in the user's own run config needs no opt-in
+    run(pretrained, "d", model_overrides=[f"components={{head: '{MODULE}:head'}}"])
+    assert marker.exists()
+    # ... but once it is in a checkpoint, a later stage starting from it does
+    with pytest.raises(UntrustedCodeError, match=f"components.head = '{MODULE}:head'"):
+        run(tmp_path / "d", "e")
+    run(tmp_path / "d", "f", trust_code=True)
+
+
+def test_cli_train_trust_code_flag(data, pretrained, tmp_path, capsys):
+    from di2_trl.cli import main
+    from tests.helpers.untrusted import with_components
+
+    bad = with_components(pretrained, tmp_path / "bad", {"head": "builtins:print"})
+    cfg = tiny_run(data, tmp_path / "o", stage="baseline", variant="rgb", init_from=str(bad))
+    save_yaml(cfg, tmp_path / "c.yaml")
+    assert main(["train", "rgb", "--config", str(tmp_path / "c.yaml"), f"out_dir={tmp_path / 'o'}",
+                 "train.steps=1"]) == 2
+    err = capsys.readouterr().err
+    assert "components.head = 'builtins:print'" in err and "--trust-code" in err
+    with pytest.raises(TypeError, match="built a NoneType"):  # --trust-code reaches the import
+        main(["train", "rgb", "--config", str(tmp_path / "c.yaml"), f"out_dir={tmp_path / 'o'}", "train.steps=1",
+              "--trust-code"])

@@ -101,3 +101,30 @@ def test_training_is_reproducible_with_two_threads(tmp_path):
         torch.set_num_threads(threads)
     assert all(torch.equal(runs[0], r) for r in runs[1:])
     assert not torch.are_deterministic_algorithms_enabled()  # the caller's setting is back after fit
+
+
+def test_resume_verifies_the_training_state(tmp_path):
+    import json
+
+    from di2_trl.checkpoint import CheckpointError
+    from di2_trl.train.state import OLD_STATE_FORMAT, STATE_JSON, STATE_TENSORS
+    from tests.helpers.untrusted import flip_byte
+
+    make_trainer(tmp_path, CFG.replace(steps=4)).fit()
+    step = tmp_path / "checkpoints" / "step_0000004"
+    meta = json.loads((step / STATE_JSON).read_text())
+    assert set(meta["tensors"]) == {"file", "sha256", "tensors_sha256"}
+    good = (step / STATE_TENSORS).read_bytes()
+    flip_byte(step / STATE_TENSORS)
+    with pytest.raises(CheckpointError, match=f"{step / STATE_TENSORS}: checksum does not match"):
+        make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
+    (step / STATE_TENSORS).write_bytes(good)
+    (step / STATE_JSON).write_text(json.dumps({k: v for k, v in meta.items() if k != "tensors"}))
+    with pytest.raises(CheckpointError, match="no checksum record"):
+        make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
+    # a state written before checksums were recorded still resumes, with a warning
+    old = {**{k: v for k, v in meta.items() if k != "tensors"}, "format": OLD_STATE_FORMAT}
+    (step / STATE_JSON).write_text(json.dumps(old))
+    with pytest.warns(UserWarning, match="unverified"):
+        summary = make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
+    assert summary["steps"] == 6

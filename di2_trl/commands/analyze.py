@@ -34,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output directory (one eval run per checkpoint and severity)")
     s.add_argument("--no-progress", action="store_true")
+    _trust_arg(s)
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -43,6 +44,13 @@ def _data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-episodes", type=int, default=10)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-progress", action="store_true")
+    _trust_arg(p)
+
+
+def _trust_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the checkpoints' configs name by import path (pkg.mod:Obj); "
+                        "refused without it")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         from di2_trl.evaluation.analysis_actions import action_error
 
         r = action_error(args.checkpoints, args.data, args.out, episodes=args.episodes,
-                         max_episodes=args.max_episodes, progress=not args.no_progress)
+                         max_episodes=args.max_episodes, progress=not args.no_progress, trust_code=args.trust_code)
         for name, s in r["summary"].items():
             print(f"{name}: mean action error {s['mean']:.4f} over {s['steps']} steps")
         print(f"wrote {args.out}/action_error.{{png,json,md}}")
@@ -58,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         from di2_trl.evaluation.analysis_features import feature_fidelity
 
         r = feature_fidelity(args.checkpoint, args.data, args.out, episodes=args.episodes,
-                             max_episodes=args.max_episodes, progress=not args.no_progress)
+                             max_episodes=args.max_episodes, progress=not args.no_progress,
+                             trust_code=args.trust_code)
         for cam, e in r["per_camera"].items():
             d = e["dcm_vs_real"]
             print(f"{cam}: DCM vs real depth tokens: MSE {d['mse']:.4g}, cosine {d['cosine']:.4f}")
@@ -77,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         from di2_trl.evaluation.runner import EvalConfig, resolve_tasks
 
         cfg = EvalConfig(trials=args.trials, workers=args.workers, max_steps=args.max_steps, seed=args.seed,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, trust_code=args.trust_code)
         noise_sweep(args.checkpoints, resolve_tasks(args.task, args.suite), args.severity, args.out, cfg)
         print(f"wrote {args.out}/noise.{{png,json,md}}")
     return 0

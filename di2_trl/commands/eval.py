@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seeds the depth noise")
     p.add_argument("--label", default="", help="the method's name in reports")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the checkpoint's config names by import path (pkg.mod:Obj); "
+                        "without it such a checkpoint is refused (importing a path runs the code it names)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, backend=args.backend,
                      envs_per_worker=args.envs_per_worker, depth_noise=args.depth_noise,
                      video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, trust_code=args.trust_code)
     tasks = resolve_tasks(args.task, args.suite)
     res = evaluate(args.checkpoint, tasks, args.out, cfg)
     print(results_markdown(res))

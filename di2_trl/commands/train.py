@@ -1,4 +1,4 @@
-"""``di2 train STAGE --config FILE [--resume] [key=value ...]``: run one training recipe."""
+"""``di2 train STAGE --config FILE [--resume] [--trust-code] [key=value ...]``: run one training recipe."""
 
 from __future__ import annotations
 
@@ -17,13 +17,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="YAML config (default: the stage's recipes/configs/<stage>.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the init_from checkpoint's config names by import path "
+                        "(pkg.mod:Obj); without it they are refused. Paths in your own config/overrides need no flag")
     # REMAINDER: options may come before or after the overrides (split again in _split)
     p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
                    help="config overrides, e.g. train.steps=100")
 
 
 def _split(args: argparse.Namespace) -> None:
-    """Move --resume / --print-config / --config FILE given among the overrides to their attributes."""
+    """Move --resume / --print-config / --trust-code / --config FILE given among the overrides to their
+    attributes."""
     rest, items = [], list(args.overrides)
     while items:
         item = items.pop(0)
@@ -31,6 +35,8 @@ def _split(args: argparse.Namespace) -> None:
             args.resume = True
         elif item == "--print-config":
             args.print_config = True
+        elif item == "--trust-code":
+            args.trust_code = True
         elif item == "--config":
             if not items:
                 raise ValueError("--config needs a file")
@@ -58,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         if args.print_config:
             print(yaml.safe_dump(pcfg.to_dict(), sort_keys=False), end="")
             return 0
-        for name, path in pipeline.main(pcfg, resume=args.resume).items():
+        for name, path in pipeline.main(pcfg, resume=args.resume, trust_code=args.trust_code).items():
             print(f"{name}: {path}")
         return 0
 
@@ -72,5 +78,5 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
         return 0
-    print(run_stage(cfg, resume=args.resume))
+    print(run_stage(cfg, resume=args.resume, trust_code=args.trust_code))
     return 0

@@ -43,9 +43,10 @@ def _label(variant: str, kind: str) -> str:
 
 
 def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir: str | Path, *,
-                 episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True
-                 ) -> dict[str, Any]:
-    """Write ``action_error.json``, ``action_error.md`` and ``action_error.png`` into ``out_dir``."""
+                 episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True,
+                 trust_code: bool = False) -> dict[str, Any]:
+    """Write ``action_error.json``, ``action_error.md`` and ``action_error.png`` into ``out_dir``.
+    ``trust_code``: import the components the checkpoints' configs name by import path."""
     from di2_trl.data.storage import open_dataset
 
     if not checkpoints:
@@ -53,7 +54,7 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
     ds = open_dataset(dataset, verify="size")
     models, headers = [], []
     for ck in checkpoints:  # every input is checked before anything is computed or written
-        chains, header = load_completion_checkpoint(ck, "the action-prediction error")
+        chains, header = load_completion_checkpoint(ck, "the action-prediction error", trust_code=trust_code)
         check_dataset_env(ds, header, Path(ck))
         models.append((Path(ck), chains))
         headers.append(header)

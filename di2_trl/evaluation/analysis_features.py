@@ -40,13 +40,14 @@ def _pair(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
 
 
 def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str | Path, *,
-                     episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True
-                     ) -> dict[str, Any]:
-    """Write ``features.json``, ``features.md`` and ``features.png`` into ``out_dir``."""
+                     episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True,
+                     trust_code: bool = False) -> dict[str, Any]:
+    """Write ``features.json``, ``features.md`` and ``features.png`` into ``out_dir``.
+    ``trust_code``: import the components the checkpoint's config names by import path."""
     from di2_trl.data.storage import open_dataset
 
     ds = open_dataset(dataset, verify="size")
-    chains, header = load_completion_checkpoint(checkpoint, "the depth-feature fidelity")
+    chains, header = load_completion_checkpoint(checkpoint, "the depth-feature fidelity", trust_code=trust_code)
     check_dataset_env(ds, header, Path(checkpoint))
     idx = heldout_episodes(ds, episodes, max_episodes, *training_split(header))
     cams = list(chains.cfg.cameras)

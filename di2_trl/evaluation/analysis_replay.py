@@ -52,14 +52,16 @@ def check_dataset_env(ds: Any, header: Mapping[str, Any], ckpt: Path) -> None:
                          + "\n  ".join(diff))
 
 
-def load_completion_checkpoint(path: str | Path, what: str) -> tuple[PolicyChains, dict[str, Any]]:
-    """A checkpoint with a depth-completion module (DI² and its ablations), loaded for analysis."""
+def load_completion_checkpoint(path: str | Path, what: str, *,
+                               trust_code: bool = False) -> tuple[PolicyChains, dict[str, Any]]:
+    """A checkpoint with a depth-completion module (DI² and its ablations), loaded for analysis
+    (weights verified; ``trust_code``: import the components its config names by import path)."""
     path = Path(path)
     header = check_checkpoint(path, "rgbd")
     if header["variant"] not in COMPLETION_VARIANTS:
         raise ValueError(f"{path}: variant '{header['variant']}' predicts no depth; {what} needs one of "
                          f"{list(COMPLETION_VARIANTS)}")
-    chains = load_checkpoint(path, from_cache=False)
+    chains = load_checkpoint(path, from_cache=False, trust_code=trust_code)
     chains.modules.eval()
     return chains, header
 

@@ -11,7 +11,7 @@ from typing import Any
 from tensordict.nn import TensorDictSequential
 
 from di2_trl import keys
-from di2_trl.checkpoint import load_checkpoint, read_header
+from di2_trl.checkpoint import checkpoint_dir, load_checkpoint, read_header
 from di2_trl.policies import PolicyChains
 
 MODALITIES = ("rgb", "rgbd")
@@ -43,6 +43,7 @@ def check_checkpoint(path: str | Path, modality: str, variant: str | None = None
     path = Path(path)
     if modality not in MODALITIES:
         raise ValueError(f"modality must be one of {list(MODALITIES)}, got {modality!r}")
+    checkpoint_dir(path)  # a weights file given for its directory: CheckpointError naming both
     if not path.is_dir():
         raise FileNotFoundError(f"checkpoint directory not found: {path}")
     header = read_header(path)  # CheckpointError (a ValueError) names the file and the version
@@ -51,11 +52,13 @@ def check_checkpoint(path: str | Path, modality: str, variant: str | None = None
     return header
 
 
-def load_for_eval(path: str | Path, modality: str, variant: str | None = None) -> LoadedPolicy:
+def load_for_eval(path: str | Path, modality: str, variant: str | None = None, *,
+                  trust_code: bool = False) -> LoadedPolicy:
+    """``trust_code``: import the components the checkpoint's config names by import path (refused otherwise)."""
     path = Path(path)
     header = check_checkpoint(path, modality, variant)
     # an image-fed model: a checkpoint trained on the feature cache gets the same seeded frozen ViT
-    chains = load_checkpoint(path, from_cache=False)
+    chains = load_checkpoint(path, from_cache=False, trust_code=trust_code)
     if modality == "rgb":
         chain = chains.deploy
         depth_in = [k for k in chain.in_keys if is_depth_key(k)]

@@ -52,6 +52,8 @@ class EvalConfig(Config):
     max_steps: int | None = None  # None: each task's own step limit
     label: str = ""  # the method's name in reports (default: the variant's paper name)
     progress: bool = True
+    # import the components the checkpoint's config names by import path (pkg.mod:Obj); refused otherwise
+    trust_code: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.trials <= MAX_TRIALS:
@@ -172,7 +174,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     ckpt, out = Path(checkpoint), Path(out_dir)
     tasks = resolve_tasks(tasks)
     specs = {t: envs.get_task(t) for t in tasks}
-    loaded = load_for_eval(ckpt, cfg.modality)
+    loaded = load_for_eval(ckpt, cfg.modality, trust_code=cfg.trust_code)
     env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
                               source=str(ckpt))
     env_dict = env_cfg.to_dict()
@@ -193,7 +195,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
                                 modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
                                 workers=cfg.workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
                                 policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
-                                                                 tuple(token_keys)))
+                                                                 tuple(token_keys), trust_code=cfg.trust_code))
     # closing() shuts the collector and its workers down at once on an interruption, not at GC
     try:
         with contextlib.closing(episodes):
@@ -219,14 +221,15 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     return results
 
 
-def make_policy(checkpoint: str, modality: str, keep: tuple) -> DeployedPolicy:
-    """Builds the policy inside a collector worker process (backend 'process')."""
+def make_policy(checkpoint: str, modality: str, keep: tuple, *, trust_code: bool = False) -> DeployedPolicy:
+    """Builds the policy inside a collector worker process (backend 'process'); ``trust_code`` is the
+    parent's opt-in (the worker rebuilds the policy from the checkpoint file)."""
     import warnings
 
     torch.set_num_threads(1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the parent already warned about anything in the checkpoint
-        loaded = load_for_eval(checkpoint, modality)
+        loaded = load_for_eval(checkpoint, modality, trust_code=trust_code)
     return DeployedPolicy(loaded.chain, keep=list(keep))
 
 

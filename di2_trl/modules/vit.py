@@ -68,13 +68,14 @@ class ViT(nn.Module):
 
 
 def load_vit_weights(vit: ViT, path: str | Path) -> None:
-    """Load weights from a local safetensors file; the error lists missing/unexpected/misshapen keys."""
-    from safetensors.torch import load_file
+    """Load weights from a local safetensors file; the error lists missing/unexpected/misshapen keys.
+    (An external file: no checksum is recorded for it; a file that is not safetensors is a clear error.)"""
+    from di2_trl.checkpoint import parse_tensors  # not at the top: checkpoint imports the modules
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ViT weights not found: {path}")
-    state = load_file(str(path))
+    state = parse_tensors(path.read_bytes(), path)
     own = vit.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))

@@ -1,20 +1,25 @@
-"""Training state (optimizer, scheduler, RNG streams, step) as safetensors + JSON: no pickle on load."""
+"""Training state (optimizer, scheduler, RNG streams, step) as safetensors + JSON: no pickle on load.
+
+The JSON records the checksums of the safetensors file; resuming verifies them
+(:func:`di2_trl.checkpoint.read_tensor_file`), so a corrupted state is refused rather than resumed from."""
 
 from __future__ import annotations
 
 import random
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
+from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, write_tensor_file
 from di2_trl.io import atomic_write_json, read_json
 
 STATE_TENSORS = "train_state.safetensors"
 STATE_JSON = "train_state.json"
-STATE_FORMAT = "di2-train-state/1"
+STATE_FORMAT = "di2-train-state/2"  # /2: records the checksums of STATE_TENSORS ("tensors")
+OLD_STATE_FORMAT = "di2-train-state/1"  # no checksums: still resumed from, with a warning
 
 
 def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -70,8 +75,11 @@ def save_train_state(
         for name, t in rt.items():
             tensors[f"rng/{rank}/{name}"] = t.contiguous()
     sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
+    # written inside a checkpoint directory that is itself renamed into place atomically
+    sums = write_tensor_file(directory / STATE_TENSORS, tensors)
     meta = {
         "format": STATE_FORMAT,
+        "tensors": {"file": STATE_TENSORS, **sums},
         "step": step,
         "optim_param_groups": _jsonable(opt["param_groups"]),
         "optim_scalars": scalars,
@@ -79,8 +87,6 @@ def save_train_state(
         "rng_meta": [m for _, m in rng_per_rank],
         "extra": extra or {},
     }
-    # written inside a checkpoint directory that is itself renamed into place atomically
-    save_file(tensors, str(directory / STATE_TENSORS))
     atomic_write_json(directory / STATE_JSON, meta)
 
 
@@ -92,11 +98,12 @@ def load_train_state(
     rank: int,
 ) -> dict[str, Any]:
     meta = read_json(directory / STATE_JSON, "training state")
-    if meta.get("format") != STATE_FORMAT:
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt not in (STATE_FORMAT, OLD_STATE_FORMAT):
         raise ValueError(
-            f"{directory / STATE_JSON}: training state of format {meta.get('format')!r}, expected {STATE_FORMAT!r}"
+            f"{directory / STATE_JSON}: training state of format {fmt!r}, expected {STATE_FORMAT!r}"
         )
-    tensors = load_file(str(directory / STATE_TENSORS))
+    tensors = _read_state_tensors(directory, meta)
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
         if key.startswith("optim/"):
@@ -120,3 +127,18 @@ def load_train_state(
     rng = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"rng/{rank}/")}
     set_rng_state(rng, meta["rng_meta"][rank])
     return meta
+
+
+def _read_state_tensors(directory: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The state's tensors, verified against the checksums its JSON records."""
+    path = directory / STATE_TENSORS
+    if meta["format"] == OLD_STATE_FORMAT:
+        if not path.is_file():
+            raise CheckpointError(f"training state not found: {path}")
+        warnings.warn(f"{directory / STATE_JSON}: training state written before checksums were recorded "
+                      f"({OLD_STATE_FORMAT}); resuming from {path} unverified", stacklevel=3)
+        return parse_tensors(path.read_bytes(), path)
+    record = meta.get("tensors")
+    if not isinstance(record, dict) or record.get("file") != STATE_TENSORS:
+        raise CheckpointError(f"{directory / STATE_JSON}: no checksum record 'tensors' for {STATE_TENSORS}")
+    return read_tensor_file(path, record, recorded_in=directory / STATE_JSON, what="training state")
