@@ -1,4 +1,4 @@
-"""``di2 train STAGE --config FILE [--resume] [key=value ...]``: run one training recipe."""
+"""``di2 train STAGE --config FILE [--resume] [--trust-code] [key=value ...]``: run one training recipe."""
 
 from __future__ import annotations
 
@@ -18,13 +18,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in out_dir")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the init_from checkpoint's config names by import path "
+                        "(pkg.mod:Obj); without it they are refused. Paths in your own config/overrides need no flag")
     # REMAINDER: options may come before or after the overrides (split again in _split)
     p.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
                    help="config overrides, e.g. train.steps=100")
 
 
 def _split(args: argparse.Namespace) -> None:
-    """Move --resume / --overwrite / --print-config / --config FILE given among the overrides to their attributes."""
+    """Move --resume / --overwrite / --print-config / --trust-code / --config FILE given among the overrides
+    to their attributes."""
     rest, items = [], list(args.overrides)
     while items:
         item = items.pop(0)
@@ -34,6 +38,8 @@ def _split(args: argparse.Namespace) -> None:
             args.overwrite = True
         elif item == "--print-config":
             args.print_config = True
+        elif item == "--trust-code":
+            args.trust_code = True
         elif item == "--config":
             if not items:
                 raise ValueError("--config needs a file")
@@ -61,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         if args.print_config:
             print(yaml.safe_dump(pcfg.to_dict(), sort_keys=False), end="")
             return 0
-        for name, path in pipeline.main(pcfg, resume=args.resume, overwrite=args.overwrite).items():
+        for name, path in pipeline.main(pcfg, resume=args.resume, overwrite=args.overwrite,
+                                        trust_code=args.trust_code).items():
             print(f"{name}: {path}")
         return 0
 
@@ -75,5 +82,5 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
         return 0
-    print(run_stage(cfg, resume=args.resume, overwrite=args.overwrite))
+    print(run_stage(cfg, resume=args.resume, overwrite=args.overwrite, trust_code=args.trust_code))
     return 0
