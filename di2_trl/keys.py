@@ -29,7 +29,8 @@ DONE = "done"
 TERMINATED = "terminated"
 TRUNCATED = "truncated"
 SUCCESS = "success"  # bool [1]: the task's success predicate on the physics state
-DIVERGED = "diverged"  # bool [1]: physics diverged; the episode ended early
+DIVERGED = "diverged"  # bool [1]: physics diverged (a MuJoCo reset/invalidating warning, a non-finite state); ended
+NONFINITE_ACTION = "nonfinite_action"  # bool [1]: the episode ended on a NaN/inf action (envs made for evaluation)
 MASK = "mask"  # bool []: False on episode-start padding of a history window
 
 ACTION_DIM = 7

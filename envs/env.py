@@ -24,6 +24,27 @@ from envs.tasks.spec import EVAL_SEED_BASE, PlacementError, TaskSpec, jittered_l
 from envs.world import build_world
 
 PROPRIO_DIM = 15  # ee pos (3), ee quat wxyz (4), gripper opening (1), joint positions (7)
+MAX_QVEL = 1e3  # |qvel| above this (rad/s, m/s) is a blow-up of the simulation, not motion of the scene
+
+_W = mujoco.mjtWarning
+# MuJoCo warnings after which a step's result is not the simulated continuation of the state it started from
+# (MuJoCo 4.0.1; counted in ``data.warning[w].number``, which accumulates until ``mj_resetData``):
+# - BADQPOS / BADQVEL / BADQACC: a NaN or huge (> 1e10) position, velocity or acceleration; MuJoCo then *resets
+#   the data to the model's default pose* in the middle of the step and carries on, so the scene looks sane
+#   (finite, slow) while it is another scene;
+# - BADCTRL: a NaN or huge control; MuJoCo zeroes every control for that step: the arm is driven to the
+#   actuators' zero targets instead of the commanded ones;
+# - CONTACTFULL / CNSTRFULL: the arena memory is full; contacts, or every constraint row, are dropped for that
+#   step, so objects pass through each other and the table.
+# Left out: mjWARN_INERTIA (a near-singular mass matrix whose pivot MuJoCo clamps) says that the *model* is
+# degenerate (a body without mass), nothing is reset and the state stays finite; these worlds never raise it
+# (tests/test_env.py checks that a long rollout raises no warning at all), and the huge accelerations a clamped
+# pivot could cause are caught by BADQACC and MAX_QVEL.
+DIVERGENCE_WARNINGS: tuple[int, ...] = tuple(int(w) for w in (
+    _W.mjWARN_BADQPOS, _W.mjWARN_BADQVEL, _W.mjWARN_BADQACC, _W.mjWARN_BADCTRL, _W.mjWARN_CONTACTFULL,
+    _W.mjWARN_CNSTRFULL,
+))
+NONFINITE_ACTION_MODES = ("raise", "fail")
 
 
 @dataclass
@@ -64,7 +85,15 @@ class EnvConfig(Config):
 
 
 class TabletopEnv(EnvBase):
-    """A Panda-like arm on a table solving one task; batch size ``[]``."""
+    """A Panda-like arm on a table solving one task; batch size ``[]``.
+
+    An episode ends (``terminated``) on success, on a divergence of the physics (``diverged``: a MuJoCo
+    warning of :data:`DIVERGENCE_WARNINGS` during the step or at the reset, a non-finite or runaway state),
+    or, with ``nonfinite_action="fail"``, on a NaN/inf action (``nonfinite_action``: the physics is not
+    stepped). With ``"raise"`` (the default, and what data collection uses: the scripted expert never emits
+    one, so one is a bug to report) a NaN/inf action raises ``ValueError``; evaluation uses ``"fail"``, so
+    that a policy's NaN fails its episode instead of the whole evaluation. ``success`` is never set in an
+    episode that diverged or received a non-finite action."""
 
     def __init__(
         self,
@@ -75,8 +104,12 @@ class TabletopEnv(EnvBase):
         init_seeds: Sequence[int] | None = None,
         expert: bool = False,
         strings: bool = True,
+        nonfinite_action: str = "raise",
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
+        if nonfinite_action not in NONFINITE_ACTION_MODES:
+            raise ValueError(f"nonfinite_action must be one of {NONFINITE_ACTION_MODES}, got {nonfinite_action!r}")
+        self.nonfinite_action = nonfinite_action
         self.task = get_task(task) if isinstance(task, str) else task
         self.config = config or EnvConfig()
         cfg = self.config
@@ -106,6 +139,7 @@ class TabletopEnv(EnvBase):
         self._steps = 0
         self._init_seed = -1
         self._diverged = False
+        self._nonfinite = False  # the episode ended on a NaN/inf action (nonfinite_action="fail")
         self._succeeded = False
         self._make_specs()
         if seed is not None:
@@ -125,6 +159,7 @@ class TabletopEnv(EnvBase):
             keys.INIT_SEED: Unbounded((), dtype=torch.int64),
             keys.SUCCESS: Categorical(2, (1,), dtype=torch.bool),
             keys.DIVERGED: Categorical(2, (1,), dtype=torch.bool),
+            keys.NONFINITE_ACTION: Categorical(2, (1,), dtype=torch.bool),
         }
         if self.expert_enabled:
             obs[keys.EXPERT_ACTION] = Bounded(-1.0, 1.0, (keys.ACTION_DIM,), dtype=torch.float32)
@@ -201,48 +236,72 @@ class TabletopEnv(EnvBase):
         for cab, q in drawers.items():
             self.state.set_drawer(cab, q)
         mujoco.mj_forward(self.model, self.data)
-        # let objects settle on the table before the first frame
-        for _ in range(10):
-            mujoco.mj_step(self.model, self.data)
-        self._steps = 0
+        # let objects settle on the table before the first frame; mj_resetData above zeroed the warning
+        # counters, so any count now arose while settling: an initial state that blew up (and that MuJoCo may
+        # have reset to the default pose) is an episode that diverged from the start (its first step ends it)
         self._diverged = False
-        self._succeeded = task_success(self.state, self.task)
+        try:
+            for _ in range(10):
+                mujoco.mj_step(self.model, self.data)
+        except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
+            self._diverged = True
+        self._diverged = self._diverged or self._state_is_bad(np.zeros(len(DIVERGENCE_WARNINGS), np.int64))
+        self._steps = 0
+        self._nonfinite = False
+        self._succeeded = (not self._diverged) and task_success(self.state, self.task)
         if self._expert is not None:
             self._expert.reset()
         return self._observation()
 
-    def _check_action(self, action: torch.Tensor) -> np.ndarray:
+    def _check_action(self, action: torch.Tensor) -> np.ndarray | None:
+        """The clipped action, or None for a NaN/inf one with ``nonfinite_action="fail"``."""
         if action.shape != (keys.ACTION_DIM,):
             raise ValueError(f"action must have shape ({keys.ACTION_DIM},), got {tuple(action.shape)}")
         a = action.detach().to(torch.float64).cpu().numpy()
         if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN/inf: {a.tolist()}")
+            if self.nonfinite_action == "fail":
+                return None
+            raise ValueError(f"{self.task.name}: action contains NaN/inf: {a.tolist()}")
         return np.clip(a, -1.0, 1.0)
+
+    def _warning_counts(self) -> np.ndarray:
+        return np.array([self.data.warning[w].number for w in DIVERGENCE_WARNINGS], np.int64)
+
+    def _state_is_bad(self, before: np.ndarray) -> bool:
+        """A divergence warning was raised since the counts ``before``, or the state is not finite / runs away."""
+        d = self.data
+        return bool(
+            np.any(self._warning_counts() > before)
+            or not np.all(np.isfinite(d.qpos))
+            or not np.all(np.isfinite(d.qvel))
+            or float(np.abs(d.qvel).max(initial=0.0)) > MAX_QVEL
+        )
 
     def _advance(self, a: np.ndarray) -> None:
         """One control step of the physics from a checked action; updates the episode flags."""
         if not self._diverged:
+            # the counters accumulate over the episode (mj_resetData zeroes them): a *new* warning is a divergence
+            before = self._warning_counts()
             self.controller.apply(self.data, a)
             try:
                 mujoco.mj_step(self.model, self.data, nstep=self.config.substeps)
             except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
                 self._diverged = True
-            if (not self._diverged) and (
-                not np.all(np.isfinite(self.data.qpos))
-                or not np.all(np.isfinite(self.data.qvel))
-                or self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
-                or float(np.abs(self.data.qvel).max()) > 1e3
-            ):
-                self._diverged = True
+            self._diverged = self._diverged or self._state_is_bad(before)
         self._steps += 1
         self._succeeded = (not self._diverged) and task_success(self.state, self.task)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         a = self._check_action(tensordict.get(keys.ACTION))
         was = self._succeeded
-        self._advance(a)
+        if a is None:  # a NaN/inf action (nonfinite_action="fail"): the episode fails, the physics stays
+            self._nonfinite = True
+            self._succeeded = False
+            self._steps += 1
+        else:
+            self._advance(a)
         out = self._observation()
-        terminated = self._succeeded or self._diverged
+        terminated = self._succeeded or self._diverged or self._nonfinite
         truncated = self._steps >= self.max_steps and not terminated
         out.set(keys.REWARD, torch.tensor([1.0 if (self._succeeded and not was) else 0.0]))
         out.set(keys.TERMINATED, torch.tensor([terminated]))
@@ -295,6 +354,7 @@ class TabletopEnv(EnvBase):
                 keys.INIT_SEED: torch.tensor(self._init_seed, dtype=torch.int64),
                 keys.SUCCESS: torch.tensor([self._succeeded]),
                 keys.DIVERGED: torch.tensor([self._diverged]),
+                keys.NONFINITE_ACTION: torch.tensor([self._nonfinite]),
             },
             batch_size=[],
         )
@@ -322,8 +382,11 @@ def make_env(
     init_seeds: Sequence[int] | None = None,
     expert: bool = False,
     strings: bool = True,
+    nonfinite_action: str = "raise",
 ) -> TabletopEnv:
-    """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`)."""
-    return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings)
+    """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`); ``nonfinite_action``: see
+    :class:`TabletopEnv`."""
+    return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings,
+                       nonfinite_action=nonfinite_action)
 
 

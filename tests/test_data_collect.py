@@ -146,3 +146,40 @@ def test_worker_counts_must_be_positive(tmp_path: Path) -> None:
     for kw in ({"workers": 0}, {"envs_per_worker": 0}):
         with pytest.raises(ValueError, match="must be >= 1"):
             collect(CFG, tmp_path / "x", progress=False, **kw)
+
+
+def _diverging_env_fn(bad_seeds: set[int], at_step: int = 2):
+    """``collect(env_fn=...)``: the real env, whose physics blows up (a NaN velocity just before ``mj_step``,
+    which MuJoCo answers by resetting the scene to its default pose mid-step) at step ``at_step`` of the
+    episodes starting from one of ``bad_seeds``."""
+    import envs
+
+    def make(task, env_cfg, **kwargs):
+        env = envs.make_env(task, env_cfg, **kwargs)
+        apply = env.controller.apply
+
+        def bad_apply(data, action):
+            apply(data, action)
+            if env._init_seed in bad_seeds and env._steps == at_step:
+                data.qvel[0] = float("nan")
+
+        env.controller.apply = bad_apply
+        return env
+
+    return make
+
+
+@pytest.mark.parametrize("keep_failed", [False, True])
+def test_a_diverged_attempt_is_never_stored(tmp_path: Path, keep_failed: bool) -> None:
+    """Attempt 0 diverges: without --keep-failed it is discarded, and with it too (its last transition jumps
+    to the default pose); attempt 1, the expert's success, is the stored demonstration."""
+    cfg = CFG.replace(demos=1, size=16, keep_failed=keep_failed)
+    task = f"goal/{TASK}"
+    bad = episode_seed(cfg.seed, task, 0)
+    out = collect(cfg, tmp_path / "ds", workers=1, envs_per_worker=1, progress=False,
+                  env_fn=_diverging_env_fn({bad}))
+    ds = open_dataset(out, verify="full")
+    assert [e["attempt"] for e in ds.manifest["episodes"]] == [1]
+    assert ds.manifest["episodes"][0]["init_seed"] == episode_seed(cfg.seed, task, 1)
+    assert ds.manifest["tasks"][0]["discarded"] == 1 and ds.manifest["tasks"][0]["diverged"] == 1
+    assert not bool(ds.data.get(("next", keys.DIVERGED)).any())

@@ -117,11 +117,114 @@ def test_divergence_ends_episode_with_flag():
     assert not td[keys.DIVERGED].item()
 
 
+def _corrupt_before_physics(env, field, value):
+    """Write ``value`` into ``env.data.<field>[0]`` after the controller, just before ``mj_step``: the
+    state MuJoCo's own checks (mj_checkPos/Vel, the actuation's ctrl check) see at the start of the step."""
+    apply = env.controller.apply
+
+    def bad_apply(data, action):
+        apply(data, action)
+        getattr(data, field)[0] = value
+
+    env.controller.apply = bad_apply
+
+
+@pytest.mark.parametrize("field,value", [("qpos", float("nan")), ("qpos", 1e11), ("qvel", float("nan")),
+                                         ("qvel", 1e11), ("ctrl", float("nan"))])
+def test_mujoco_auto_reset_is_a_divergence(field, value, monkeypatch):
+    """MuJoCo answers a bad qpos/qvel by resetting the data to the default pose mid-step (a finite, calm
+    state) and a bad ctrl by zeroing the controls: the episode must end as diverged, never as a success."""
+    import envs.env as env_module
+
+    monkeypatch.setattr(env_module, "task_success", lambda state, task: True)  # any finite state "succeeds"
+    env = envs.make_env("goal/open_drawer", NORENDER, seed=0)
+    td = env.reset()
+    _corrupt_before_physics(env, field, value)
+    td["action"] = torch.zeros(7)
+    nxt = env.step(td)["next"]
+    assert nxt[keys.DIVERGED].item() and nxt[keys.TERMINATED].item() and nxt[keys.DONE].item()
+    assert not nxt[keys.SUCCESS].item() and nxt[keys.REWARD].item() == 0.0 and not nxt[keys.TRUNCATED].item()
+    assert torch.isfinite(nxt[keys.PROPRIO]).all()
+
+
+@pytest.mark.parametrize("name", ["mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL",
+                                  "mjWARN_CONTACTFULL", "mjWARN_CNSTRFULL"])
+def test_every_invalidating_warning_ends_the_episode(name, monkeypatch):
+    """A warning raised inside mj_step (simulated: contacts or constraint rows dropped for a full arena
+    cannot be provoked in these worlds) ends the episode as diverged."""
+    import mujoco
+
+    real_step, warning = mujoco.mj_step, int(getattr(mujoco.mjtWarning, name))
+
+    def step_with_warning(model, data, nstep=1):
+        real_step(model, data, nstep)
+        data.warning[warning].number += 1
+
+    env = envs.make_env("goal/open_drawer", NORENDER, seed=0)
+    td = env.reset()
+    monkeypatch.setattr(mujoco, "mj_step", step_with_warning)
+    td["action"] = torch.zeros(7)
+    nxt = env.step(td)["next"]
+    assert nxt[keys.DIVERGED].item() and nxt[keys.TERMINATED].item() and not nxt[keys.SUCCESS].item()
+
+
+def test_only_a_new_warning_is_a_divergence():
+    """The counters accumulate until mj_resetData: a count left from before the step is not this step's."""
+    import mujoco
+
+    env = envs.make_env("goal/open_drawer", NORENDER, seed=0)
+    td = env.reset()
+    for w in envs.env.DIVERGENCE_WARNINGS:
+        env.data.warning[w].number = 3
+    env.data.warning[mujoco.mjtWarning.mjWARN_INERTIA].number += 1  # not a divergence (see DIVERGENCE_WARNINGS)
+    for _ in range(2):
+        td["action"] = torch.zeros(7)
+        td = env.step(td)["next"]
+        assert not td[keys.DIVERGED].item() and not td[keys.DONE].item()
+
+
+def test_divergence_while_settling_the_initial_state():
+    env = envs.make_env("goal/open_drawer", NORENDER, seed=0, expert=True)
+    place = env.state.place
+
+    def exploding_place(*args, **kwargs):
+        place(*args, **kwargs)
+        env.data.qvel[0] = float("nan")  # MuJoCo resets to the default pose during the settling steps
+
+    env.state.place = exploding_place
+    td = env.reset()
+    assert td[keys.DIVERGED].item() and not td[keys.SUCCESS].item()
+    assert env.expert_episode() == (False, 0, True)
+    td["action"] = torch.zeros(7)
+    nxt = env.step(td)["next"]
+    assert nxt[keys.DIVERGED].item() and nxt[keys.TERMINATED].item() and not nxt[keys.SUCCESS].item()
+
+
+def test_nonfinite_action_fails_the_episode_when_asked():
+    env = envs.make_env("goal/open_drawer", NORENDER, seed=0, nonfinite_action="fail")
+    td = env.reset()
+    assert not td[keys.NONFINITE_ACTION].item()
+    qpos = env.data.qpos.copy()
+    td["action"] = torch.tensor([0, 0, float("nan"), 0, 0, 0, float("inf")])
+    nxt = env.step(td)["next"]
+    assert nxt[keys.NONFINITE_ACTION].item() and nxt[keys.TERMINATED].item() and nxt[keys.DONE].item()
+    assert not nxt[keys.SUCCESS].item() and not nxt[keys.DIVERGED].item() and nxt[keys.REWARD].item() == 0.0
+    np.testing.assert_array_equal(env.data.qpos, qpos)  # the physics was not stepped with it
+    td = env.reset()
+    assert not td[keys.NONFINITE_ACTION].item()
+    td["action"] = torch.zeros(7)
+    assert not env.step(td)["next", keys.NONFINITE_ACTION].item()
+    with pytest.raises(ValueError, match="nonfinite_action must be one of"):
+        envs.make_env("goal/open_drawer", NORENDER, nonfinite_action="ignore")
+
+
 def test_long_random_rollout_stays_stable():
     env = envs.make_env("long/open_drawer_push_can", envs.EnvConfig(render=False, max_steps=400), seed=0)
     r = env.rollout(400, break_when_any_done=False)
     assert not r["next", keys.DIVERGED].any()
     assert torch.isfinite(r["next", keys.PROPRIO]).all()
+    # no MuJoCo warning at all, mjWARN_INERTIA included (it does not end an episode: see DIVERGENCE_WARNINGS)
+    assert [env.data.warning[i].number for i in range(len(env.data.warning))] == [0] * len(env.data.warning)
 
 
 def test_truncation_at_max_steps():

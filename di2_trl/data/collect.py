@@ -5,7 +5,10 @@ Determinism: attempt k of task T starts from init seed ``episode_seed(seed, T, k
 expert are a pure function of that seed, so results do not depend on the worker count or on how
 often the run was interrupted. The dataset keeps, per task, the first ``demos`` successful attempts
 in attempt order (or the first ``demos`` attempts with ``keep_failed``); the failed attempts before
-them are counted as discarded.
+them are counted as discarded. An attempt whose physics diverged (``diverged``: MuJoCo reset or
+invalidated the state, see ``envs.env.DIVERGENCE_WARNINGS``) is never stored, even with ``keep_failed``:
+its last transition jumps into another state (the model's default pose), which no consumer of the data
+should learn from; it is counted as discarded (and in the task table's ``diverged``).
 """
 
 from __future__ import annotations
@@ -110,11 +113,19 @@ def _done_attempts(chunks: Path, task_index: int) -> dict[int, dict[str, Any]]:
     return out
 
 
+def _keeps(info: dict[str, Any], keep_failed: bool) -> bool:
+    """Whether an attempt (its chunk info) is stored: a success, or with ``keep_failed`` any attempt whose
+    physics did not diverge. A diverged attempt is never a success (the env guarantees it; checked here too)."""
+    if info.get("diverged"):
+        return False
+    return bool(info["success"]) or keep_failed
+
+
 def _selection(done: dict[int, dict[str, Any]], demos: int, keep_failed: bool) -> tuple[list[int], int, int]:
     """(kept attempts, discarded count, first missing attempt) over the contiguous prefix of done attempts."""
     kept, discarded, k = [], 0, 0
     while k in done and len(kept) < demos:
-        if keep_failed or done[k]["success"]:
+        if _keeps(done[k], keep_failed):
             kept.append(k)
         else:
             discarded += 1
@@ -184,16 +195,18 @@ def _collect(
                 have += min(cfg.demos, len(kept))
                 if len(kept) >= cfg.demos:
                     continue
-                ok = sum(bool(d["success"]) for d in done.values())
-                rate = 1.0 if cfg.keep_failed or not done else max(ok / len(done), 0.2)
+                ok = sum(_keeps(d, cfg.keep_failed) for d in done.values())
+                rate = 1.0 if not done else max(ok / len(done), 0.2)
                 count = math.ceil((cfg.demos - len(kept)) / rate * 1.1)
                 attempts = [k for k in range(first_missing, first_missing + 10 * count + len(done) + 1)
                             if k not in done][:count]
                 cap = cfg.demos * cfg.max_attempts_factor + 10
                 if attempts[-1] >= cap:
+                    diverged = sum(bool(d.get("diverged")) for d in done.values())
                     raise ValueError(
-                        f"{task}: only {len(kept)} of {cfg.demos} demonstrations succeeded in {len(done)} attempts; "
-                        "the scripted expert fails too often (check the task or use --keep-failed)"
+                        f"{task}: only {len(kept)} of {cfg.demos} demonstrations could be kept in {len(done)} attempts "
+                        f"({diverged} of them diverged); the scripted expert fails too often (check the task"
+                        + (", or use --keep-failed)" if not cfg.keep_failed else "; diverged attempts are never kept)")
                     )
                 plan += [(ti, k) for k in attempts]
             bar.n = have
@@ -207,8 +220,9 @@ def _collect(
         done = _done_attempts(chunks, ti)
         kept, discarded, _ = _selection(done, cfg.demos, cfg.keep_failed)
         paths += [chunks / chunk_name(ti, k) for k in kept]
+        diverged = sum(bool(done[k].get("diverged")) for k in range(kept[-1] + 1))
         table.append({"index": ti, "name": task, "instruction": spec.instruction, "max_steps": spec.max_steps,
-                      "discarded": discarded, "attempts": kept[-1] + 1})
+                      "discarded": discarded, "diverged": diverged, "attempts": kept[-1] + 1})
     probe = make(tasks[0], env_cfg, expert=False)
     try:
         cameras = probe.camera_info()
@@ -294,8 +308,8 @@ def _run_attempts(
                 bufs[i].append(flat[i].clone())
                 if bool(done[i]):
                     ti, a = queues[i][cur[i]]
-                    ok = _write_episode(chunks, ti, a, seeds[ti, a], bufs[i], env_cfg.cameras, cfg.keep_failed)
-                    if (ok or cfg.keep_failed) and bar.n < bar.total:
+                    kept = _write_episode(chunks, ti, a, seeds[ti, a], bufs[i], env_cfg.cameras, cfg.keep_failed)
+                    if kept and bar.n < bar.total:
                         bar.update(1)
                     bufs[i] = []
                     cur[i] += 1
@@ -334,27 +348,30 @@ def _write_episode(
     chunks: Path, task_index: int, attempt: int, seed: int, steps: list[TensorDictBase], cams: Sequence[str],
     keep_failed: bool,
 ) -> bool:
+    """Write one attempt's chunk (with its arrays only when it is kept, see :func:`_keeps`); returns whether
+    it is kept."""
     ro = torch.stack(steps)
     got = int(ro.get(keys.INIT_SEED)[0])
     if got != seed:
         raise RuntimeError(f"attempt {attempt}: the env started from init seed {got}, expected {seed}")
     nxt = ro.get("next")
-    success = bool(nxt.get(keys.SUCCESS)[-1].item())
+    diverged = bool(nxt.get(keys.DIVERGED).any().item())
+    success = bool(nxt.get(keys.SUCCESS)[-1].item()) and not diverged
     info = {
         "task_index": task_index,
         "attempt": attempt,
         "init_seed": seed,
         "success": success,
-        "diverged": bool(nxt.get(keys.DIVERGED)[-1].item()),
+        "diverged": diverged,
         "truncated": bool(nxt.get(keys.TRUNCATED)[-1].item()),
         "steps": ro.shape[0],
     }
     path = chunks / chunk_name(task_index, attempt)
     if path.exists():  # written by an earlier run: results are identical by construction
-        return success
-    if success or keep_failed:
+        return _keeps(read_chunk_info(path), keep_failed)
+    if _keeps(info, keep_failed):
         s, f = episode_to_steps(ro, cams, task_index=task_index)
         write_chunk(path, info, s, f)
-    else:
-        write_chunk(path, info, None, None)
-    return success
+        return True
+    write_chunk(path, info, None, None)
+    return False

@@ -62,9 +62,8 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -
             elif tasks[by_name[t["name"]]]["instruction"] != t["instruction"]:
                 raise DatasetError(f"{ds.root}: task '{t['name']}' has another instruction than in an earlier dataset")
             else:
-                tasks[by_name[t["name"]]]["discarded"] = tasks[by_name[t["name"]]].get("discarded", 0) + t.get(
-                    "discarded", 0
-                )
+                for count in ("discarded", "diverged"):
+                    tasks[by_name[t["name"]]][count] = tasks[by_name[t["name"]]].get(count, 0) + t.get(count, 0)
             remap[t["index"]] = by_name[t["name"]]
         for ep in ds.manifest["episodes"]:
             steps = ds.data[ep["start"] : ep["start"] + ep["length"]]

@@ -335,7 +335,8 @@ def describe(man: dict[str, Any]) -> str:
         mean = sum(ln) / len(ln) if ln else 0.0
         lines.append(
             f"task {t['index']:>3}    {t['name']}: {len(te)} episodes ({succ} successful), mean length {mean:.1f}, "
-            f"discarded {t.get('discarded', 0)} — \"{t['instruction']}\""
+            f"discarded {t.get('discarded', 0)}" + (f" ({t['diverged']} diverged)" if t.get("diverged") else "")
+            + f" — \"{t['instruction']}\""
         )
     total = sum(int(a["bytes"]) for a in man["arrays"].values())
     lines.append(f"stored      {total / 2**20:.1f} MiB, {total / max(man['num_steps'], 1):.0f} bytes/step")
