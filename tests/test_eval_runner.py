@@ -10,7 +10,7 @@ import torch
 from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
 from di2_trl.evaluation.loading import is_depth_key
-from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.results import EvalRecordError, EvalResults
 from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, traj_task
 from di2_trl.evaluation.runner import EvalConfig, evaluate
 from di2_trl.modules.config import tiny_config
@@ -237,3 +237,87 @@ def test_checkpoint_without_env_config_uses_its_image_size(tmp_path):
     with pytest.warns(UserWarning, match="does not record the env config"):
         loaded = load_for_eval(ck, "rgb")
     assert loaded.env == {"height": 24, "width": 24} and not loaded.env_recorded
+
+
+def _nan_policy_on(task):
+    """A DeployedPolicy that emits NaN actions on ``task``'s episodes and the real ones elsewhere."""
+    from di2_trl.evaluation.rollout import DeployedPolicy
+
+    class NaNOnTask(DeployedPolicy):
+        def forward(self, td):
+            td = super().forward(td)
+            assert td.batch_dims == 0  # one in-process env
+            if traj_task(td) == task:
+                td.set(keys.ACTION, torch.full_like(td.get(keys.ACTION), float("nan")))
+            return td
+
+    return NaNOnTask
+
+
+def test_non_finite_actions_fail_their_episodes_and_the_evaluation_goes_on(serial_run, ckpts, tmp_path,
+                                                                           monkeypatch):
+    from di2_trl.evaluation import runner
+
+    _, ref = serial_run
+    monkeypatch.setattr(runner, "DeployedPolicy", _nan_policy_on(TASK))
+    out = tmp_path / "nan"
+    res = evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], out, EvalConfig(trials=2, max_steps=4, video=1,
+                                                                            progress=False))
+    bad = [e for e in res.episodes if e.task == TASK]
+    assert [(e.init_index, e.success, e.steps, e.failure, e.diverged) for e in bad] == [
+        (0, False, 1, "non-finite action", False), (1, False, 1, "non-finite action", False)]
+    # the other task's episodes ran and were scored as without the NaN
+    assert [e for e in res.episodes if e.task != TASK] == [e for e in ref.episodes if e.task != TASK]
+    assert all(e.failure == "timeout" for e in res.episodes if e.task != TASK)
+    data = json.loads((out / "results.json").read_text())
+    assert data["failures"] == {"timeout": 2, "diverged": 0, "non-finite action": 2}
+    assert data["task_failures"][TASK]["non-finite action"] == 2 and data["tasks"][TASK]["successes"] == 0
+    assert json.loads((out / "episodes" / "spatial__bowl_behind_plate__01.json").read_text())["failure"] == (
+        "non-finite action")
+    md = (out / "results.md").read_text()
+    assert "| spatial/bowl_behind_plate | 0 | 0 | 2 |" in md and "| **all** | 2 | 0 | 2 |" in md
+    assert (f"**2 episode(s) ended on a non-finite (NaN/inf) action** of the policy `{res.checkpoint}`" in md
+            and f"{TASK} #0, {TASK} #1" in md)
+    assert [v.name for v in (out / "videos").glob("*.mp4")] == ["spatial__bowl_behind_plate__00_fail.mp4"]
+    assert EvalResults.load(out).episodes == res.episodes
+
+
+def _copy_run(serial_run, tmp_path):
+    import shutil
+
+    out, _ = serial_run
+    shutil.copytree(out, tmp_path / "run")
+    return tmp_path / "run"
+
+
+def _edit_record(path, **fields):
+    rec = json.loads(path.read_text())
+    rec.update(fields)
+    path.write_text(json.dumps(rec))
+
+
+@pytest.mark.parametrize("name,edit,match", [
+    ("spatial__bowl_behind_plate__01", {"success": "no"}, "field 'success' must be a JSON boolean"),
+    # a record of the other task under this task's name would inflate that task's trials
+    ("spatial__bowl_behind_plate__01", "copy", "field 'task' is 'goal/open_drawer', but the file name says "
+                                               "'spatial/bowl_behind_plate'"),
+    ("goal__open_drawer__00", "copy", "field 'init_index' is 1, but the file name says 0"),
+    ("goal__open_drawer__00", "garbage", "not valid JSON"),
+])
+def test_resume_refuses_an_invalid_episode_record(serial_run, ckpts, tmp_path, name, edit, match):
+    run = _copy_run(serial_run, tmp_path)
+    path = run / "episodes" / f"{name}.json"
+    if edit == "copy":  # the record of goal/open_drawer #1 under another name
+        path.write_text((run / "episodes" / "goal__open_drawer__01.json").read_text())
+    elif edit == "garbage":
+        path.write_text('{"task": ')
+    else:
+        _edit_record(path, **edit)
+    before = (run / "results.json").read_bytes()
+    with pytest.raises(EvalRecordError, match=match) as err:
+        evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], run, EvalConfig(trials=2, max_steps=4, progress=False))
+    assert str(path) in str(err.value) and f"delete {path} and rerun" in str(err.value)
+    assert (run / "results.json").read_bytes() == before  # nothing was rebuilt from it
+    path.unlink()  # as the message says: the episode is evaluated again
+    res = evaluate(ckpts["di2"], [TASK, "goal/open_drawer"], run, EvalConfig(trials=2, max_steps=4, progress=False))
+    assert res.episodes == serial_run[1].episodes

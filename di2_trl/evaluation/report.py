@@ -8,6 +8,7 @@ from pathlib import Path
 
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, paired
+from di2_trl.evaluation.summary import nonfinite_episodes
 from di2_trl.io import atomic_write_text
 from di2_trl.media import save_figure
 
@@ -131,6 +132,15 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:
     partial = [r.checkpoint for r in results if r.meta.get("complete") is False]
     if partial:
         sections += ["**Incomplete evaluations** (rerun `di2 eval` to finish): " + ", ".join(sorted(partial)), ""]
+    # a policy that emitted NaN/inf actions: its failures are a numerical fault, not the method's skill
+    nonfinite = [(r, nonfinite_episodes(r)) for r in results]
+    nonfinite = [(r, eps) for r, eps in nonfinite if eps]
+    if nonfinite:
+        sections += ["**Non-finite actions** (episodes that ended on a NaN/inf action of the policy, counted as "
+                     "failures):", ""]
+        sections += [f"- `{r.checkpoint}` ({label_of(r)}, {r.modality}): {len(eps)} episode(s) — {', '.join(eps)}"
+                     for r, eps in sorted(nonfinite, key=lambda x: x[0].checkpoint)]
+        sections.append("")
     for modality, title, name in (
         ("rgbd", "Table I — RGB-D input", "rgbd"),
         ("rgb", "Table II — RGB-only input", "rgb"),

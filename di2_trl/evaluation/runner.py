@@ -23,7 +23,15 @@ from tqdm import tqdm
 
 from di2_trl.config import Config
 from di2_trl.evaluation.loading import load_for_eval, make_env_config
-from di2_trl.evaluation.results import Episode, EvalResults
+from di2_trl.evaluation.results import (
+    DIVERGED,
+    NONFINITE_ACTION,
+    TIMEOUT,
+    Episode,
+    EvalRecordError,
+    EvalResults,
+    episode_from_record,
+)
 from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, traj_task, video_token_keys
 from di2_trl.evaluation.summary import results_markdown
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
@@ -134,26 +142,37 @@ def _episode_from_traj(traj: Any, task: str, eval_seeds: Sequence[int]) -> Episo
 
     seed = int(traj.get(keys.INIT_SEED)[0])
     nxt = traj.get("next")
+    nonfinite = nxt.get(keys.NONFINITE_ACTION, None)
+    nonfinite = bool(nonfinite[-1].item()) if nonfinite is not None else False
+    diverged = bool(nxt.get(keys.DIVERGED)[-1].item())
+    # the env never sets success in an episode that diverged or got a non-finite action
+    success = bool(nxt.get(keys.SUCCESS)[-1].item()) and not (diverged or nonfinite)
+    failure = NONFINITE_ACTION if nonfinite else DIVERGED if diverged else "" if success else TIMEOUT
     return Episode(
         task=task,
         init_index=list(eval_seeds).index(seed),
         init_seed=seed,
-        success=bool(nxt.get(keys.SUCCESS)[-1].item()),
+        success=success,
         steps=int(traj.shape[0]),
         ret=float(nxt.get(keys.REWARD).sum().item()),
-        diverged=bool(nxt.get(keys.DIVERGED)[-1].item()),
+        diverged=diverged,
+        failure=failure,
     )
 
 
 def _load_episodes(out: Path, wanted: dict[str, tuple[str, int]]) -> dict[str, Episode]:
+    """The finished episodes of ``wanted`` in ``out/episodes/``, each checked strictly (types, the task's
+    evaluation seed, the task and initial state its file name says: see ``episode_from_record``). An
+    invalid record is refused, never counted: the user deletes it and reruns to evaluate that episode again."""
     done = {}
-    for name in wanted:
+    for name, (task, index) in wanted.items():
         p = out / EPISODES_DIR / f"{name}.json"
         if p.is_file():
             try:
-                done[name] = Episode(**read_json(p, "episode record"))
-            except TypeError as err:
-                raise ValueError(f"{p}: malformed episode record ({err})") from err
+                done[name] = episode_from_record(read_json(p, "episode record"), str(p), task=task, init_index=index)
+            except ValueError as err:  # EvalRecordError, or a file that is not JSON
+                raise EvalRecordError(f"{err} — this is not a record that `di2 eval` wrote; delete {p} and rerun "
+                                      "to evaluate that episode again") from None
     return done
 
 

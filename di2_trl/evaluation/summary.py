@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.results import DIVERGED, FAILURES, NONFINITE_ACTION, EvalResults
 from di2_trl.evaluation.stats import Rate
 
 
@@ -40,8 +40,29 @@ def results_markdown(res: EvalResults) -> str:
         lines.append(_row(suite, r))
     if res.episodes:
         lines.append(_row("**all**", res.overall()))
-    diverged = sum(ep.diverged for ep in res.episodes)
-    if diverged:
-        lines += ["", f"{diverged} episode(s) ended early because the physics diverged (counted as failures)."]
+    lines += failures_markdown(res)
     lines += ["", "Success % with the Wilson score 95% interval (exact at 0 % and 100 %).", ""]
     return "\n".join(lines)
+
+
+def nonfinite_episodes(res: EvalResults) -> list[str]:
+    """``task #index`` of the episodes that ended on a NaN/inf action of the policy."""
+    return [f"{ep.task} #{ep.init_index}" for ep in res.episodes if ep.failure == NONFINITE_ACTION]
+
+
+def failures_markdown(res: EvalResults) -> list[str]:
+    """The failed episodes per task and reason (step limit, physics divergence, non-finite action)."""
+    if not res.episodes:
+        return []
+    lines = ["", "## Failures", "", "| task | " + " | ".join(FAILURES) + " |", "|---|" + "---|" * len(FAILURES)]
+    for task, counts in res.failures_per_task().items():
+        lines.append(f"| {task} | " + " | ".join(str(counts[r]) for r in FAILURES) + " |")
+    total = res.failures()
+    lines.append("| **all** | " + " | ".join(str(total[r]) for r in FAILURES) + " |")
+    if total[DIVERGED]:
+        lines += ["", f"{total[DIVERGED]} episode(s) ended early because the physics diverged (counted as failures)."]
+    bad = nonfinite_episodes(res)
+    if bad:
+        lines += ["", f"**{len(bad)} episode(s) ended on a non-finite (NaN/inf) action** of the policy "
+                      f"`{res.checkpoint}` (counted as failures): " + ", ".join(bad) + "."]
+    return lines

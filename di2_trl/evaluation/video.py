@@ -20,6 +20,8 @@ def tokens_pca_images(tokens: Sequence[torch.Tensor], size: int) -> list[np.ndar
     """``tokens``: per camera ``[L, K, D]``. One PCA over the episode (all cameras) so colours are
     comparable across frames and cameras; returns per camera uint8 ``[L, size, size, 3]`` (BGR)."""
     flat = torch.cat([t.reshape(-1, t.shape[-1]).float() for t in tokens])
+    # a policy gone numerically wrong (its episode fails on a non-finite action) must not stop the evaluation here
+    flat = torch.nan_to_num(flat, nan=0.0, posinf=0.0, neginf=0.0)
     centred = flat - flat.mean(0)
     q = min(3, centred.shape[0], centred.shape[1])
     _, _, v = torch.linalg.svd(centred, full_matrices=False)
@@ -77,7 +79,8 @@ def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: 
         last = t == n - 1
         text = f"{episode.task}  #{episode.init_index}  step {t + 1}/{n}"
         if last:
-            text += "  SUCCESS" if episode.success else "  FAIL"
+            reason = getattr(episode, "failure", "")
+            text += "  SUCCESS" if episode.success else "  FAIL" + (f" ({reason})" if reason else "")
             banner[:] = colour
         cv2.putText(banner, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         frame = np.concatenate([banner, body], axis=0)
