@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--envs-per-worker", type=int, default=None,
                    help="envs each worker steps in turn (default 4; results do not depend on it)")
     p.add_argument("--size", type=int, default=128, help="image height = width in pixels")
-    p.add_argument("--keep-failed", action="store_true", help="keep unsuccessful episodes too")
+    p.add_argument("--keep-failed", action="store_true",
+                   help="keep unsuccessful episodes too (never one whose physics diverged)")
     p.add_argument("--expert-noise", type=float, default=0.0, help="std of noise on the expert's pose actions")
     p.add_argument("--no-progress", action="store_true")
 
