@@ -35,6 +35,7 @@ from di2_trl.evaluation.results import (
 from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, traj_task, video_token_keys
 from di2_trl.evaluation.summary import results_markdown
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+from di2_trl.resources import exclusive_dir, remove_stale_temporaries
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "di2-eval-run/1"
@@ -133,7 +134,7 @@ def _prepare_run_dir(out: Path, fp: dict[str, Any]) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a directory")
     run_file = out / RUN_FILE
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
         if not run_file.is_file():
             raise FileExistsError(f"{out}: directory is not empty and holds no {RUN_FILE}; refusing to write there")
         old = read_json(run_file, "eval run description")
@@ -206,46 +207,49 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
                               source=str(ckpt))
     env_dict = env_cfg.to_dict()
     fp = _fingerprint(loaded.header, ckpt, cfg, loaded.env)
-    _prepare_run_dir(out, fp)  # only now is anything written
+    # only now is anything written; one evaluation per directory at a time (the OS drops the lock on kill -9)
+    with exclusive_dir(out, "`di2 eval`"):
+        _prepare_run_dir(out, fp)
+        remove_stale_temporaries(out / EPISODES_DIR)
 
-    wanted = {episode_name(t, i): (t, i) for t in tasks for i in range(cfg.trials)}
-    done = _load_episodes(out, wanted)
-    videos = _video_set(tasks, cfg.trials, cfg.video)
-    token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
-    policy = DeployedPolicy(loaded.chain, keep=token_keys)
-    primer = loaded.chains.make_tensordict_primer()
-    items = [(t, specs[t].eval_seeds[i]) for t in tasks for i in range(cfg.trials)
-             if episode_name(t, i) not in done]
-    max_steps = env_cfg.max_steps or max(specs[t].max_steps for t in tasks)
-    bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
-    episodes = collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
-                                modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
-                                workers=cfg.workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
-                                policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
-                                                                 tuple(token_keys), trust_code=cfg.trust_code))
-    # closing() shuts the collector and its workers down at once on an interruption, not at GC
-    try:
-        with contextlib.closing(episodes):
-            for traj in episodes:
-                task = traj_task(traj)
-                ep = _episode_from_traj(traj, task, specs[task].eval_seeds)
-                name = episode_name(task, ep.init_index)
-                if (task, ep.init_index) in videos:
-                    from di2_trl.evaluation.video import write_rollout_video
+        wanted = {episode_name(t, i): (t, i) for t in tasks for i in range(cfg.trials)}
+        done = _load_episodes(out, wanted)
+        videos = _video_set(tasks, cfg.trials, cfg.video)
+        token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
+        policy = DeployedPolicy(loaded.chain, keep=token_keys)
+        primer = loaded.chains.make_tensordict_primer()
+        items = [(t, specs[t].eval_seeds[i]) for t in tasks for i in range(cfg.trials)
+                 if episode_name(t, i) not in done]
+        max_steps = env_cfg.max_steps or max(specs[t].max_steps for t in tasks)
+        bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
+        episodes = collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
+                                    modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
+                                    workers=cfg.workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
+                                    policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
+                                                                     tuple(token_keys), trust_code=cfg.trust_code))
+        # closing() shuts the collector and its workers down at once on an interruption, not at GC
+        try:
+            with contextlib.closing(episodes):
+                for traj in episodes:
+                    task = traj_task(traj)
+                    ep = _episode_from_traj(traj, task, specs[task].eval_seeds)
+                    name = episode_name(task, ep.init_index)
+                    if (task, ep.init_index) in videos:
+                        from di2_trl.evaluation.video import write_rollout_video
 
-                    tag = "success" if ep.success else "fail"
-                    write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
-                                        cams=list(env_cfg.cameras),
-                                        depth_range=(env_cfg.depth_near, env_cfg.depth_far))
-                atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
-                done[name] = ep
-                bar.update(1)
-                bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
-    finally:
-        bar.close()
-        # also on an interruption: the finished episodes, marked incomplete
-        results = _write_results(out, loaded, cfg, tasks, done, wanted, env_dict)
-    return results
+                        tag = "success" if ep.success else "fail"
+                        write_rollout_video(traj, out / VIDEOS_DIR / f"{name}_{tag}.mp4", ep, token_keys=token_keys,
+                                            cams=list(env_cfg.cameras),
+                                            depth_range=(env_cfg.depth_near, env_cfg.depth_far))
+                    atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
+                    done[name] = ep
+                    bar.update(1)
+                    bar.set_postfix(task=task.split("/")[-1][:20], ok=sum(e.success for e in done.values()))
+        finally:
+            bar.close()
+            # also on an interruption: the finished episodes, marked incomplete
+            results = _write_results(out, loaded, cfg, tasks, done, wanted, env_dict)
+        return results
 
 
 def make_policy(checkpoint: str, modality: str, keep: tuple, *, trust_code: bool = False) -> DeployedPolicy:
