@@ -95,7 +95,7 @@ SPATIAL0 = envs.get_task(envs.list_tasks("spatial")[0])
     (_set("init_seed", SPATIAL0.eval_seeds[1]), r"field 'init_seed' \d+ is not .*evaluation seed"),
     (_set("steps", -1), r"field 'steps' must be >= 0"),
     (_set("steps", 2.5), r"field 'steps' must be an integer"),
-    (_set("ret", float("nan")), r"field 'ret' must be a finite number"),
+    (_set("ret", float("nan")), r"results.json: evaluation results is not valid JSON \(NaN is not valid JSON\)"),
     (_set("ret", "0"), r"field 'ret' must be a finite number"),
     (_set("task", "spatial/nope"), r"field 'task': unknown task 'spatial/nope'"),
     (_set("task", 3), r"field 'task' must be a string"),

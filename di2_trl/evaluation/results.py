@@ -212,7 +212,10 @@ class EvalResults:
         path = Path(path)
         if path.is_dir():
             path = path / RESULTS_FILE
-        data = read_json(path, "evaluation results")
+        try:
+            data = read_json(path, "evaluation results")
+        except ValueError as err:  # not JSON (or NaN in it): a record evaluate never writes
+            raise EvalRecordError(str(err)) from err
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             found = data.get("format") if isinstance(data, dict) else type(data).__name__
             raise EvalRecordError(f"{path}: not an evaluation result of format {FORMAT!r} (found {found!r})")
