@@ -115,10 +115,20 @@ def image_size(ds: Any) -> int:
     return int(first.get("height", 0))
 
 
+def _random_transforms(buf: WindowReplayBuffer) -> list[Any]:
+    """The buffer's transforms that draw from their own RNG (random shift, depth noise), in order."""
+    return [t for t in getattr(buf, "_transform", None) or () if isinstance(getattr(t, "generator", None),
+                                                                                 torch.Generator)]
+
+
 def sampler_state(buf: WindowReplayBuffer) -> dict[str, Any]:
     s = buf.sampler.state_dict()
-    return {"rng": s["rng"].tolist(), "cursor": int(s["cursor"])}
+    return {"rng": s["rng"].tolist(), "cursor": int(s["cursor"]),
+            "transforms": [t.generator.get_state().tolist() for t in _random_transforms(buf)]}
 
 
 def load_sampler_state(buf: WindowReplayBuffer, s: dict[str, Any]) -> None:
     buf.sampler.load_state_dict({"rng": torch.tensor(s["rng"], dtype=torch.uint8), "cursor": s["cursor"]})
+    states = s.get("transforms", [])  # absent in states saved before the transforms' RNGs were
+    for t, st in zip(_random_transforms(buf), states, strict=False):
+        t.generator.set_state(torch.tensor(st, dtype=torch.uint8))

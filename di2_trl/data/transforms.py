@@ -102,3 +102,52 @@ class DepthPreprocess(Transform):
 
     def __repr__(self) -> str:
         return f"DepthPreprocess(cams={self.cams}, clip={self.clip}, mean={self.mean}, std={self.std})"
+
+
+def shift_images(x: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each image of ``x [..., C, H, W]`` (any dtype) moved by ``(dx, dy) - pad`` pixels, edges repeated:
+    the crop at offset ``(dx, dy)`` of the image padded by ``pad`` px with edge replication. ``dx``/``dy``
+    hold one offset in ``[0, 2 * pad]`` per image."""
+    lead, (c, h, w) = x.shape[:-3], x.shape[-3:]
+    flat = x.reshape(-1, c, h, w)
+    rows = (torch.arange(h) + dy.view(-1, 1) - pad).clamp_(0, h - 1)  # [n, H]
+    cols = (torch.arange(w) + dx.view(-1, 1) - pad).clamp_(0, w - 1)  # [n, W]
+    n = torch.arange(flat.shape[0]).view(-1, 1, 1)
+    out = flat[n, :, rows[:, :, None], cols[:, None, :]]  # [n, H, W, C]
+    return out.permute(0, 3, 1, 2).reshape(*lead, c, h, w)
+
+
+class RandomShift(Transform):
+    """Random-shift augmentation (DrQ's RandomShiftsAug, which the DI² release applies with 10 px on
+    the static camera and 4 px on the gripper camera): every frame of every camera in ``pads`` moves by
+    an integer offset in ``[-pad, pad]`` on each axis, edges repeated. A frame's RGB and depth move
+    together, so depth stays registered to RGB. ``generator`` is the transform's own RNG: its state is
+    part of the sampler state a resumed training run restores."""
+
+    def __init__(self, pads: dict[str, int], *, seed: int = 0) -> None:
+        bad = {c: p for c, p in pads.items() if not isinstance(p, int) or p < 0}
+        if bad:
+            raise ValueError(f"random shift pads must be integers >= 0, got {bad}")
+        self.pads = {c: p for c, p in pads.items() if p > 0}
+        super().__init__(in_keys=[], out_keys=[])
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for cam, pad in self.pads.items():
+            rgb = tensordict.get(keys.rgb(cam), None)
+            if rgb is None:
+                raise KeyError(f"RandomShift: no {keys.rgb(cam)} in the batch (a feature-cache batch has no "
+                               "images to shift: train on images, or drop window.random_shift)")
+            n = rgb.shape[:-3].numel()
+            dx = torch.randint(0, 2 * pad + 1, (n,), generator=self.generator)
+            dy = torch.randint(0, 2 * pad + 1, (n,), generator=self.generator)
+            tensordict.set(keys.rgb(cam), shift_images(rgb, dx, dy, pad))
+            depth = tensordict.get(keys.depth(cam), None)
+            if depth is not None:
+                tensordict.set(keys.depth(cam), shift_images(depth, dx, dy, pad))
+        return tensordict
+
+    _call = forward
+
+    def __repr__(self) -> str:
+        return f"RandomShift(pads={self.pads})"

@@ -17,7 +17,7 @@ from torchrl.envs.transforms import Compose, Transform
 from di2_trl import keys
 from di2_trl.config import Config
 from di2_trl.data.storage import Dataset
-from di2_trl.data.transforms import DecodeFrames, DepthPreprocess
+from di2_trl.data.transforms import DecodeFrames, DepthPreprocess, RandomShift
 
 
 @dataclasses.dataclass
@@ -43,6 +43,9 @@ class WindowConfig(Config):
     rgb_float: bool = True  # False: RGB stays uint8 (convert on the accelerator; 4x less host traffic)
     depth: bool = True  # False: leave the depth images out (a policy that reads none)
     prefetch: int = 0  # batches sampled ahead in background threads (torchrl ReplayBuffer prefetch)
+    # training-only random-shift augmentation, pixels per camera (release: {front: 10, wrist: 4}); RGB and
+    # depth of a frame shift together; needs images (not the feature cache)
+    random_shift: dict[str, int] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -53,6 +56,10 @@ class WindowConfig(Config):
             raise ValueError(f"pad must be >= 0, got {self.pad}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        bad = {c: p for c, p in self.random_shift.items() if c not in keys.CAMERAS or not 0 <= p <= 64}
+        if bad:
+            raise ValueError(f"random_shift takes {{camera: pixels in [0, 64]}} for cameras {list(keys.CAMERAS)}, "
+                             f"got {bad}")
 
 
 def window_table(
@@ -198,6 +205,7 @@ def make_window_buffer(
     features: TensorDictBase | None = None,
     images: bool | None = None,
     shuffle: bool = True,
+    augment: bool = True,
     extra_transforms: Sequence[Transform] = (),
 ) -> WindowReplayBuffer:
     """A window buffer over ``episodes`` of ``ds`` (all by default). With ``features`` (a feature
@@ -224,8 +232,13 @@ def make_window_buffer(
             from di2_trl.data.noise import DepthNoise
 
             tfs.append(DepthNoise([keys.depth(c) for c in ds.cameras], severity=cfg.depth_noise, seed=cfg.sample_seed))
+        if augment and cfg.random_shift:
+            tfs.append(RandomShift(cfg.random_shift, seed=cfg.sample_seed))
         if cfg.depth_preprocess:
             tfs.append(DepthPreprocess(ds.cameras))
+    elif augment and cfg.random_shift:
+        raise ValueError(f"window.random_shift {cfg.random_shift} needs images, but the batches carry cached "
+                         "features (use_cache=false to train on images with augmentation)")
     tfs += list(extra_transforms)
     sampler = WindowSampler(index, mask, shuffle=shuffle, seed=cfg.sample_seed)
     return WindowReplayBuffer(
@@ -242,5 +255,5 @@ def make_window_buffers(
     cfg = cfg or WindowConfig()
     train, val = split_episodes(ds, cfg.val_fraction, cfg.split_seed)
     tr = make_window_buffer(ds, train, cfg, features=features)
-    va = make_window_buffer(ds, val, cfg, features=features, shuffle=False) if val else None
+    va = make_window_buffer(ds, val, cfg, features=features, shuffle=False, augment=False) if val else None
     return tr, va
