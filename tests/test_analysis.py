@@ -67,6 +67,7 @@ def test_feature_fidelity_numbers_and_codebook(setup, tmp_path):
     for cam in keys.CAMERAS:
         e = r["per_camera"][cam]
         assert e["dcm_vs_real"]["mse"] > 0 and -1 <= e["dcm_vs_real"]["cosine"] <= 1
+        assert {"baseline_mean_real_vs_real", "baseline_shuffled_frame_vs_real"} <= set(e)
         assert 0 <= e["code_agreement"] <= 1
     cb = r["codebook"]
     assert sum(cb["real_depth"]["counts"]) == 5 * len(keys.CAMERAS) * cfg.perceiver.latents
@@ -74,6 +75,20 @@ def test_feature_fidelity_numbers_and_codebook(setup, tmp_path):
     assert (tmp_path / "f" / "features.png").stat().st_size > 1000
     r2 = feature_fidelity(cks["di2_no_dac"], ds, tmp_path / "g", episodes=[1], progress=False)
     assert "codebook" not in r2 and "code_agreement" not in r2["per_camera"]["front"]
+
+
+def test_trivial_baselines_by_hand():
+    from di2_trl.evaluation.analysis_features import trivial_baselines
+
+    real = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])  # 3 frames, 1 token, 2 dims
+    b = trivial_baselines(real, seed=0)
+    # the mean token is (2/3, 2/3): squared errors (1/9 + 4/9), (4/9 + 1/9), (1/9 + 1/9) over 6 entries
+    assert b["baseline_mean_real_vs_real"]["mse"] == pytest.approx((5 + 5 + 2) / 9 / 6)
+    cos = [2 / 3 / (2**0.5 * 2 / 3 * 1.0), 2 / 3 / (2**0.5 * 2 / 3), 4 / 3 / (2**0.5 * 2 / 3 * 2**0.5)]
+    assert b["baseline_mean_real_vs_real"]["cosine"] == pytest.approx(sum(cos) / 3)
+    perm = torch.randperm(3, generator=torch.Generator().manual_seed(0))
+    want = float(((real[perm] - real) ** 2).mean())
+    assert b["baseline_shuffled_frame_vs_real"]["mse"] == pytest.approx(want)
 
 
 def test_analyses_refuse_bad_input_before_writing(setup, tmp_path):

@@ -1,5 +1,6 @@
 """Depth-feature fidelity on held-out demonstrations: how close the depth tokens predicted from RGB
-are to the tokens of real depth (MSE and cosine, per camera; before and after the codebook), and how
+are to the tokens of real depth (MSE and cosine, per camera; before and after the codebook) beside
+two predictors that ignore the frame (the mean real token, another frame's real tokens), and how
 the codebook is used (histogram of chosen codes, perplexity, unused codes)."""
 
 from __future__ import annotations
@@ -39,6 +40,15 @@ def _pair(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     return {"mse": float(F.mse_loss(a, b)), "cosine": float(F.cosine_similarity(a, b, dim=-1).mean())}
 
 
+def trivial_baselines(real: torch.Tensor, seed: int = 0) -> dict[str, dict[str, float]]:
+    """What a predictor that never looks at the frame scores against the real tokens ``[F, k, D]``: the
+    mean real token of each slot (over these frames) and the real tokens of another frame (a fixed
+    permutation). A DCM is only informative where it beats both."""
+    perm = torch.randperm(real.shape[0], generator=torch.Generator().manual_seed(seed))
+    mean = real.float().mean(0, keepdim=True).expand_as(real)
+    return {"baseline_mean_real_vs_real": _pair(mean, real), "baseline_shuffled_frame_vs_real": _pair(real[perm], real)}
+
+
 def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str | Path, *,
                      episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True,
                      trust_code: bool = False) -> dict[str, Any]:
@@ -69,7 +79,7 @@ def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str |
     per_cam: dict[str, Any] = {}
     for c in cams:
         real = cat["real"][keys.depth_tokens(c)]
-        entry = {"dcm_vs_real": _pair(cat["pred"][keys.depth_pred_tokens(c)], real)}
+        entry = {"dcm_vs_real": _pair(cat["pred"][keys.depth_pred_tokens(c)], real), **trivial_baselines(real)}
         if has_cb:
             entry["quantised_pred_vs_quantised_real"] = _pair(cat["pred"][keys.depth_q_tokens(c)],
                                                               cat["real"][keys.depth_q_tokens(c)])
