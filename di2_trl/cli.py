@@ -14,6 +14,7 @@ COMMANDS: dict[str, str] = {
     "show": "di2_trl.commands.show",
     "collect": "di2_trl.commands.collect",
     "info": "di2_trl.commands.info",
+    "convert": "di2_trl.commands.convert",
     "view": "di2_trl.commands.view",
     "cache": "di2_trl.commands.cache",
     "train": "di2_trl.commands.train",

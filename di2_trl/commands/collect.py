@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-failed", action="store_true",
                    help="keep unsuccessful episodes too (never one whose physics diverged)")
     p.add_argument("--expert-noise", type=float, default=0.0, help="std of noise on the expert's pose actions")
+    p.add_argument("--layout", choices=("raw", "zlib"), default="raw",
+                   help="image storage: raw memory maps, or lossless zlib chunks (~10x smaller; see docs/CONTRACTS.md)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -29,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.data.storage import describe, open_dataset
 
     cfg = CollectConfig(suite=args.suite, tasks=list(args.task), demos=args.demos, seed=args.seed, size=args.size,
-                        keep_failed=args.keep_failed, expert_noise=args.expert_noise)
+                        keep_failed=args.keep_failed, expert_noise=args.expert_noise, layout=args.layout)
     k = ENVS_PER_WORKER if args.envs_per_worker is None else args.envs_per_worker
     out = collect(cfg, args.out, workers=args.workers, envs_per_worker=k, progress=not args.no_progress)
     print(describe(open_dataset(out, verify="size").manifest))

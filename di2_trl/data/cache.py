@@ -103,7 +103,7 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
         out: TensorDict | None = None
         for start in tqdm(range(0, n, batch_size), desc="feature cache", unit="batch", disable=not progress):
             end = min(start + batch_size, n)
-            frames = ds.data[start:end].select(*in_keys, strict=False).clone()
+            frames = ds.rows(slice(start, end), in_keys).clone()
             frames = preprocess(frames).to(device)
             res = encoder(frames).select(*out_keys)
             missing = [k for k in out_keys if k not in res.keys(True)]

@@ -20,7 +20,7 @@ import math
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -57,6 +57,7 @@ class CollectConfig(Config):
     expert_noise: float = 0.0  # std of Gaussian noise on the expert's 6 pose dims (per-episode RNG)
     max_attempts_factor: int = 10  # give up on a task after demos * factor + 10 attempts
     env: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra EnvConfig fields
+    layout: Literal["raw", "zlib"] = "raw"  # image storage of the dataset (zlib: lossless, ~10x smaller)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -236,7 +237,7 @@ def _collect(
         "episode_seeds": "sha256('di2-demo|seed|task|attempt|salt') mod 1e9 (di2_trl.data.collect.episode_seed)",
         "extrinsics_note": "camera-to-world at the initial arm pose; the wrist camera moves with the hand",
     }
-    finalize(out, paths, tasks=table, cameras=cameras, extra=extra)
+    finalize(out, paths, tasks=table, cameras=cameras, extra=extra, layout=cfg.layout)
     shutil.rmtree(chunks, ignore_errors=True)
     return out
 

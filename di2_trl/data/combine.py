@@ -7,16 +7,38 @@ import dataclasses
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
+from di2_trl.data.frames import DEFAULT_CHUNK, FRAMES_DIR
 from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, VERIFIED, DatasetError
 from di2_trl.data.storage import Dataset, open_dataset, write_dataset
 
 
 @dataclasses.dataclass
 class CombineConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {"chunk": "[1, 4096]"}
     sources: list[str] = dataclasses.field(default_factory=list)
+    layout: Literal["raw", "zlib"] = "raw"  # how the new dataset stores its images (di2_trl.data.frames)
+    chunk: int = DEFAULT_CHUNK  # frames per compressed blob (layout zlib)
+
+
+class _Episodes(Sequence):
+    """The episodes to write, read from their source only when asked: a compressed source is
+    decoded one episode at a time, not all at once."""
+
+    def __init__(self, items: list[tuple[Dataset, dict[str, Any], dict[str, Any]]]) -> None:
+        self.items = items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> Any:  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        ds, ep, info = self.items[i]
+        steps = ds.rows(slice(ep["start"], ep["start"] + ep["length"]))
+        return steps, ds.final[ep["index"] : ep["index"] + 1], info
 
 
 def _prepare(out: Path) -> None:
@@ -27,19 +49,22 @@ def _prepare(out: Path) -> None:
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     if not names:
         return
-    if MANIFEST in names or not names <= {CONFIG, DATA_DIR, FINAL_DIR, VERIFIED}:
+    if MANIFEST in names or not names <= {CONFIG, DATA_DIR, FINAL_DIR, FRAMES_DIR, VERIFIED}:
         raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite")
     try:
         load_yaml(CombineConfig, out / CONFIG)
     except (ConfigError, FileNotFoundError) as err:
         raise FileExistsError(f"{out}: output directory is not empty; refusing to overwrite") from err
-    for sub in (DATA_DIR, FINAL_DIR):
+    for sub in (DATA_DIR, FINAL_DIR, FRAMES_DIR):
         shutil.rmtree(out / sub, ignore_errors=True)
     (out / VERIFIED).unlink(missing_ok=True)
 
 
-def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -> Dataset:
-    """Concatenate datasets with the same cameras, image sizes and keys into ``out`` (new directory)."""
+def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *, layout: str = "raw",
+                     chunk: int = DEFAULT_CHUNK) -> Dataset:
+    """Concatenate datasets with the same cameras, image sizes and keys into ``out`` (new directory),
+    stored in ``layout``; one source converts a dataset from one layout to the other (``di2 convert``)."""
+    cfg = CombineConfig(sources=[str(getattr(s, "root", s)) for s in sources], layout=layout, chunk=chunk)
     out = Path(out)
     _prepare(out)
     dss = [s if isinstance(s, Dataset) else open_dataset(s) for s in sources]
@@ -67,19 +92,18 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path) -
                     tasks[by_name[t["name"]]][count] = tasks[by_name[t["name"]]].get(count, 0) + t.get(count, 0)
             remap[t["index"]] = by_name[t["name"]]
         for ep in ds.manifest["episodes"]:
-            steps = ds.data[ep["start"] : ep["start"] + ep["length"]]
-            final = ds.final[ep["index"] : ep["index"] + 1]
             info = {k: v for k, v in ep.items() if k not in ("index", "start", "length")}
             info |= {"task_index": remap[ep["task_index"]], "source": str(ds.root), "source_episode": ep["index"]}
-            episodes.append((steps, final, info))
+            episodes.append((ds, ep, info))
     out.mkdir(parents=True, exist_ok=True)
-    save_yaml(CombineConfig(sources=[str(d.root) for d in dss]), out / CONFIG)
+    save_yaml(cfg.replace(sources=[str(d.root) for d in dss]), out / CONFIG)
     extra = {
         "suite": "+".join(str(d.manifest.get("suite")) for d in dss),
         "seed": [d.manifest.get("seed") for d in dss],
         "sources": [{"dir": str(d.root), "suite": d.manifest.get("suite"), "env": d.manifest.get("env")} for d in dss],
         "env": ref.manifest.get("env"),
     }
-    write_dataset(out, episodes, tasks=tasks, cameras=ref.manifest["cameras"], extra=extra,
-                  where=[f"{i[2]['source']} episode {i[2]['source_episode']}" for i in episodes])
+    write_dataset(out, _Episodes(episodes), tasks=tasks, cameras=ref.manifest["cameras"], extra=extra,
+                  where=[f"{i[2]['source']} episode {i[2]['source_episode']}" for i in episodes], layout=cfg.layout,
+                  chunk=cfg.chunk)
     return open_dataset(out)

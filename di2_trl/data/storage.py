@@ -28,6 +28,15 @@ from tensordict import TensorDict, TensorDictBase
 from di2_trl import keys
 from di2_trl.data import manifest as mf
 from di2_trl.data.depth_codec import DEPTH_DTYPE, decode_depth, encode_depth
+from di2_trl.data.frames import (
+    DEFAULT_CHUNK,
+    FRAMES_DIR,
+    LAYOUTS,
+    ZLIB_LEVEL,
+    FrameStore,
+    FrameWriter,
+    is_frame_key,
+)
 from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
 from di2_trl.resources import memmap_allocated, memmap_like_allocated
 
@@ -106,10 +115,12 @@ def finalize(
     tasks: list[dict[str, Any]],
     cameras: dict[str, Any],
     extra: dict[str, Any],
+    layout: str = "raw",
 ) -> dict[str, Any]:
     """Concatenate episode chunks (in the given order) into the dataset; the manifest comes last."""
     episodes = [(*load_chunk(p), read_chunk_info(p)) for p in chunk_paths]
-    return write_dataset(root, episodes, tasks=tasks, cameras=cameras, extra=extra, where=list(chunk_paths))
+    return write_dataset(root, episodes, tasks=tasks, cameras=cameras, extra=extra, where=list(chunk_paths),
+                         layout=layout)
 
 
 def write_dataset(
@@ -120,10 +131,15 @@ def write_dataset(
     cameras: dict[str, Any],
     extra: dict[str, Any],
     where: Sequence[Any] | None = None,
+    layout: str = "raw",
+    chunk: int = DEFAULT_CHUNK,
 ) -> dict[str, Any]:
     """Write ``(steps [L], final [1], info)`` episodes as one dataset. ``info["task_index"]`` is
     authoritative for the task column; episodes are renumbered in order. Stale ``data``/``final``
-    left by an interrupted run are rebuilt; a directory holding a manifest is never overwritten."""
+    left by an interrupted run are rebuilt; a directory holding a manifest is never overwritten.
+    ``layout="zlib"`` stores the image columns compressed (:mod:`di2_trl.data.frames`), losslessly."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     root = Path(root)
     if (root / mf.MANIFEST).exists():
         raise FileExistsError(f"{root}: already holds a dataset ({mf.MANIFEST} exists); refusing to overwrite")
@@ -138,15 +154,16 @@ def write_dataset(
         if not 0 <= int(info["task_index"]) < len(tasks):
             raise ValueError(f"{w}: task_index {info['task_index']} outside the task table of {len(tasks)}")
     n = sum(s.shape[0] for s, _, _ in episodes)
-    for sub in (mf.DATA_DIR, mf.FINAL_DIR):
+    for sub in (mf.DATA_DIR, mf.FINAL_DIR, FRAMES_DIR):
         shutil.rmtree(root / sub, ignore_errors=True)
+    frame_keys = [k for k in ref_steps.keys(True, True) if is_frame_key(k)] if layout == "zlib" else []
     table = []
     with atomic_dir(root / mf.DATA_DIR) as tmp:
-        data = memmap_like_allocated(ref_steps[0].expand(n), tmp)
+        data = memmap_like_allocated(ref_steps[0].exclude(*frame_keys).expand(n), tmp)
         start = 0
         for i, (s, _, info) in enumerate(episodes):
             end = start + s.shape[0]
-            data[start:end] = s
+            data[start:end] = s.exclude(*frame_keys)
             data[keys.EPISODE][start:end] = i
             data[keys.TASK_INDEX][start:end] = int(info["task_index"])
             table.append({**info, "index": i, "start": start, "length": s.shape[0]})
@@ -157,9 +174,17 @@ def write_dataset(
         for i, (_, f, _) in enumerate(episodes):
             fin[i : i + 1] = f
         del fin
+    frames: dict[str, Any] = {}
+    if frame_keys:
+        with atomic_dir(root / FRAMES_DIR) as tmp:
+            for k in frame_keys:
+                w = FrameWriter(tmp, k, chunk)
+                for s, _, _ in episodes:
+                    w.append(s.get(k))
+                frames[f"{FRAMES_DIR}:{mf.key_name(k)}"] = w.close()
     data = TensorDict.load_memmap(root / mf.DATA_DIR, allow_pickle=False)
     fin = TensorDict.load_memmap(root / mf.FINAL_DIR, allow_pickle=False)
-    arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin)
+    arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin) | frames
     man = {
         "format": mf.FORMAT,
         "format_version": mf.FORMAT_VERSION,
@@ -169,6 +194,7 @@ def write_dataset(
         "depth": {"dtype": "uint16", "units": "mm", "scale_m": 0.001, "missing_value": 0},
         "image_orientation": mf.IMAGE_ORIENTATION,
         "layout": "TED: root = step t; next = step t+1 flags (observations stored once; see final/)",
+        **({"image_storage": {"codec": "zlib", "level": ZLIB_LEVEL, "chunk": chunk}} if frame_keys else {}),
         "tasks": tasks,
         "num_steps": n,
         "num_episodes": len(episodes),
@@ -179,7 +205,7 @@ def write_dataset(
     return man
 
 
-_OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR, mf.VERIFIED}
+_OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR, FRAMES_DIR, mf.VERIFIED}
 
 
 def _check_writable(root: Path) -> None:
@@ -210,12 +236,36 @@ def _check_same_schema(ref: TensorDictBase, other: TensorDictBase, where: Any) -
 # --------------------------------------------------------------------------------------- reading
 @dataclass
 class Dataset:
-    """A finished dataset: memory-mapped steps (``data``, TED, [N]) and final observations ([E])."""
+    """A finished dataset: memory-mapped steps (``data``, TED, [N]) and final observations ([E]).
+    In the compressed layout ``data`` lacks the image columns, which ``frames`` holds: read steps
+    through :meth:`rows`, which is the same for both layouts."""
 
     root: Path
     manifest: dict[str, Any]
     data: TensorDict
     final: TensorDict
+    frames: FrameStore | None = None
+
+    @property
+    def layout(self) -> str:
+        return "zlib" if self.frames is not None else "raw"
+
+    def rows(self, index: slice | torch.Tensor, keys_: Sequence[Any] | None = None) -> TensorDict:
+        """Steps ``index`` (a slice or integer rows) as a TensorDict, images included (decoded from
+        the compressed layout if need be); ``keys_`` selects columns. A raw dataset's rows of a slice
+        are views of its memory map; compressed rows are copies."""
+        td = self.data[index]
+        if keys_ is not None:
+            td = td.select(*[k for k in keys_ if not (self.frames and k in self.frames.keys)], strict=False)
+        if self.frames is not None:
+            # copied out of the memory map into a plain TensorDict (torch's foreach ops, which a TensorDict
+            # clone uses, have no uint16 kernels: the decoded frames are fresh tensors already)
+            td = TensorDict({}, td.batch_size).update(td.clone())
+            rows = torch.arange(self.num_steps)[index] if isinstance(index, slice) else torch.as_tensor(index)
+            for k in self.frames.keys:
+                if keys_ is None or k in keys_:
+                    td.set(k, self.frames.get(k, rows).reshape(*td.batch_size, *self.frames.shape(k)))
+        return td
 
     @property
     def num_steps(self) -> int:
@@ -252,7 +302,8 @@ class Dataset:
         if not 0 <= index < self.num_episodes:
             raise ValueError(f"{self.root}: episode {index} out of range (dataset has {self.num_episodes})")
         ep = self.manifest["episodes"][index]
-        td = self.data[ep["start"] : ep["start"] + ep["length"]].clone()
+        td = self.rows(slice(ep["start"], ep["start"] + ep["length"]))
+        td = td.clone() if self.frames is None else td  # compressed rows are copies already
         if decode:
             for cam in self.cameras:
                 td.set(keys.depth(cam), decode_depth(td.get(keys.depth(cam))))
@@ -281,7 +332,15 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
         except Exception as err:  # tensordict raises assorted errors on damaged metadata
             raise mf.DatasetError(f"{root / sub}: cannot be loaded ({type(err).__name__}: {err})") from err
         _check_against_manifest(root, sub, tds[sub], arrays)
-    ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR])
+    frame_entries = {k.split(":", 1)[1]: v for k, v in arrays.items() if k.startswith(FRAMES_DIR + ":")}
+    frames = None
+    if frame_entries:
+        if full:
+            for e in frame_entries.values():
+                if sha256_file(root / e["offsets"]) != e.get("offsets_sha256"):
+                    raise mf.DatasetError(f"{root / e['offsets']}: fails its sha256 checksum (corrupted)")
+        frames = FrameStore(root, frame_entries)
+    ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR], frames)
     _check_episode_table(ds)
     if full:
         check_frames(ds)
@@ -317,7 +376,7 @@ def check_frames(ds: Dataset, rows: int = 2048) -> None:
     near_mm = {c: int(round(float(ds.manifest["cameras"][c].get("near", 0.0)) * 1000)) for c in cams}
     bad: dict[str, list[int]] = {}
     for start in range(0, ds.num_steps, rows):
-        part = ds.data[start:start + rows]
+        part = ds.rows(slice(start, start + rows), [k for c in cams for k in (keys.rgb(c), keys.depth(c))])
         rgb = {c: part.get(keys.rgb(c)).flatten(1) for c in cams}
         for i, a in enumerate(cams):
             for b in cams[i + 1:]:
@@ -369,8 +428,9 @@ def _check_episode_table(ds: Dataset) -> None:
     if ti.numel() and (int(ti.min()) < 0 or int(ti.max()) >= len(ds.manifest["tasks"])):
         raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: task_index outside the manifest's task table")
     for cam in ds.cameras:
-        d = ds.data.get(keys.depth(cam), None)
-        if d is None or d.dtype != DEPTH_DTYPE:
+        d = ds.frames.dtype(keys.depth(cam)) if ds.frames and keys.depth(cam) in ds.frames.keys else None
+        d = d if d is not None else getattr(ds.data.get(keys.depth(cam), None), "dtype", None)
+        if d != DEPTH_DTYPE:
             raise mf.DatasetError(f"{ds.root / mf.DATA_DIR}: depth of camera '{cam}' missing or not uint16")
 
 
@@ -382,6 +442,8 @@ def describe(man: dict[str, Any]) -> str:
         f"steps       {man['num_steps']} in {len(eps)} episodes",
         "cameras     " + ", ".join(f"{c} {v.get('height')}x{v.get('width')}" for c, v in man["cameras"].items()),
         f"depth       {man['depth']['dtype']} {man['depth']['units']} (0 = missing)",
+        "images      " + (f"zlib chunks of {man['image_storage']['chunk']} frames (lossless)" if "image_storage" in man
+                          else "raw memory maps"),
         f"seed        {man.get('seed')}",
     ]
     for t in man["tasks"]:

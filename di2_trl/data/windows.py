@@ -16,6 +16,7 @@ from torchrl.envs.transforms import Compose, Transform
 
 from di2_trl import keys
 from di2_trl.config import Config
+from di2_trl.data.frames import FrameStore
 from di2_trl.data.storage import Dataset
 from di2_trl.data.transforms import DecodeFrames, DepthPreprocess, RandomShift
 
@@ -141,6 +142,26 @@ class WindowSampler(Sampler):
         return f"WindowSampler(windows={self.num_windows}, T={self.window}, shuffle={self.shuffle})"
 
 
+class RowStorage(TensorStorage):
+    """A read-only ``TensorStorage`` whose image columns come from a compressed :class:`FrameStore`:
+    ``get(index)`` returns the memory-mapped columns of those rows plus their decoded frames."""
+
+    def __init__(self, data: TensorDictBase, frames: FrameStore, frame_keys: Sequence[Any]) -> None:
+        super().__init__(data)
+        self.frames, self.frame_keys = frames, list(frame_keys)
+
+    def get(self, index: Any) -> TensorDictBase:
+        td = super().get(index)
+        rows = torch.as_tensor(index).reshape(-1) if not isinstance(index, slice) else \
+            torch.arange(len(self))[index]
+        for k in self.frame_keys:
+            td.set(k, self.frames.get(k, rows).reshape(*td.batch_size, *self.frames.shape(k)))
+        return td
+
+    def set(self, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("a dataset's window storage is read-only")
+
+
 class WindowReplayBuffer(TensorDictReplayBuffer):
     """``sample(B)`` -> ``[B, T]`` windows. Keys: the stored ones (RGB float32 [0,1] ``[B,T,3,H,W]``,
     depth float32 metres ``[B,T,1,H,W]``, or cached features), ``"action"`` ``[B,T,7]``,
@@ -216,15 +237,18 @@ def make_window_buffer(
     starts, lengths = ds.episode_bounds()
     index, mask = window_table(starts, lengths, episodes, cfg)
     data: TensorDictBase = ds.data
+    # compressed images (ds.frames) are decoded per batch by a RowStorage; raw ones are columns of data
+    frame_keys = [k for k in (ds.frames.keys if ds.frames is not None else ()) if cfg.depth or k[0] != keys.DEPTH]
     if features is not None:
         if features.shape[0] != ds.num_steps:
             raise ValueError(f"feature cache has {features.shape[0]} rows, dataset {ds.root} has {ds.num_steps}")
         if not (images if images is not None else False):
             data = data.exclude(*[k for cam in ds.cameras for k in (keys.rgb(cam), keys.depth(cam))])
+            frame_keys = []
         data = TensorDict({}, data.batch_size).update(data).update(features)
     if not cfg.depth:
         data = data.exclude(*[keys.depth(cam) for cam in ds.cameras])
-    with_images = keys.rgb(ds.cameras[0]) in data.keys(True)
+    with_images = keys.rgb(ds.cameras[0]) in data.keys(True) or keys.rgb(ds.cameras[0]) in frame_keys
     tfs: list[Transform] = []
     if with_images:
         tfs.append(DecodeFrames(ds.cameras, rgb=cfg.rgb_float))
@@ -241,8 +265,9 @@ def make_window_buffer(
                          "features (use_cache=false to train on images with augmentation)")
     tfs += list(extra_transforms)
     sampler = WindowSampler(index, mask, shuffle=shuffle, seed=cfg.sample_seed)
+    storage = RowStorage(data, ds.frames, frame_keys) if frame_keys else TensorStorage(data)
     return WindowReplayBuffer(
-        storage=TensorStorage(data), sampler=sampler, batch_size=cfg.batch_size, transform=Compose(*tfs),
+        storage=storage, sampler=sampler, batch_size=cfg.batch_size, transform=Compose(*tfs),
         prefetch=cfg.prefetch,
         instructions=ds.instructions if cfg.instruction else None,
     )

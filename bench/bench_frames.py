@@ -1,0 +1,110 @@
+"""The compressed dataset layout against the raw one: bytes per frame, conversion time, window
+sampling (images), feature-cache build and cached sampling — measured in interleaved rounds on the
+same dataset, reported as ratios; and the paper-scale dataset size it implies.
+
+    python bench/bench_frames.py [--dataset DIR | --size 128 --demos 4 --task goal/open_drawer ...] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from di2_trl.data.cache import build_feature_cache, load_feature_cache
+from di2_trl.data.collect import CollectConfig, collect
+from di2_trl.data.combine import combine_datasets
+from di2_trl.data.storage import open_dataset
+from di2_trl.data.windows import WindowConfig, make_window_buffer
+from di2_trl.modules.config import ModelConfig, ViTConfig
+from di2_trl.policies import build_vit_encoder
+
+# the paper's protocol: 40 tasks x 50 demonstrations; mean expert episode length over the four
+# target suites (docs/EXPERTS.json)
+PAPER_EPISODES = 40 * 50
+
+
+def _mean_expert_steps() -> float:
+    rows = json.loads((Path(__file__).resolve().parents[1] / "docs" / "EXPERTS.json").read_text())["rows"]
+    rows = [r for r in rows if r["suite"] != "base"]
+    return sum(r["mean_steps"] for r in rows) / len(rows)
+
+
+def _time(fn, n: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", default=None, help="a raw dataset (default: collect one)")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--demos", type=int, default=4)
+    ap.add_argument("--task", action="append", default=[])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--batches", type=int, default=20)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_frames_"))
+    if args.dataset is None:
+        tasks = args.task or ["goal/open_drawer", "goal/red_cube_on_plate"]
+        cfg = CollectConfig(suite="goal", tasks=[t.split("/")[1] for t in tasks], demos=args.demos, size=args.size)
+        args.dataset = collect(cfg, tmp / "raw", workers=2, progress=False)
+    raw = open_dataset(args.dataset)
+    t0 = time.perf_counter()
+    z = combine_datasets([raw], tmp / "zlib", layout="zlib")
+    convert_s = time.perf_counter() - t0
+    per_frame = {d.layout: sum(a["bytes"] for a in d.manifest["arrays"].values()) / d.num_steps for d in (raw, z)}
+    size = raw.manifest["cameras"][raw.cameras[0]]["height"]
+    enc = build_vit_encoder(ModelConfig(vit=ViTConfig(image_size=size, patch=16, width=64, depth=2, heads=2)))
+    wcfg = WindowConfig(batch_size=16)
+    rows = []
+    for r in range(args.rounds):
+        row = {}
+        for d in (raw, z):
+            buf = make_window_buffer(d, cfg=wcfg.replace(sample_seed=r))
+            row[f"sample_images_ms_{d.layout}"] = 1000 * _time(buf.sample, args.batches)
+            cache_root = d.root / "cache"
+            if cache_root.exists():
+                import shutil
+
+                shutil.rmtree(cache_root)
+            t0 = time.perf_counter()
+            build_feature_cache(d, enc, progress=False)
+            row[f"cache_build_s_{d.layout}"] = time.perf_counter() - t0
+            fbuf = make_window_buffer(d, cfg=wcfg.replace(sample_seed=r), features=load_feature_cache(d, enc))
+            row[f"sample_cached_ms_{d.layout}"] = 1000 * _time(fbuf.sample, args.batches)
+        rows.append(row)
+
+    def med(k: str) -> float:
+        return statistics.median(r[k] for r in rows)
+
+    steps = _mean_expert_steps()
+    out = {
+        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch threads 2",
+        "dataset": str(args.dataset), "frames": raw.num_steps, "image_size": size,
+        "bytes_per_frame": per_frame, "bytes_ratio_raw_over_zlib": per_frame["raw"] / per_frame["zlib"],
+        "convert_s": convert_s,
+        "median_over_rounds": {k: med(k) for k in rows[0]},
+        "ratios_zlib_over_raw": {
+            "sample_images": med("sample_images_ms_zlib") / med("sample_images_ms_raw"),
+            "cache_build": med("cache_build_s_zlib") / med("cache_build_s_raw"),
+            "sample_cached": med("sample_cached_ms_zlib") / med("sample_cached_ms_raw"),
+        },
+        "paper_scale_GB": {lay: per_frame[lay] * PAPER_EPISODES * steps / 1e9 for lay in per_frame},
+        "paper_scale_assumption": f"{PAPER_EPISODES} episodes x {steps:.1f} steps (mean expert length, 4 suites)",
+        "rounds": rows,
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

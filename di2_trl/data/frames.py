@@ -1,0 +1,184 @@
+"""The compressed dataset layout: images stored as zlib-compressed chunks of consecutive frames.
+
+A raw dataset keeps every image in ``data/`` as a memory map (128 px, two cameras: 160 kB a frame).
+Rendered tabletop frames compress losslessly by an order of magnitude (flat shading, a static
+scene), so ``layout: "zlib"`` moves the image columns (``("rgb", cam)`` uint8 and ``("depth", cam)``
+uint16 mm) into ``frames/``: for each key one file of concatenated zlib blobs, ``chunk`` frames a
+blob, and an offsets table. Everything else stays in ``data/``. Both are lossless: a frame read back
+is byte-identical to the one written. Readers go through :meth:`FrameStore.get` (random rows:
+only the chunks they touch are inflated; a small cache keeps the last ones for the consecutive
+frames of a window).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from di2_trl.data.manifest import DatasetError, key_name
+from di2_trl.io import sha256_file
+
+FRAMES_DIR = "frames"
+LAYOUTS = ("raw", "zlib")
+DEFAULT_CHUNK = 8  # frames per blob: a 12-frame window touches 2-3 blobs
+ZLIB_LEVEL = 1  # measured on 64 px renders: 8-23x smaller, 160-430 MB/s to write, 250-770 MB/s to read
+
+
+def is_frame_key(key: Any) -> bool:
+    """The image columns the compressed layout moves out of ``data/``."""
+    return isinstance(key, tuple) and len(key) == 2 and key[0] in ("rgb", "depth")
+
+
+def _names(key: tuple[str, str]) -> tuple[str, str]:
+    name = key_name(key)
+    return f"{name}.zlib", f"{name}.offsets.json"
+
+
+class FrameWriter:
+    """Streams one image column into ``directory`` (the dataset's ``frames/``, or the temporary
+    directory renamed to it when complete): frames are appended episode by episode and compressed
+    ``chunk`` at a time."""
+
+    def __init__(self, directory: Path, key: tuple[str, str], chunk: int = DEFAULT_CHUNK) -> None:
+        self.dir, self.key, self.chunk = directory, key, chunk
+        self.blob_file, self.off_file = _names(key)
+        self._fh = open(directory / self.blob_file, "wb")  # noqa: SIM115 - closed in close()
+        self._pending: list[torch.Tensor] = []
+        self._count = 0
+        self._frame: tuple[torch.dtype, tuple[int, ...]] | None = None
+        self.offsets = [0]
+
+    def append(self, frames: torch.Tensor) -> None:
+        if self._frame is None:
+            self._frame = (frames.dtype, tuple(frames.shape[1:]))
+        self._pending.append(frames)
+        self._count += frames.shape[0]
+        while sum(f.shape[0] for f in self._pending) >= self.chunk:
+            self._flush(self.chunk)
+
+    def _flush(self, n: int) -> None:
+        block = torch.cat(self._pending) if len(self._pending) > 1 else self._pending[0]
+        blob = zlib.compress(block[:n].contiguous().numpy().tobytes(), ZLIB_LEVEL)
+        self._fh.write(blob)
+        self.offsets.append(self.offsets[-1] + len(blob))
+        self._pending = [block[n:]] if block.shape[0] > n else []
+
+    def close(self) -> dict[str, Any]:
+        """Write the last partial chunk and the offsets; returns the manifest entry."""
+        if self._pending:
+            self._flush(sum(f.shape[0] for f in self._pending))
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        (self.dir / self.off_file).write_text(json.dumps(self.offsets))
+        assert self._frame is not None, "no frames appended"
+        dtype, shape = self._frame
+        return {"file": f"{FRAMES_DIR}/{self.blob_file}", "offsets": f"{FRAMES_DIR}/{self.off_file}",
+                "dtype": str(dtype).removeprefix("torch."), "shape": [self._count, *shape], "chunk": self.chunk,
+                "bytes": self.offsets[-1], "sha256": sha256_file(self.dir / self.blob_file),
+                "offsets_sha256": sha256_file(self.dir / self.off_file)}
+
+
+class FrameStore:
+    """Random access to the compressed image columns of a dataset."""
+
+    def __init__(self, root: Path, entries: dict[str, dict[str, Any]], cache_chunks: int = 64) -> None:
+        self.root = root
+        self._entries: dict[tuple[str, str], dict[str, Any]] = {}
+        self._offsets: dict[tuple[str, str], list[int]] = {}
+        self._cache: OrderedDict[tuple[tuple[str, str], int], torch.Tensor] = OrderedDict()
+        self._cache_chunks = cache_chunks
+        for name, e in entries.items():
+            key = tuple(name.split("."))
+            if not is_frame_key(key):
+                raise DatasetError(f"{root}: compressed frame entry {name!r} is not an image column")
+            try:
+                offsets = json.loads((root / e["offsets"]).read_text())
+            except (OSError, json.JSONDecodeError) as err:
+                raise DatasetError(f"{root / e['offsets']}: cannot read the chunk offsets ({err})") from err
+            n_chunks = -(-e["shape"][0] // e["chunk"])
+            if (not isinstance(offsets, list) or len(offsets) != n_chunks + 1 or offsets[0] != 0
+                    or any(b < a for a, b in zip(offsets, offsets[1:], strict=False)) or offsets[-1] != e["bytes"]):
+                raise DatasetError(f"{root / e['offsets']}: chunk offsets do not describe {n_chunks} chunks of "
+                                   f"{e['file']} ({e['bytes']} bytes)")
+            size = (root / e["file"]).stat().st_size if (root / e["file"]).is_file() else -1
+            if size != e["bytes"]:
+                raise DatasetError(f"{root / e['file']}: {size} bytes, the manifest says {e['bytes']} (truncated?)")
+            self._entries[key], self._offsets[key] = e, offsets  # type: ignore[index]
+        self._fh = {k: open(root / e["file"], "rb") for k, e in self._entries.items()}  # noqa: SIM115
+
+    @property
+    def keys(self) -> list[tuple[str, str]]:
+        return list(self._entries)
+
+    def shape(self, key: tuple[str, str]) -> tuple[int, ...]:
+        """One frame's shape."""
+        return tuple(self._entries[key]["shape"][1:])
+
+    def dtype(self, key: tuple[str, str]) -> torch.dtype:
+        return getattr(torch, self._entries[key]["dtype"])
+
+    def _chunk(self, key: tuple[str, str], c: int) -> torch.Tensor:
+        hit = self._cache.get((key, c))
+        if hit is not None:
+            self._cache.move_to_end((key, c))
+            return hit
+        e, off = self._entries[key], self._offsets[key]
+        fh = self._fh[key]
+        fh.seek(off[c])
+        raw = fh.read(off[c + 1] - off[c])
+        n = min(e["chunk"], e["shape"][0] - c * e["chunk"])
+        try:
+            data = zlib.decompress(raw)
+        except zlib.error as err:
+            raise DatasetError(f"{self.root / e['file']}: chunk {c} is corrupted ({err})") from err
+        dtype = getattr(torch, e["dtype"])
+        t = torch.frombuffer(bytearray(data), dtype=dtype)
+        if t.numel() != n * _prod(e["shape"][1:]):
+            raise DatasetError(f"{self.root / e['file']}: chunk {c} holds {t.numel()} values, expected "
+                               f"{n} frames of {e['shape'][1:]}")
+        t = t.view(n, *e["shape"][1:])
+        self._cache[(key, c)] = t
+        if len(self._cache) > self._cache_chunks:
+            self._cache.popitem(last=False)
+        return t
+
+    def get(self, key: tuple[str, str], rows: torch.Tensor | Sequence[int] | slice) -> torch.Tensor:
+        """Frames ``rows`` of ``key`` (a slice or integer rows, any order, repeats allowed)."""
+        e = self._entries[key]
+        n = e["shape"][0]
+        if isinstance(rows, slice):
+            rows = torch.arange(n)[rows]
+        rows = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
+        if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= n):
+            raise IndexError(f"{self.root}: rows outside [0, {n}) of {key}")
+        out = torch.empty((rows.numel(), *e["shape"][1:]), dtype=getattr(torch, e["dtype"]))
+        signed = _SIGNED.get(out.dtype, out.dtype)  # torch has no index_put for uint16: copy the same bytes
+        chunk = e["chunk"]
+        cids = rows // chunk
+        for c in torch.unique(cids).tolist():
+            sel = (cids == c).nonzero().flatten()
+            out.view(signed)[sel] = self._chunk(key, c).view(signed)[rows[sel] - c * chunk]
+        return out
+
+    def close(self) -> None:
+        for fh in self._fh.values():
+            fh.close()
+        self._fh.clear()
+
+
+_SIGNED = {torch.uint16: torch.int16, torch.uint32: torch.int32, torch.uint64: torch.int64}
+
+
+def _prod(xs: Sequence[int]) -> int:
+    p = 1
+    for x in xs:
+        p *= int(x)
+    return p

@@ -1,0 +1,97 @@
+"""The compressed dataset layout (images as zlib chunks): lossless, read the same by every reader
+(rows, episodes, window batches, the feature cache, the frame check), and damage is a clear error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from di2_trl import keys
+from di2_trl.cli import main
+from di2_trl.data.cache import build_feature_cache, load_feature_cache
+from di2_trl.data.collect import CollectConfig, collect
+from di2_trl.data.combine import combine_datasets
+from di2_trl.data.manifest import DatasetError
+from di2_trl.data.storage import open_dataset
+from di2_trl.data.synthetic import make_synthetic_dataset
+from di2_trl.data.windows import WindowConfig, make_window_buffer
+from di2_trl.modules.config import tiny_config
+from di2_trl.policies import build_vit_encoder
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory: pytest.TempPathFactory):
+    root = tmp_path_factory.mktemp("frames")
+    raw = make_synthetic_dataset(root / "raw", episodes_per_task=3, tasks=2, size=32)
+    z = combine_datasets([raw], root / "z", layout="zlib", chunk=5)  # chunks straddle episodes
+    return open_dataset(raw), z
+
+
+def _same(a, b) -> None:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for k in a.keys(True, True):
+        assert torch.equal(a.get(k), b.get(k)), k
+
+
+def test_every_reader_sees_the_same_frames(pair) -> None:
+    raw, z = pair
+    assert z.layout == "zlib" and keys.rgb("front") not in z.data.keys(True)
+    _same(raw.rows(slice(None)), z.rows(slice(None)))
+    idx = torch.tensor([7, 0, 7, raw.num_steps - 1, 3])  # any order, repeats
+    _same(raw.rows(idx), z.rows(idx))
+    _same(raw.episode(4), z.episode(4))
+    cfg = WindowConfig(window=4, batch_size=3, random_shift={"front": 2})
+    _same(make_window_buffer(raw, cfg=cfg).sample().exclude(keys.INSTRUCTION),
+          make_window_buffer(z, cfg=cfg).sample().exclude(keys.INSTRUCTION))
+    cfg = tiny_config()
+    enc = build_vit_encoder(cfg)
+    build_feature_cache(raw, enc, progress=False)
+    build_feature_cache(z, enc, progress=False)
+    _same(load_feature_cache(raw, enc), load_feature_cache(z, enc))
+    back = combine_datasets([z], z.root.parent / "back", layout="raw")
+    _same(raw.rows(slice(None)), back.rows(slice(None)))
+
+
+def test_it_is_smaller_on_rendered_frames(tmp_path: Path) -> None:
+    cfg = CollectConfig(suite="goal", tasks=["open_drawer"], demos=1, seed=3, size=32)
+    raw = open_dataset(collect(cfg, tmp_path / "raw", workers=1, progress=False))
+    z = open_dataset(collect(cfg.replace(layout="zlib"), tmp_path / "z", workers=1, progress=False), verify="full")
+    _same(raw.rows(slice(None)), z.rows(slice(None)))
+    size = {d.layout: sum(a["bytes"] for a in d.manifest["arrays"].values()) for d in (raw, z)}
+    assert size["zlib"] * 3 < size["raw"], size
+
+
+def _copy(z, tmp_path: Path) -> Path:
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(z.root, out)
+    (out / "verified.json").unlink(missing_ok=True)
+    return out
+
+
+def test_damage_is_a_clear_error(pair, tmp_path: Path, capsys) -> None:
+    _, z = pair
+    root = _copy(z, tmp_path)
+    blob = root / "frames" / "rgb.front.zlib"
+    raw = bytearray(blob.read_bytes())
+    raw[10] ^= 0xFF
+    blob.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match=r"rgb.front.zlib.*sha256"):
+        open_dataset(root, verify="full")
+    ds = open_dataset(root, verify="size")
+    with pytest.raises(DatasetError, match=r"rgb.front.zlib: chunk 0 is corrupted|chunk 0 holds"):
+        ds.rows(slice(0, 3))
+    assert main(["info", str(root), "--verify", "full"]) == 2
+    assert "sha256" in capsys.readouterr().err
+    root2 = tmp_path / "two"
+    root2.mkdir()
+    root2 = _copy(z, root2)
+    off = root2 / "frames" / "depth.wrist.offsets.json"
+    offsets = json.loads(off.read_text())
+    off.write_text(json.dumps(offsets[:-1]))
+    with pytest.raises(DatasetError, match=r"depth.wrist.offsets.json"):
+        open_dataset(root2, verify="size")
