@@ -72,6 +72,9 @@ def main() -> None:
         for d in (raw, z):
             buf = make_window_buffer(d, cfg=wcfg.replace(sample_seed=r))
             row[f"sample_images_ms_{d.layout}"] = 1000 * _time(buf.sample, args.batches)
+            pbuf = make_window_buffer(d, cfg=wcfg.replace(sample_seed=r, prefetch=2))
+            pbuf.sample()  # starts the prefetch threads
+            row[f"sample_images_prefetch2_ms_{d.layout}"] = 1000 * _time(pbuf.sample, args.batches)
             cache_root = d.root / "cache"
             if cache_root.exists():
                 import shutil
@@ -96,6 +99,7 @@ def main() -> None:
         "median_over_rounds": {k: med(k) for k in rows[0]},
         "ratios_zlib_over_raw": {
             "sample_images": med("sample_images_ms_zlib") / med("sample_images_ms_raw"),
+            "sample_images_prefetch2": med("sample_images_prefetch2_ms_zlib") / med("sample_images_prefetch2_ms_raw"),
             "cache_build": med("cache_build_s_zlib") / med("cache_build_s_raw"),
             "sample_cached": med("sample_cached_ms_zlib") / med("sample_cached_ms_raw"),
         },

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -99,11 +100,20 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
     n = ds.num_steps
     in_keys = list(encoder.in_keys)
     out_keys = stored_keys(encoder)
-    with atomic_dir(path) as tmp:
+    starts = list(range(0, n, batch_size))
+
+    def read(i: int) -> TensorDictBase:
+        return ds.rows(slice(starts[i], min(starts[i] + batch_size, n)), in_keys).clone()
+
+    # the next batch is read (decompressed, for the zlib layout) while the encoder runs on this one
+    with atomic_dir(path) as tmp, ThreadPoolExecutor(1) as pool:
         out: TensorDict | None = None
-        for start in tqdm(range(0, n, batch_size), desc="feature cache", unit="batch", disable=not progress):
-            end = min(start + batch_size, n)
-            frames = ds.rows(slice(start, end), in_keys).clone()
+        pending = pool.submit(read, 0)
+        for i in tqdm(range(len(starts)), desc="feature cache", unit="batch", disable=not progress):
+            start, end = starts[i], min(starts[i] + batch_size, n)
+            frames = pending.result()
+            if i + 1 < len(starts):
+                pending = pool.submit(read, i + 1)
             frames = preprocess(frames).to(device)
             res = encoder(frames).select(*out_keys)
             missing = [k for k in out_keys if k not in res.keys(True)]

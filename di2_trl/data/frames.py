@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -112,7 +113,9 @@ class FrameStore:
             if size != e["bytes"]:
                 raise DatasetError(f"{root / e['file']}: {size} bytes, the manifest says {e['bytes']} (truncated?)")
             self._entries[key], self._offsets[key] = e, offsets  # type: ignore[index]
-        self._fh = {k: open(root / e["file"], "rb") for k, e in self._entries.items()}  # noqa: SIM115
+        # pread: no shared file offset, so prefetch threads can read at once (zlib releases the GIL)
+        self._fd = {k: os.open(root / e["file"], os.O_RDONLY) for k, e in self._entries.items()}
+        self._lock = threading.Lock()
 
     @property
     def keys(self) -> list[tuple[str, str]]:
@@ -126,14 +129,13 @@ class FrameStore:
         return getattr(torch, self._entries[key]["dtype"])
 
     def _chunk(self, key: tuple[str, str], c: int) -> torch.Tensor:
-        hit = self._cache.get((key, c))
-        if hit is not None:
-            self._cache.move_to_end((key, c))
-            return hit
+        with self._lock:
+            hit = self._cache.get((key, c))
+            if hit is not None:
+                self._cache.move_to_end((key, c))
+                return hit
         e, off = self._entries[key], self._offsets[key]
-        fh = self._fh[key]
-        fh.seek(off[c])
-        raw = fh.read(off[c + 1] - off[c])
+        raw = os.pread(self._fd[key], off[c + 1] - off[c], off[c])
         n = min(e["chunk"], e["shape"][0] - c * e["chunk"])
         try:
             data = zlib.decompress(raw)
@@ -145,9 +147,10 @@ class FrameStore:
             raise DatasetError(f"{self.root / e['file']}: chunk {c} holds {t.numel()} values, expected "
                                f"{n} frames of {e['shape'][1:]}")
         t = t.view(n, *e["shape"][1:])
-        self._cache[(key, c)] = t
-        if len(self._cache) > self._cache_chunks:
-            self._cache.popitem(last=False)
+        with self._lock:
+            self._cache[(key, c)] = t
+            if len(self._cache) > self._cache_chunks:
+                self._cache.popitem(last=False)
         return t
 
     def get(self, key: tuple[str, str], rows: torch.Tensor | Sequence[int] | slice) -> torch.Tensor:
@@ -169,9 +172,12 @@ class FrameStore:
         return out
 
     def close(self) -> None:
-        for fh in self._fh.values():
-            fh.close()
-        self._fh.clear()
+        for fd in self._fd.values():
+            os.close(fd)
+        self._fd.clear()
+
+    def __del__(self) -> None:
+        self.close()
 
 
 _SIGNED = {torch.uint16: torch.int16, torch.uint32: torch.int32, torch.uint64: torch.int64}
