@@ -265,6 +265,7 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: b
         "init_modules": loaded,
         "trained_modules": sorted(stage_modules(chains, cfg.stage)),
         "image_size": image_size(ds),
+        "split": data.split,
         "run_config": cfg.to_dict(),
     }
     return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))

@@ -44,6 +44,8 @@ class RunData:
     train: WindowReplayBuffer
     val: WindowReplayBuffer | None
     env: dict[str, Any]
+    # the held-out split, as checkpoints record it (extra["split"]; read by evaluation's analyses)
+    split: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
@@ -93,7 +95,20 @@ def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: Di
     tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)
     va = (make_window_buffer(ds, val_eps, wcfg, features=features, shuffle=False, extra_transforms=extra)
           if val_eps else None)
-    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}))
+    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}), split_record(ds, wcfg.val_fraction,
+                                                                             wcfg.split_seed, val_eps))
+
+
+def split_record(ds: Any, val_fraction: float, split_seed: int, heldout: list[int]) -> dict[str, Any]:
+    """What a checkpoint records of its held-out split (``extra["split"]``): the episodes that
+    ``split_episodes(ds, val_fraction, split_seed)`` held out of the dataset whose ``manifest.json`` has
+    sha256 ``dataset_sha256`` — so that evaluation never recomputes it from the run's config."""
+    from di2_trl.data.manifest import MANIFEST
+    from di2_trl.io import sha256_file
+
+    return {"function": "di2_trl.data.windows.split_episodes", "val_fraction": float(val_fraction),
+            "split_seed": int(split_seed), "dataset_sha256": sha256_file(Path(ds.root) / MANIFEST),
+            "heldout_episodes": [int(e) for e in heldout]}
 
 
 def val_batches(data: RunData, n: int) -> Iterator[TensorDictBase]:

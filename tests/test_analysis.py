@@ -12,6 +12,7 @@ from di2_trl import keys
 from di2_trl.checkpoint import save_checkpoint
 from di2_trl.data.storage import episode_to_steps, write_dataset
 from di2_trl.data.synthetic import synthetic_cameras, synthetic_rollout
+from di2_trl.data.windows import split_episodes
 from di2_trl.evaluation.analysis_actions import action_error
 from di2_trl.evaluation.analysis_features import feature_fidelity
 from di2_trl.evaluation.analysis_noise import noise_sweep, parse_checkpoint_spec, robustness
@@ -168,11 +169,33 @@ def test_cli_analyze_refuses_import_paths_unless_trusted(setup, tmp_path, monkey
     assert f"components.head = '{MODULE}:head'" in capsys.readouterr().err
 
 
-def test_heldout_split_comes_from_the_training_run(setup):
+def test_heldout_split_comes_from_the_checkpoint(setup):
+    from di2_trl.data.manifest import MANIFEST
+    from di2_trl.data.storage import open_dataset
+    from di2_trl.evaluation.analysis_replay import HeldOutSplit, heldout_episodes, training_split
+    from di2_trl.io import sha256_file
+
+    ds = open_dataset(setup[2])
+    sha = sha256_file(ds.root / MANIFEST)
+    rec = {"val_fraction": 0.34, "split_seed": 3, "dataset_sha256": sha, "heldout_episodes": [2]}
+    split = training_split({"extra": {"split": rec}})
+    assert split == HeldOutSplit(0.34, 3, sha, (2,))
+    assert heldout_episodes(ds, None, 0, split) == [2]  # the recorded episodes of the dataset it was drawn from
+    other = HeldOutSplit(0.34, 3, "0" * 64, (2,))  # another dataset: the same split function, fraction and seed
+    assert heldout_episodes(ds, None, 0, other) == split_episodes(ds, 0.34, 3)[1]
+    with pytest.raises(ValueError, match="unreadable extra"):
+        training_split({"extra": {"split": {"val_fraction": "x"}}})
+
+
+def test_heldout_split_of_an_old_checkpoint_falls_back_with_a_warning(setup):
     from di2_trl.data.storage import open_dataset
     from di2_trl.evaluation.analysis_replay import heldout_episodes, training_split
 
     ds = open_dataset(setup[2])
     header = {"extra": {"run_config": {"window": {"val_fraction": 0.34, "split_seed": 3}}}}
-    assert training_split(header) == (0.34, 3) and training_split({"extra": {}}) == (0.1, 0)
-    assert len(heldout_episodes(ds, None, 0, 0.34, 3)) == 1
+    with pytest.warns(FutureWarning, match="records no held-out split"):
+        split = training_split(header)
+    assert split.key == (0.34, 3)
+    with pytest.warns(FutureWarning):
+        assert training_split({"extra": {}}).key == (0.1, 0)
+    assert len(heldout_episodes(ds, None, 0, split)) == 1

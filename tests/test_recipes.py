@@ -13,7 +13,9 @@ from safetensors.torch import load_file
 
 from di2_trl.checkpoint import load_checkpoint, read_header
 from di2_trl.config import ConfigError, save_yaml
+from di2_trl.data.storage import open_dataset
 from di2_trl.data.synthetic import make_synthetic_dataset
+from di2_trl.data.windows import split_episodes
 from di2_trl.modules.config import tiny_config
 from recipes import common
 from recipes.common import RunConfig, load_run_config, run_stage
@@ -60,6 +62,13 @@ def test_pretrain_writes_checkpoint_config_and_env(pretrained):
     extra = header["extra"]
     assert extra["stage"] == "pretrain" and "env" in extra and extra["tasks"] == ["synthetic/task0", "synthetic/task1"]
     assert (pretrained / common.RUN_YAML).is_file()
+    # the held-out split is recorded for evaluation (which never reads the run's config to recompute it)
+    ds = open_dataset(extra["datasets"][0])
+    split = extra["split"]
+    window = extra["run_config"]["window"]
+    assert (split["val_fraction"], split["split_seed"]) == (window["val_fraction"], window["split_seed"])
+    assert split["heldout_episodes"] == split_episodes(ds, split["val_fraction"], split["split_seed"])[1]
+    assert split["heldout_episodes"] and len(split["dataset_sha256"]) == 64
     ckpts = sorted((pretrained.parent / "checkpoints").glob("step_*"))
     assert [c.name for c in ckpts] == ["step_0000002", "step_0000004"]
     assert all((c / common.RUN_YAML).is_file() and (c / "train_state.json").is_file() for c in ckpts)

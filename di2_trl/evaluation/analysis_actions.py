@@ -58,11 +58,12 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
         check_dataset_env(ds, header, Path(ck))
         models.append((Path(ck), chains))
         headers.append(header)
-    splits = {training_split(h) for h in headers}
-    if len(splits) > 1 and not episodes:
-        raise ValueError(f"the checkpoints were trained with different validation splits {sorted(splits)}; "
+    splits = [training_split(h, str(ck)) for h, (ck, _) in zip(headers, models, strict=True)] if not episodes else []
+    if len({s.key for s in splits}) > 1:
+        raise ValueError(f"the checkpoints were trained with different validation splits "
+                         f"{sorted({s.key for s in splits})} (val_fraction, split_seed); "
                          "pass --episodes to choose the held-out episodes")
-    idx = heldout_episodes(ds, episodes, max_episodes, *next(iter(splits)))
+    idx = heldout_episodes(ds, episodes, max_episodes, splits[0] if splits else None)
     curves: dict[str, list[torch.Tensor]] = {}
     variants = [c.variant for _, c in models]
     for ck, chains in models:

@@ -49,7 +49,8 @@ def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str |
     ds = open_dataset(dataset, verify="auto")
     chains, header = load_completion_checkpoint(checkpoint, "the depth-feature fidelity", trust_code=trust_code)
     check_dataset_env(ds, header, Path(checkpoint))
-    idx = heldout_episodes(ds, episodes, max_episodes, *training_split(header))
+    split = None if episodes else training_split(header, str(checkpoint))
+    idx = heldout_episodes(ds, episodes, max_episodes, split)
     cams = list(chains.cfg.cameras)
     has_cb = chains.spec.codebook
     rec_real = [keys.depth_tokens(c) for c in cams]

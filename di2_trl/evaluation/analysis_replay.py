@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -14,10 +15,13 @@ from tensordict.nn import TensorDictSequential
 
 from di2_trl import keys
 from di2_trl.checkpoint import load_checkpoint
+from di2_trl.data.manifest import MANIFEST
 from di2_trl.evaluation.loading import check_checkpoint
+from di2_trl.io import sha256_file
 from di2_trl.policies import PolicyChains
 
 COMPLETION_VARIANTS = ("di2", "di2_no_dac", "di2_mlp")
+BYPASS_VARIANT = "di2_no_dac"  # its deployment chain is "DCM alone": the DI² chain without the codebook
 _HISTORY = [keys.HISTORY_FEATURES, keys.HISTORY_LEN]
 
 
@@ -67,33 +71,87 @@ def load_completion_checkpoint(path: str | Path, what: str, *,
 
 
 def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
-    """DCM alone: the RGB-only chain fusing the DCM's tokens without the codebook (None without one)."""
+    """DCM alone: the RGB-only chain fusing the DCM's tokens without the codebook (None without one).
+
+    That chain is the deployment chain of ``di2_no_dac`` (DCM, no codebook) over this model's modules: it is
+    built with the public :func:`~di2_trl.policies.build_policy` and given these chains' weights (shared,
+    not copied), so it needs nothing private of the policy builder."""
     if not (chains.spec.codebook and chains.spec.completion):
         return None
-    from di2_trl.modules.fusion import RGB_ONLY
-    from di2_trl.policies import _chain  # the same builder as every other chain of the variant
+    from di2_trl.policies import build_policy
 
-    return _chain(chains.modules, chains.cfg, chains.spec, False, "pred", training=False, modality=RGB_ONLY)
+    cfg = chains.cfg
+    kind = chains.spec.dcm_kind or cfg.dcm.kind  # di2_mlp: the variant, not the config, says MLP
+    if kind != cfg.dcm.kind:
+        cfg = cfg.replace(dcm=cfg.dcm.replace(kind=kind))
+    with torch.random.fork_rng(devices=[]):  # a fresh init must not move the caller's RNG
+        # the import paths of cfg were already imported (or refused) when ``chains`` were built
+        twin = build_policy(BYPASS_VARIANT, cfg, from_cache=chains.from_cache, trust_code=True)
+    state = {k: v for k, v in chains.modules.state_dict().items() if not k.startswith("codebook.")}
+    twin.modules.load_state_dict(state, strict=True, assign=True)
+    twin.modules.eval()
+    return twin.deploy
 
 
-def training_split(header: Mapping[str, Any]) -> tuple[float, int]:
-    """The validation split the recipe held out (``extra.run_config.window``); WindowConfig's defaults."""
-    window = ((header.get("extra") or {}).get("run_config") or {}).get("window") or {}
-    return float(window.get("val_fraction", 0.1)), int(window.get("split_seed", 0))
+# ------------------------------------------------------------------------------- held-out episodes
+SPLIT_KEY = "split"  # checkpoint.json extra[SPLIT_KEY]: written by recipes.common.prepare_stage
 
 
-def heldout_episodes(ds: Any, episodes: Sequence[int] | None, max_episodes: int, val_fraction: float = 0.1,
-                     split_seed: int = 0) -> list[int]:
+@dataclass(frozen=True)
+class HeldOutSplit:
+    """The validation split a training run held out, as its checkpoint records it (``extra["split"]``):
+    ``di2_trl.data.windows.split_episodes(ds, val_fraction, split_seed)`` of the dataset whose
+    ``manifest.json`` has sha256 ``dataset_sha256``, which gave ``episodes``."""
+
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    dataset_sha256: str = ""
+    episodes: tuple[int, ...] = ()
+
+    @property
+    def key(self) -> tuple[float, int]:
+        return self.val_fraction, self.split_seed
+
+
+def training_split(header: Mapping[str, Any], source: str = "checkpoint") -> HeldOutSplit:
+    """The held-out split recorded in a checkpoint's header (``extra["split"]``).
+
+    Checkpoints written before that record existed fall back, with a ``FutureWarning``, to the training
+    run's config embedded in the header (``extra["run_config"]["window"]``, else ``WindowConfig``'s
+    defaults: 10 %, seed 0); that fallback is deprecated and will go."""
+    extra = header.get("extra") or {}
+    rec = extra.get(SPLIT_KEY)
+    if isinstance(rec, Mapping):
+        try:
+            return HeldOutSplit(float(rec["val_fraction"]), int(rec["split_seed"]), str(rec.get("dataset_sha256", "")),
+                                tuple(int(e) for e in rec.get("heldout_episodes", ())))
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{source}: unreadable extra['{SPLIT_KEY}'] {dict(rec)!r}: {err}") from None
+    warnings.warn(f"{source}: the checkpoint records no held-out split (extra['{SPLIT_KEY}'], written since this "
+                  "release); recomputing it from the training run's config in extra['run_config'] — deprecated, "
+                  "retrain or pass --episodes", FutureWarning, stacklevel=2)
+    window = (extra.get("run_config") or {}).get("window") or {}
+    return HeldOutSplit(float(window.get("val_fraction", 0.1)), int(window.get("split_seed", 0)))
+
+
+def heldout_episodes(ds: Any, episodes: Sequence[int] | None, max_episodes: int,
+                     split: HeldOutSplit | None = None) -> list[int]:
+    """``episodes`` if given, else the split's held-out episodes: those it recorded when ``ds`` is the
+    dataset it was drawn from (same ``manifest.json``), else ``split_episodes`` with its fraction and seed."""
     if episodes:
         bad = [e for e in episodes if not 0 <= e < ds.num_episodes]
         if bad:
             raise ValueError(f"{ds.root}: episodes {bad} out of range (dataset has {ds.num_episodes})")
         return list(episodes)[:max_episodes] if max_episodes else list(episodes)
-    from di2_trl.data.windows import split_episodes
+    split = split or HeldOutSplit()
+    if split.dataset_sha256 and split.dataset_sha256 == sha256_file(Path(ds.root) / MANIFEST):
+        val = list(split.episodes)
+    else:
+        from di2_trl.data.windows import split_episodes
 
-    _, val = split_episodes(ds, val_fraction, split_seed)
+        _, val = split_episodes(ds, split.val_fraction, split.split_seed)
     if not val:
-        raise ValueError(f"{ds.root}: no held-out episodes (validation split of {val_fraction} is empty); "
+        raise ValueError(f"{ds.root}: no held-out episodes (validation split of {split.val_fraction} is empty); "
                          "pass episode indices")
     return val[:max_episodes] if max_episodes else val
 
