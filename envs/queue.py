@@ -16,6 +16,8 @@ from di2_trl import keys
 
 # (task, the initial states it will be reset to, in order) -> that task's env
 TaskEnvFactory = Callable[[str, Sequence[int]], EnvBase]
+# int64 []: with ``EpisodeQueueEnv(..., ids=)``, the id of the queue entry the step belongs to
+QUEUE_ITEM = "queue_item"
 
 
 def split_queue(items: Sequence[Any], workers: int) -> list[list[Any]]:
@@ -43,13 +45,17 @@ class EpisodeQueueEnv(EnvBase):
     """Runs ``queue`` through task envs made by ``factory``; after the queue, the last episode is
     repeated (a collector or the caller discards those). Specs are the task-independent ones: depth
     bounds and strings vary per task, shapes do not. ``strings=False`` for task envs that output no
-    instruction / task name (``envs.make_env(..., strings=False)``)."""
+    instruction / task name (``envs.make_env(..., strings=False)``). ``ids`` (one int per queue entry):
+    every step then carries its entry's id as ``QUEUE_ITEM`` (a repeat carries the last one's)."""
 
     def __init__(self, queue: Sequence[tuple[str, int]], factory: TaskEnvFactory, *, strings: bool = True,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, ids: Sequence[int] | None = None) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         if not queue:
             raise ValueError(f"{type(self).__name__} needs at least one (task, init_seed)")
+        if ids is not None and len(ids) != len(queue):
+            raise ValueError(f"{type(self).__name__}: {len(ids)} ids for {len(queue)} queue entries")
+        self._ids = None if ids is None else [int(i) for i in ids]
         if threads is not None:  # in a worker process: several of them share the machine's cores
             torch.set_num_threads(threads)
         self._queue = [(str(t), int(s)) for t, s in queue]
@@ -83,6 +89,8 @@ class EpisodeQueueEnv(EnvBase):
         if self._strings:
             for k in (keys.INSTRUCTION, keys.TASK_NAME):
                 obs[k] = NonTensor(shape=(), example_data="")
+        if self._ids is not None:
+            obs[QUEUE_ITEM] = Unbounded((), dtype=torch.int64)
         self.observation_spec = obs
         self.action_spec = env.action_spec.clone()
         self.reward_spec = env.reward_spec.clone()
@@ -98,11 +106,16 @@ class EpisodeQueueEnv(EnvBase):
         got = int(td.get(keys.INIT_SEED))
         if got != seed:  # the task env's queue and ours went out of step: never mislabel an episode
             raise RuntimeError(f"{task}: expected initial state {seed}, the env reset to {got}")
-        return td
+        return self._tag(td)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         assert self._env is not None
-        return self._env._step(tensordict)
+        return self._tag(self._env._step(tensordict))
+
+    def _tag(self, td: TensorDictBase) -> TensorDictBase:
+        if self._ids is not None:
+            td.set(QUEUE_ITEM, torch.tensor(self._ids[self._pos], dtype=torch.int64))
+        return td
 
     def _set_seed(self, seed: int | None) -> None:  # the queue fixes every initial state
         return None

@@ -122,7 +122,7 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
 def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """All tasks of a round run in the same ParallelEnv (its envs switch task envs between episodes),
     and the stored arrays do not depend on how the episodes were spread over workers and envs."""
-    from envs import parallel
+    from envs import episodes, parallel
 
     starts = []
 
@@ -131,7 +131,7 @@ def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pyt
             starts.append(args[0])
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(parallel, "SleepyParallelEnv", Counting)
+    monkeypatch.setattr(episodes, "SleepyParallelEnv", Counting)  # the rollout driver's workers
     cfg = CollectConfig(suite="goal", tasks=[TASK, "open_drawer", "close_drawer"], demos=1, seed=3, size=16)
     two = collect(cfg, tmp_path / "two", workers=2, envs_per_worker=3, progress=False)  # 2 x 3 envs
     assert starts == [2]

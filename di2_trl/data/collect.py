@@ -13,6 +13,7 @@ should learn from; it is counted as discarded (and in the task table's ``diverge
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -24,6 +25,7 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from di2_trl import keys
@@ -289,72 +291,61 @@ def _run_attempts(
     envs_per_worker: int,
     bar: Any,
 ) -> None:
-    """Roll out the ``(task index, attempt)`` episodes of ``plan`` in ``w = min(workers, len(plan))``
-    ParallelEnv workers of ``k`` envs each (``w * k <= len(plan)``, so that no env idles from the
-    start). Each env runs a contiguous share of the plan, switching task envs as it goes; each
-    finished episode is written as a chunk as soon as it ends."""
-    from torchrl.envs.utils import step_mdp
+    """Roll out the ``(task index, attempt)`` episodes of ``plan`` through the shared rollout driver
+    (:func:`envs.episodes.run_episodes`, which evaluation uses too): ``min(workers, len(plan))``
+    ParallelEnv workers of up to ``envs_per_worker`` envs each, every env running a contiguous share of
+    the plan and switching task envs as it goes; each finished episode is written as a chunk as soon as
+    the driver yields it."""
+    from torchrl.envs import InitTracker
 
-    import envs
-    from envs.parallel import SleepyParallelEnv
-    from envs.queue import split_slots
+    from envs.episodes import run_episodes
 
-    seeds = {(ti, k): episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan}
-    k, queues = split_slots(list(plan), workers, envs_per_worker)
-    n = len(queues)
-    w = n // k
-    factory = functools.partial(_expert_env, make, env_cfg)
-    slots = [[(tasks[ti], seeds[ti, a]) for ti, a in q] for q in queues]
-    fns = [functools.partial(_worker_env, slots[j * k:(j + 1) * k], factory) for j in range(w)]
-    penv = SleepyParallelEnv(w, fns, serial_for_single=True, num_threads=1, mp_start_method="spawn")
-    policy = envs.ExpertPolicy(noise_std=0.0)
-    try:
-        td = penv.reset()
-        cur = [0] * n  # position in each slot's queue
-        bufs: list[list[TensorDictBase]] = [[] for _ in range(n)]
-        gens = [_noise_gen(seeds[q[0]]) for q in queues]
-        while any(cur[i] < len(queues[i]) for i in range(n)):
-            td = policy(td)
-            if cfg.expert_noise > 0:
-                act = td.get(keys.ACTION).clone()
-                flat_act = act.view(n, -1)
-                for i in range(n):
-                    noise = torch.randn(keys.POSE_DIM, generator=gens[i]) * cfg.expert_noise
-                    flat_act[i, : keys.POSE_DIM] = (flat_act[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
-                td.set(keys.ACTION, act)
-            td = penv.step(td)
-            flat = td.reshape(n)
-            done = flat.get(("next", keys.DONE)).reshape(n)
-            for i in range(n):
-                if cur[i] >= len(queues[i]):
-                    continue  # finished its queue: stepped along with the others, not recorded
-                bufs[i].append(flat[i].clone())
-                if bool(done[i]):
-                    ti, a = queues[i][cur[i]]
-                    kept = _write_episode(chunks, ti, a, seeds[ti, a], bufs[i], env_cfg.cameras, cfg.keep_failed)
-                    if kept and bar.n < bar.total:
-                        bar.update(1)
-                    bufs[i] = []
-                    cur[i] += 1
-                    if cur[i] < len(queues[i]):
-                        gens[i] = _noise_gen(seeds[queues[i][cur[i]]])
-            td = step_mdp(td)
-            # reset only the envs with attempts left: their queues hold exactly those
-            need = torch.tensor([bool(done[i]) and cur[i] < len(queues[i]) for i in range(n)])
-            if need.any():
-                td.set("_reset", need.view(*td.batch_size, 1))
-                td = penv.reset(td)
-    finally:
-        if not penv.is_closed:  # a worker that failed to start leaves it closed: keep its error
-            penv.close()
+    seeds = [episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan]
+    items = [(tasks[ti], seed) for (ti, _), seed in zip(plan, seeds, strict=True)]
+    episodes = run_episodes(items, functools.partial(_expert_slot, make, env_cfg), EpisodeNoiseExpert(cfg.expert_noise),
+                            workers=workers, envs_per_worker=envs_per_worker, strings=False, transform=InitTracker,
+                            num_threads=1)
+    with contextlib.closing(episodes):
+        for i, traj in episodes:
+            ti, a = plan[i]
+            kept = _write_episode(chunks, ti, a, seeds[i], traj, env_cfg.cameras, cfg.keep_failed)
+            if kept and bar.n < bar.total:
+                bar.update(1)
 
 
-def _worker_env(queues: Sequence[Sequence[tuple[str, int]]], factory: Callable[..., Any]) -> Any:
-    """One worker's envs: a ``VectorEnv`` of one ``EpisodeQueueEnv`` per queue."""
-    from envs.queue import EpisodeQueueEnv
-    from envs.vector import VectorEnv
+class EpisodeNoiseExpert(TensorDictModuleBase):
+    """The scripted expert's ``"action"`` (a copy of ``"expert_action"``) plus, with ``noise_std`` > 0,
+    Gaussian noise on its 6 pose dims, clipped to [-1, 1], drawn from one generator per episode seeded by
+    the episode's initial state (``_noise_gen``; reseeded for each env where ``"is_init"`` is set): the
+    noise of an attempt depends on its seed only, never on the workers or the envs beside it."""
 
-    return VectorEnv([functools.partial(EpisodeQueueEnv, q, factory, strings=False, threads=1) for q in queues])
+    def __init__(self, noise_std: float = 0.0) -> None:
+        super().__init__()
+        if noise_std < 0 or not math.isfinite(noise_std):
+            raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
+        self.noise_std = float(noise_std)
+        self.in_keys = [keys.EXPERT_ACTION, keys.INIT_SEED, keys.IS_INIT]
+        self.out_keys = [keys.ACTION]
+        self._gens: dict[int, torch.Generator] = {}  # per env of the batch
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        act = td.get(keys.EXPERT_ACTION).clone()
+        if self.noise_std > 0:
+            flat = act.view(-1, act.shape[-1])
+            seeds = td.get(keys.INIT_SEED).reshape(-1)
+            starts = td.get(keys.IS_INIT).reshape(-1)
+            for i in range(flat.shape[0]):
+                if bool(starts[i]) or i not in self._gens:
+                    self._gens[i] = _noise_gen(int(seeds[i]))
+                noise = torch.randn(keys.POSE_DIM, generator=self._gens[i]) * self.noise_std
+                flat[i, : keys.POSE_DIM] = (flat[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
+        td.set(keys.ACTION, act)
+        return td
+
+
+def _expert_slot(make: Callable[..., Any], env_cfg: Any, slot: int) -> Callable[..., Any]:
+    """The task-env factory of every queue env (the expert's envs do not depend on the slot)."""
+    return functools.partial(_expert_env, make, env_cfg)
 
 
 def _expert_env(make: Callable[..., Any], env_cfg: Any, task: str, init_seeds: Sequence[int]) -> Any:
@@ -368,12 +359,11 @@ def _noise_gen(seed: int) -> torch.Generator:
 
 
 def _write_episode(
-    chunks: Path, task_index: int, attempt: int, seed: int, steps: list[TensorDictBase], cams: Sequence[str],
+    chunks: Path, task_index: int, attempt: int, seed: int, ro: TensorDictBase, cams: Sequence[str],
     keep_failed: bool,
 ) -> bool:
-    """Write one attempt's chunk (with its arrays only when it is kept, see :func:`_keeps`); returns whether
-    it is kept."""
-    ro = torch.stack(steps)
+    """Write one attempt's chunk from its trajectory ``[L]`` (with its arrays only when it is kept, see
+    :func:`_keeps`); returns whether it is kept."""
     got = int(ro.get(keys.INIT_SEED)[0])
     if got != seed:
         raise RuntimeError(f"attempt {attempt}: the env started from init seed {got}, expected {seed}")

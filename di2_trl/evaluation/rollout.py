@@ -1,9 +1,11 @@
-"""Evaluation rollouts through a TorchRL ``Collector`` over one env or a ``ParallelEnv`` of workers.
+"""Evaluation rollouts: the task envs as the policy sees them, the deployed policy, and
+:func:`collect_episodes`, which runs them through the shared rollout driver
+(:func:`envs.episodes.run_episodes`: a TorchRL ``Collector`` over one env or a ``ParallelEnv`` of
+workers, the driver demonstration collection uses too).
 
 Each worker env (a :class:`TaskQueueEnv`) takes a share of the ``(task, initial state)`` episodes and
 runs them one per reset, switching task envs as it goes, so workers start once per evaluation; the
-collector yields complete trajectories one at a time (``trajs_per_batch=1, traj_format="cat"``)
-so that each finished episode can be saved at once.
+collector yields complete trajectories one at a time so that each finished episode can be saved at once.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.envs import (
     Compose,
     EnvBase,
@@ -25,12 +26,10 @@ from torchrl.envs import (
     TensorDictPrimer,
     TransformedEnv,
 )
-from torchrl.envs.utils import ExplorationType
 
 from di2_trl import keys
-from envs.parallel import SleepyParallelEnv
-from envs.queue import EpisodeQueueEnv, split_slots
-from envs.vector import VectorEnv
+from envs.episodes import run_episodes
+from envs.queue import EpisodeQueueEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -127,57 +126,37 @@ def collect_episodes(
     envs_per_worker: int = 1,
 ) -> Iterator[TensorDictBase]:
     """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
-    exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is. With the
-    ``parallel_env`` backend each worker steps up to ``envs_per_worker`` envs (a ``VectorEnv``), so the
-    policy runs on batches of ``workers * envs_per_worker``."""
-    pending = {(str(t), int(s)) for t, s in items}
-    if not pending:
-        return
-    k, shares = split_slots(list(items), workers, 1 if backend == "process" else envs_per_worker)
+    exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is. The episodes run
+    through the shared rollout driver, :func:`envs.episodes.run_episodes` (the one demonstration
+    collection uses too). With the ``parallel_env`` backend each worker steps up to ``envs_per_worker``
+    envs (a ``VectorEnv``), so the policy runs on batches of ``workers * envs_per_worker``."""
     primer_spec = chains_primer.primers.clone()
-    per_batch = min(16, max_steps)
-    common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
-                  exploration_type=ExplorationType.DETERMINISTIC)
-    env: EnvBase | None = None
-    if backend == "process" and len(shares) > 1:
-        # one collector process per share, each with its own env and its own copy of the policy
-        fns = [functools.partial(make_queue_env, share, env_cfg, modality, depth_noise, noise_seed + 7919 * w,
-                                 primer_spec) for w, share in enumerate(shares)]
-        if policy_factory is None:
-            raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
-        switching = [w for w, share in enumerate(shares) if len({t for t, _ in share}) > 1]
-        if switching:
-            # known bug: a process-backend worker hangs on the first episode after switching task envs
-            raise ValueError(
-                f"backend 'process' cannot yet run several tasks in one worker (workers {switching} would switch "
-                f"tasks and hang); use backend 'parallel_env' (the default) or at least as many workers as tasks"
-            )
-        collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
-                              frames_per_batch=per_batch, **common)
-    else:
-        threads = 1 if len(shares) > 1 else None
-        fns = [functools.partial(TaskQueueEnv, share, env_cfg, modality, depth_noise, noise_seed + 7919 * s,
-                                 threads) for s, share in enumerate(shares)]
-        if k > 1:
-            fns = [functools.partial(VectorEnv, fns[j * k:(j + 1) * k]) for j in range(len(fns) // k)]
-        base: EnvBase = fns[0]() if len(fns) == 1 else SleepyParallelEnv(len(fns), fns, mp_start_method="spawn")
-        # a fresh primer per env (a transform has one parent), expanded to the batch of workers
-        primer = TensorDictPrimer(primer_spec, default_value=0.0, expand_specs=True)
-        env = TransformedEnv(base, Compose(InitTracker(), primer))
-        collector = Collector(env, policy, frames_per_batch=len(shares) * per_batch, **common)
+    # a fresh primer per env (a transform has one parent); over the env the policy runs on here, expanded
+    # to its batch (the process backend's workers put one on each of their envs)
+    expand = backend != "process" or min(workers, len(items)) <= 1
+    transform = functools.partial(_history_transform, primer_spec, expand)
+    slots = functools.partial(_slot_factory, env_cfg, modality, depth_noise, noise_seed)
+    episodes = run_episodes(items, slots, policy, workers=workers, envs_per_worker=envs_per_worker,
+                            transform=transform, steps_per_batch=min(16, max_steps), backend=backend,  # type: ignore[arg-type]
+                            policy_factory=policy_factory)
     try:
-        for traj in collector:
-            key = (traj_task(traj), int(traj.get(keys.INIT_SEED)[0]))
-            if key not in pending:
-                continue  # a repeat after a worker's queue ran out
-            pending.discard(key)
+        for _, traj in episodes:
             yield traj
-            if not pending:
-                break
     finally:
-        collector.shutdown()
-        if env is not None and not env.is_closed:
-            env.close()
+        episodes.close()
+
+
+def _history_transform(primer_spec: Any, expand: bool) -> Compose:
+    """``InitTracker`` (the policy's window restarts where ``is_init`` is set) + the zero history primer."""
+    primer = (TensorDictPrimer(primer_spec, default_value=0.0, expand_specs=True) if expand
+              else TensorDictPrimer(primer_spec, default_value=0.0))
+    return Compose(InitTracker(), primer)
+
+
+def _slot_factory(env_cfg: dict[str, Any], modality: str, depth_noise: float, noise_seed: int,
+                  slot: int) -> Callable[[str, Sequence[int]], EnvBase]:
+    """The task envs of queue env ``slot``: its depth noise is seeded per slot."""
+    return functools.partial(_task_env, env_cfg, modality, depth_noise, noise_seed + 7919 * slot)
 
 
 def traj_task(td: TensorDictBase) -> str:

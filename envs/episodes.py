@@ -1,0 +1,119 @@
+"""One rollout driver for every consumer of whole episodes (demonstration collection, evaluation).
+
+Given ``(task, init_seed)`` items, it spreads them over ``workers`` processes of ``envs_per_worker``
+envs each — a :class:`~envs.parallel.SleepyParallelEnv` of :class:`~envs.vector.VectorEnv` s of
+:class:`~envs.queue.EpisodeQueueEnv` s, each env running a contiguous share of the items, one per
+reset, switching task envs as it moves on — and drives them with a TorchRL ``Collector`` that yields
+complete trajectories one at a time (``trajs_per_batch=1, traj_format="cat"``). Each item's
+trajectory is yielded exactly once, with the item's index: every queue env writes the index of its
+current item (``QUEUE_ITEM``) into each step, and the repeats a queue env runs after its share are
+dropped. Which episode runs from which initial state depends on neither the number of workers nor
+of envs per worker.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, Literal
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+
+from envs.parallel import SleepyParallelEnv
+from envs.queue import QUEUE_ITEM, EpisodeQueueEnv, TaskEnvFactory, split_slots
+from envs.vector import VectorEnv
+
+# slot index (one per queue env, worker-major) -> that queue env's task-env factory
+SlotFactory = Callable[[int], TaskEnvFactory]
+STEPS_PER_BATCH = 16  # env steps per queue env between two looks at the finished trajectories
+
+
+def queue_env(share: Sequence[tuple[str, int]], ids: Sequence[int], factory: TaskEnvFactory, *, strings: bool,
+              threads: int | None, transform: Callable[[], Transform] | None = None) -> EnvBase:
+    """One queue env (picklable as a ``functools.partial``), with ``transform()`` on top if given."""
+    env: EnvBase = EpisodeQueueEnv(share, factory, strings=strings, threads=threads, ids=ids)
+    return TransformedEnv(env, transform()) if transform is not None else env
+
+
+def run_episodes(
+    items: Sequence[tuple[str, int]],
+    slot_factory: SlotFactory,
+    policy: TensorDictModuleBase | None,
+    *,
+    workers: int = 1,
+    envs_per_worker: int = 1,
+    strings: bool = True,
+    transform: Callable[[], Transform] | None = None,
+    steps_per_batch: int = STEPS_PER_BATCH,
+    num_threads: int | None = None,
+    backend: Literal["parallel_env", "process"] = "parallel_env",
+    policy_factory: Callable[[], Any] | None = None,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+) -> Iterator[tuple[int, TensorDictBase]]:
+    """Yield ``(index into items, complete trajectory [L])`` once per item, in completion order.
+
+    ``slot_factory(s)`` gives the task-env factory ``(task, init_seeds) -> env`` of queue env ``s``
+    (it must be picklable, e.g. a ``functools.partial`` of a module-level function, when envs run in
+    workers). ``transform()`` builds the transform put over the batched env (e.g. ``InitTracker`` and a
+    policy's primer); ``strings=False`` for task envs without string observations. ``backend``:
+    ``"parallel_env"`` steps the envs in ``workers`` processes (one in-process env for a single
+    worker) and runs ``policy`` batched here, on ``[workers, envs]``; ``"process"`` is TorchRL's process
+    backend — one collector process per item share (``envs_per_worker`` is ignored), each with its own
+    env and its own policy from ``policy_factory``. ``num_threads``: torch threads of this process when
+    it drives worker processes (``ParallelEnv``'s default otherwise)."""
+    if workers < 1 or envs_per_worker < 1:
+        raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
+    if not items:
+        return
+    indexed = list(enumerate((str(t), int(s)) for t, s in items))
+    k, shares = split_slots(indexed, workers, 1 if backend == "process" else envs_per_worker)
+    threads = 1 if len(shares) > 1 else None  # several envs share the machine's cores
+    fns = [functools.partial(queue_env, [it for _, it in share], [i for i, _ in share], slot_factory(s),
+                             strings=strings, threads=threads,
+                             transform=transform if backend == "process" else None)
+           for s, share in enumerate(shares)]
+    common: dict[str, Any] = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
+                                  exploration_type=exploration_type)
+    env: EnvBase | None = None
+    if backend == "process" and len(fns) > 1:
+        if policy_factory is None:
+            raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
+        switching = [w for w, share in enumerate(shares) if len({t for _, (t, _) in share}) > 1]
+        if switching:
+            # known bug: a process-backend worker hangs on the first episode after switching task envs
+            raise ValueError(
+                f"backend 'process' cannot yet run several tasks in one worker (workers {switching} would switch "
+                f"tasks and hang); use backend 'parallel_env' (the default) or at least as many workers as tasks"
+            )
+        collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
+                              frames_per_batch=steps_per_batch, **common)
+    elif backend in ("process", "parallel_env"):
+        if k > 1:
+            fns = [functools.partial(VectorEnv, fns[j * k:(j + 1) * k]) for j in range(len(fns) // k)]
+        if len(fns) == 1:
+            base: EnvBase = fns[0]()
+        else:
+            kw = {} if num_threads is None else {"num_threads": num_threads}
+            base = SleepyParallelEnv(len(fns), fns, mp_start_method="spawn", **kw)
+        env = TransformedEnv(base, transform()) if transform is not None else base
+        collector = Collector(env, policy, frames_per_batch=len(shares) * steps_per_batch, **common)
+    else:
+        raise ValueError(f"backend must be 'parallel_env' or 'process', got {backend!r}")
+    pending = set(range(len(indexed)))
+    try:
+        for traj in collector:
+            index = int(traj.get(QUEUE_ITEM)[0])
+            if index not in pending:
+                continue  # a repeat after a queue env's share ran out
+            pending.discard(index)
+            yield index, traj
+            if not pending:
+                break
+    finally:
+        collector.shutdown()
+        if env is not None and not env.is_closed:
+            env.close()
