@@ -234,8 +234,8 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     from di2_trl.checkpoint import read_header
     from di2_trl.config import save_yaml
     from di2_trl.evaluation.report import build_report
+    from di2_trl.evaluation.study_report import claims, results_markdown
     from recipes.common import resolve_checkpoint
-    from recipes.reproduce_report import claims, results_markdown
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -288,8 +288,8 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
     from di2_trl.evaluation.runner import EvalConfig, evaluate
+    from di2_trl.evaluation.study_report import compare
     from recipes.common import resolve_checkpoint
-    from recipes.reproduce_report import compare
 
     if factor < 1:
         raise ValueError(f"the budget factor must be >= 1, got {factor}")

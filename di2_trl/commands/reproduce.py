@@ -24,9 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from di2_trl.evaluation.study_report import publish
     from recipes.reproduce import load_config
     from recipes.reproduce import run as run_study
-    from recipes.reproduce_report import publish
 
     cfg = load_config(args.scale, list(args.overrides))
     if args.print_config:

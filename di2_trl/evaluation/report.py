@@ -3,7 +3,7 @@ ablation (Table III), with Wilson intervals, paired exact McNemar tests and a ba
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from di2_trl.evaluation.results import EvalResults
@@ -48,6 +48,27 @@ def rate_cell(rate: Rate | None) -> str:
         return "–"
     lo, hi = rate.ci95
     return f"{100 * rate.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def percent_cell(rate: Rate) -> str:
+    """``"57% (8/14) [33, 79]"``: success %, successes / trials and the Wilson 95 % interval in %."""
+    k, n = rate.successes, rate.trials
+    if not n:
+        return "-"
+    lo, hi = rate.ci95
+    return f"{100.0 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def success_table(results: Mapping[str, EvalResults], tasks: Sequence[str]) -> str:
+    """A row per named result (e.g. the quickstart's methods): overall and per-task success."""
+    short = [t.split("/", 1)[1] for t in tasks]
+    head = "| method | overall: success % (k/n) [Wilson 95%] | " + " | ".join(short) + " |"
+    lines = [head, "|---|---|" + "---|" * len(tasks)]
+    for name, res in results.items():
+        per = res.per_task()
+        cells = [percent_cell(per[t]) if t in per else "-" for t in tasks]
+        lines.append(f"| {name} | {percent_cell(res.overall())} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def table(results: Sequence[EvalResults], title: str, reference: str = "di2") -> str:

@@ -1,4 +1,5 @@
-"""The study's verdicts and its ``RESULTS.md``: every number here is read from the files the study wrote.
+"""The study's verdicts and its ``RESULTS.md`` (``recipes/reproduce.py`` runs the study, this reports it):
+every number here is read from the files the study wrote.
 
 The paper's numbers (LIBERO, 50 trials per task, METHOD.md) stand beside ours for reference only:
 the suites, the policy and the budgets differ, so only the direction of each claim is comparable.
