@@ -25,7 +25,6 @@ from di2_trl import keys
 from di2_trl.data.cache import build_feature_cache, load_feature_cache
 from di2_trl.data.collect import CollectConfig, collect
 from di2_trl.data.storage import open_dataset
-from di2_trl.data.transforms import CLIP_MEAN, CLIP_STD, preprocess_depth
 from di2_trl.data.windows import WindowConfig, make_window_buffer
 
 STEP_WINDOWS_PER_S = 32 / 0.5  # what a CPU training step consumes: batch 32 per ~0.5 s
@@ -36,19 +35,22 @@ class FrozenEncoder(nn.Module):
 
     def __init__(self, size: int) -> None:
         super().__init__()
-        from di2_trl.modules.config import ViTConfig
+        from di2_trl.modules.config import PreprocessConfig, ViTConfig
+        from di2_trl.modules.depth_preprocess import DepthPreprocess
         from di2_trl.modules.vit import make_vit
 
+        pre = PreprocessConfig()
         self.vit = make_vit(ViTConfig(image_size=size)).eval()
-        self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(3, 1, 1))
-        self.register_buffer("std", torch.tensor(CLIP_STD).view(3, 1, 1))
+        self.depth_pre = DepthPreprocess(pre, size)
+        self.register_buffer("mean", torch.tensor(pre.mean).view(3, 1, 1))
+        self.register_buffer("std", torch.tensor(pre.std).view(3, 1, 1))
 
     def forward(self, rf: torch.Tensor, rw: torch.Tensor, df: torch.Tensor, dw: torch.Tensor) -> tuple:
         def rgb(x: torch.Tensor) -> torch.Tensor:
             return self.vit((x - self.mean) / self.std)
 
         def dep(x: torch.Tensor) -> torch.Tensor:
-            return self.vit(preprocess_depth(x))
+            return self.vit(self.depth_pre(x))
 
         return rgb(rf), rgb(rw), dep(df), dep(dw)
 

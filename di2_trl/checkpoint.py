@@ -218,7 +218,3 @@ def _load_state(chains: PolicyChains, state: dict[str, torch.Tensor], path: Path
         lines = [f"missing: {k}" for k in missing] + [f"unexpected: {k}" for k in unexpected] + shapes
         raise CheckpointError(f"{path}: weights do not match variant '{chains.variant}':\n  " + "\n  ".join(lines))
     chains.modules.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
-
-
-def dumps_header(path: str | Path) -> str:
-    return json.dumps(read_header(path), indent=2)

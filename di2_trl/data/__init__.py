@@ -16,7 +16,7 @@ from di2_trl.data.depth_codec import decode_depth, encode_depth
 from di2_trl.data.manifest import DatasetError
 from di2_trl.data.noise import DepthNoise, SensorModel, depth_noise
 from di2_trl.data.storage import Dataset, describe, episode_to_steps, open_dataset, write_dataset
-from di2_trl.data.transforms import DecodeFrames, DepthPreprocess, preprocess_depth
+from di2_trl.data.transforms import DecodeFrames
 from di2_trl.data.windows import (
     WindowConfig,
     WindowReplayBuffer,
@@ -32,7 +32,6 @@ __all__ = [
     "DatasetError",
     "DecodeFrames",
     "DepthNoise",
-    "DepthPreprocess",
     "FeatureCacheMissing",
     "SensorModel",
     "WindowConfig",
@@ -51,7 +50,6 @@ __all__ = [
     "make_window_buffer",
     "make_window_buffers",
     "open_dataset",
-    "preprocess_depth",
     "split_episodes",
     "window_table",
     "write_dataset",

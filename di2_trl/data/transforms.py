@@ -1,22 +1,17 @@
-"""Buffer-side conversions of stored frames: uint8 RGB -> float [0, 1], uint16 mm -> float metres,
-and the release's depth preprocessing for the ViT. Each is a torchrl ``Transform`` so it can sit in a
-replay buffer (or an env), and works on any leading batch dims."""
+"""Buffer-side conversion of stored frames: uint8 RGB -> float [0, 1], uint16 mm -> float metres — a
+torchrl ``Transform`` so it can sit in a replay buffer (or an env), on any leading batch dims. The
+release's depth preprocessing for the ViT is the model's own (``di2_trl.modules.depth_preprocess``)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from di2_trl import keys
 from di2_trl.data.depth_codec import DEPTH_DTYPE, decode_depth
-
-# OpenCLIP's image normalisation (the release's ViT); the depth image gets the same one
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 class DecodeFrames(Transform):
@@ -45,60 +40,3 @@ class DecodeFrames(Transform):
 
     def __repr__(self) -> str:
         return f"DecodeFrames(cams={self.cams}, rgb={self.rgb})"
-
-
-def preprocess_depth(
-    depth_m: torch.Tensor,
-    *,
-    clip: tuple[float, float] = (0.01, 5.0),
-    size: tuple[int, int] | None = None,
-    mean: Sequence[float] = CLIP_MEAN,
-    std: Sequence[float] = CLIP_STD,
-) -> torch.Tensor:
-    """METHOD.md / release: clip metres to [0.01, 5], divide by 5, copy the channel into 3,
-    resize to the RGB size, then the RGB normalisation. ``[..., 1, H, W]`` -> ``[..., 3, h, w]``."""
-    lo, hi = clip
-    x = depth_m.clamp(lo, hi) / hi
-    if size is not None and tuple(x.shape[-2:]) != tuple(size):
-        lead = x.shape[:-3]
-        x = F.interpolate(x.reshape(-1, *x.shape[-3:]), size=size, mode="bilinear", align_corners=False)
-        x = x.reshape(*lead, *x.shape[-3:])
-    # (x - m) / s as one fused pass that broadcasts the single channel into three
-    scale = 1.0 / torch.tensor(std, dtype=x.dtype).view(3, 1, 1)
-    bias = -torch.tensor(mean, dtype=x.dtype).view(3, 1, 1) * scale
-    return torch.addcmul(bias, x, scale)
-
-
-class DepthPreprocess(Transform):
-    """Writes ``keys.depth_in(cam)`` (ViT-ready depth, see :func:`preprocess_depth`) from float depth
-    in metres; resized to the RGB image's size when the RGB key is present."""
-
-    def __init__(
-        self,
-        cams: Sequence[str] = keys.CAMERAS,
-        *,
-        clip: tuple[float, float] = (0.01, 5.0),
-        mean: Sequence[float] = CLIP_MEAN,
-        std: Sequence[float] = CLIP_STD,
-    ):
-        self.cams, self.clip, self.mean, self.std = tuple(cams), clip, tuple(mean), tuple(std)
-        super().__init__(in_keys=[], out_keys=[])
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        for cam in self.cams:
-            d = tensordict.get(keys.depth(cam))
-            if d.dtype == DEPTH_DTYPE:
-                d = decode_depth(d)
-            rgb = tensordict.get(keys.rgb(cam), None)
-            size = tuple(rgb.shape[-2:]) if rgb is not None else None
-            out = preprocess_depth(d, clip=self.clip, size=size, mean=self.mean, std=self.std)
-            tensordict.set(keys.depth_in(cam), out)
-        return tensordict
-
-    _call = forward
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self.forward(tensordict_reset)
-
-    def __repr__(self) -> str:
-        return f"DepthPreprocess(cams={self.cams}, clip={self.clip}, mean={self.mean}, std={self.std})"

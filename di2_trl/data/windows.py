@@ -17,7 +17,7 @@ from torchrl.envs.transforms import Compose, Transform
 from di2_trl import keys
 from di2_trl.config import Config
 from di2_trl.data.storage import Dataset
-from di2_trl.data.transforms import DecodeFrames, DepthPreprocess
+from di2_trl.data.transforms import DecodeFrames
 
 
 @dataclasses.dataclass
@@ -224,8 +224,14 @@ def make_window_buffer(
             from di2_trl.data.noise import DepthNoise
 
             tfs.append(DepthNoise([keys.depth(c) for c in ds.cameras], severity=cfg.depth_noise, seed=cfg.sample_seed))
-        if cfg.depth_preprocess:
-            tfs.append(DepthPreprocess(ds.cameras))
+        if cfg.depth_preprocess:  # the model's own depth preprocessing (default PreprocessConfig), at the frame size
+            from torchrl.envs.transforms import ModuleTransform
+
+            from di2_trl.modules.config import PreprocessConfig
+            from di2_trl.modules.depth_preprocess import depth_preprocess_module
+
+            size = int(data.get(keys.depth(ds.cameras[0])).shape[-1])
+            tfs.append(ModuleTransform(module=depth_preprocess_module(PreprocessConfig(), size, ds.cameras)))
     tfs += list(extra_transforms)
     sampler = WindowSampler(index, mask, shuffle=shuffle, seed=cfg.sample_seed)
     return WindowReplayBuffer(

@@ -14,7 +14,6 @@ are quantised, and the codebook updated, in one call.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -129,11 +128,6 @@ class DepthAwareCodebook(nn.Module):
     def extra_repr(self) -> str:
         c = self.cfg
         return f"num_codes={c.num_codes}, dim={self.dim}, distance={c.distance}, anchor={c.anchor}"
-
-
-def perplexity(indices: torch.Tensor, num_codes: int) -> float:
-    p = torch.bincount(indices.flatten(), minlength=num_codes).float() / indices.numel()
-    return math.exp(float(-(p * torch.log(p + 1e-10)).sum()))
 
 
 def codebook_module(core: nn.Module, in_keys: Sequence, out_keys: Sequence, index_keys: Sequence) -> TensorDictModule:

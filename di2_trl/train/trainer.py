@@ -4,7 +4,6 @@ atomic checkpoints and exact resumption."""
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import shutil
 import time
@@ -281,7 +280,3 @@ class Trainer:
         if self.dist.is_main:
             atomic_write_json(self.out_dir / "summary.json", summary)
         return summary
-
-
-def read_summary(out_dir: str | Path) -> dict[str, Any]:
-    return json.loads((Path(out_dir) / "summary.json").read_text())

@@ -75,10 +75,6 @@ def eval_seeds_for(index: int) -> tuple[int, ...]:
     return tuple(range(start, start + N_EVAL_SEEDS))
 
 
-def is_eval_seed(seed: int) -> bool:
-    return seed >= EVAL_SEED_BASE
-
-
 # --- predicates ------------------------------------------------------------------------------
 def _released(s: SceneState, obj: str) -> bool:
     return not s.any_pad_touch(obj) and s.speed(obj) < 0.05
