@@ -51,6 +51,22 @@ class PipelineConfig(Config):
             raise ValueError(f"baselines {bad} are not baseline variants {list(BASELINE_VARIANTS)}")
 
 
+def init_policy_shape(init: str | Path) -> tuple[int, int]:
+    """``(image size, history window)`` of the pre-trained policy a study starts from (its checkpoint header):
+    the size of the images it was trained on (else its ViT's) and its head's window."""
+    from di2_trl.checkpoint import read_header
+
+    header = read_header(init)
+    size = int((header.get("extra") or {}).get("image_size") or header["config"]["vit"]["image_size"])
+    return size, int(header["config"]["head"]["window"])
+
+
+def release_windows(window: int) -> dict[str, int]:
+    """The ``window`` config of a history of ``window`` steps, sampled as the release does: a window every
+    ``window // 2`` steps, with episode-start padding of up to ``window - 1`` steps."""
+    return {"window": window, "stride": max(1, window // 2), "pad": window - 1}
+
+
 def stages_of(variant: str) -> list[str]:
     spec = VARIANTS[variant]
     return ["warmup"] + (["align"] if spec.completion else []) + (["codebook"] if spec.codebook else []) + ["finetune"]

@@ -25,7 +25,6 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
         log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """Run (or continue) the quickstart in ``out``; returns what ``quickstart.json`` holds plus the
     Markdown table as ``"text"``. ``log`` receives one line per phase."""
-    from di2_trl.checkpoint import read_header
     from di2_trl.data.collect import CollectConfig, collect
     from di2_trl.evaluation.report import success_table
     from di2_trl.evaluation.runner import EvalConfig, evaluate
@@ -37,10 +36,9 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     init = resolve_checkpoint(init_from)
-    header = read_header(init)
-    size = size or int(header.get("extra", {}).get("image_size") or header["config"]["vit"]["image_size"])
+    init_size, window = pipeline.init_policy_shape(init)
+    size = size or init_size
     tasks = list(tasks) or list(DEFAULT_TASKS)
-    window = int(header["config"]["head"]["window"])
 
     log(f"[1/4] collecting {demos} demos x {len(tasks)} tasks at {size}px -> {out / 'data'}")
     suite = tasks[0].split("/", 1)[0]
@@ -55,7 +53,7 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
         "datasets": [str(data)],
         "init_from": str(init),
         "out_dir": str(out / "train"),
-        "window": {"window": window, "stride": max(1, window // 2), "pad": window - 1},
+        "window": pipeline.release_windows(window),
         "warmup": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 3e-4, "warmup_steps": 10}},
         "align": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 1e-3, "warmup_steps": 10}},
         "codebook": {**train, "steps": max(1, steps // 2), "optim": {"name": "adam", "lr": 3e-4, "warmup_steps": 0}},

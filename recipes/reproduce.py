@@ -150,10 +150,9 @@ def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
 def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
               baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
     """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
-    from di2_trl.checkpoint import read_header
     from recipes import pipeline
 
-    window = int(read_header(init)["config"]["head"]["window"])
+    _, window = pipeline.init_policy_shape(init)
     common = {"batch_size": cfg.batch_size, "log_every": 10, "val_batches": 4}
 
     def stage(steps: int, lr: float, name: str = "adamw", warm: int = 20) -> dict[str, Any]:
@@ -168,7 +167,7 @@ def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str,
             "datasets": [str(data)],
             "init_from": str(init),
             "out_dir": str(Path(cfg.out_dir) / "train" / variant),
-            "window": {"window": window, "stride": max(1, window // 2), "pad": window - 1},
+            "window": pipeline.release_windows(window),
             "warmup": stage(cfg.warmup_steps, cfg.lr),
             "align": stage(cfg.align_steps, cfg.align_lr),
             "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
@@ -231,10 +230,10 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
     K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
     and the report shows both."""
-    from di2_trl.checkpoint import read_header
     from di2_trl.config import save_yaml
     from di2_trl.evaluation.report import build_report
     from di2_trl.evaluation.study_report import claims, results_markdown
+    from recipes import pipeline
     from recipes.common import resolve_checkpoint
 
     out = Path(cfg.out_dir)
@@ -251,8 +250,7 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
         save_yaml(cfg, cfg_path)
     clock = _Clock(out / "timing.json")
     init = resolve_checkpoint(cfg.init_from)
-    header = read_header(init)
-    size = cfg.size or int(header.get("extra", {}).get("image_size") or header["config"]["vit"]["image_size"])
+    size = cfg.size or pipeline.init_policy_shape(init)[0]
 
     log(f"[1/5] data: {cfg.demos} demos x {len(cfg.tasks)} tasks at {size}px")
     data = clock.run("data", lambda: collect_data(cfg, size, progress))

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from di2_trl.evaluation.report import label_of
+from di2_trl.evaluation.report import label_of, rate_cell
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.io import atomic_write_json, atomic_write_text
 from di2_trl.media import save_figure
@@ -52,14 +52,7 @@ def robustness(results: Sequence[EvalResults], out_dir: str | Path) -> dict[str,
     for name, pts in series.items():
         by = dict(pts)
         flat = len(pts) == 1 and all(r.modality == "rgb" for r in results if f"{label_of(r)} ({r.modality})" == name)
-        cells = []
-        for s in severities:
-            rate = by.get(s) if not flat else pts[0][1]
-            if rate is None:
-                cells.append("–")
-            else:
-                lo, hi = rate.ci95
-                cells.append(f"{100 * rate.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]")
+        cells = [rate_cell(by.get(s) if not flat else pts[0][1]) for s in severities]
         lines.append("| " + " | ".join([name, *cells]) + " |")
     lines += ["", "![noise](noise.png)", ""]
     atomic_write_text(out / "noise.md", "\n".join(lines))

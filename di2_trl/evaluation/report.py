@@ -38,7 +38,8 @@ def _sort(results: Sequence[EvalResults]) -> list[EvalResults]:
     return sorted(results, key=lambda r: (rank.get(r.variant, len(rank)), label_of(r)))
 
 
-def _suites(results: Sequence[EvalResults]) -> list[str]:
+def suites_of(results: Sequence[EvalResults]) -> list[str]:
+    """The suites the results cover, the paper's first (``SUITE_ORDER``), then any other alphabetically."""
     present = {s for r in results for s in r.per_suite()}
     return [s for s in SUITE_ORDER if s in present] + sorted(present - set(SUITE_ORDER))
 
@@ -75,7 +76,7 @@ def table(results: Sequence[EvalResults], title: str, reference: str = "di2") ->
     """One Markdown table: a row per method, a column per suite, the mean of the suite rates, and the
     paired difference to ``reference`` over the trials both evaluated (exact McNemar p)."""
     results = _sort(results)
-    suites = _suites(results)
+    suites = suites_of(results)
     ref = next((r for r in results if r.variant == reference), None)
     head = ["method", *suites, "avg (suite mean)", "all trials",
             f"Δ vs {label_of(ref) if ref is not None else PAPER_NAMES.get(reference, reference)}"]
@@ -108,7 +109,7 @@ def bar_chart(results: Sequence[EvalResults], path: str | Path, title: str) -> P
     import numpy as np
 
     results = _sort(results)
-    suites = _suites(results)
+    suites = suites_of(results)
     width = 0.8 / max(1, len(results))
     fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(suites) + 2), 4))
     x = np.arange(len(suites))

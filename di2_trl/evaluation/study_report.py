@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from di2_trl.evaluation.report import PAPER_NAMES, SUITE_ORDER, rate_cell
+from di2_trl.evaluation.report import PAPER_NAMES, rate_cell, suites_of
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, mcnemar_exact, paired
 from di2_trl.io import atomic_write_text
@@ -103,11 +103,6 @@ def _action_claim(actions: dict[str, Any]) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------ Markdown
-def _suites(results: Sequence[EvalResults]) -> list[str]:
-    present = {s for r in results for s in r.per_suite()}
-    return [s for s in SUITE_ORDER if s in present]
-
-
 def _table_rgb(rgb: dict[str, EvalResults], suites: list[str], rows: Sequence[str]) -> list[str]:
     head = ["method", *suites, "all trials", "paper avg", *(f"paper {s}" for s in suites)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -150,7 +145,7 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
 def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[str, Any], cl: dict[str, Any],
                      timing: dict[str, Any], machine: dict[str, Any], out: Path) -> str:
     rgb, rgbd = _index(results)
-    suites = _suites(results)
+    suites = suites_of(results)
     phases = ", ".join(f"{k} {v / 60:.1f} min" for k, v in timing.get("phases", {}).items())
     cmd = f"python recipes/reproduce.py --scale {cfg.scale}" + "".join(
         f" --probe-budget {p['factor']}" for p in analyses.get("budget_probes") or [])
