@@ -18,7 +18,7 @@ from di2_trl import keys
 from di2_trl.config import Config
 from di2_trl.data.frames import FrameStore
 from di2_trl.data.storage import Dataset
-from di2_trl.data.transforms import DecodeFrames, DepthPreprocess, RandomShift
+from di2_trl.data.transforms import DecodeFrames, RandomShift
 
 
 @dataclasses.dataclass
@@ -258,8 +258,14 @@ def make_window_buffer(
             tfs.append(DepthNoise([keys.depth(c) for c in ds.cameras], severity=cfg.depth_noise, seed=cfg.sample_seed))
         if augment and cfg.random_shift:
             tfs.append(RandomShift(cfg.random_shift, seed=cfg.sample_seed))
-        if cfg.depth_preprocess:
-            tfs.append(DepthPreprocess(ds.cameras))
+        if cfg.depth_preprocess:  # the model's own depth preprocessing (default PreprocessConfig), at the frame size
+            from torchrl.envs.transforms import ModuleTransform
+
+            from di2_trl.modules.config import PreprocessConfig
+            from di2_trl.modules.depth_preprocess import depth_preprocess_module
+
+            size = int(ds.manifest["cameras"][ds.cameras[0]]["height"])
+            tfs.append(ModuleTransform(module=depth_preprocess_module(PreprocessConfig(), size, ds.cameras)))
     elif augment and cfg.random_shift:
         raise ValueError(f"window.random_shift {cfg.random_shift} needs images, but the batches carry cached "
                          "features (use_cache=false to train on images with augmentation)")

@@ -3,7 +3,7 @@ ablation (Table III), with Wilson intervals, paired exact McNemar tests and a ba
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from di2_trl.evaluation.results import EvalResults
@@ -38,7 +38,8 @@ def _sort(results: Sequence[EvalResults]) -> list[EvalResults]:
     return sorted(results, key=lambda r: (rank.get(r.variant, len(rank)), label_of(r)))
 
 
-def _suites(results: Sequence[EvalResults]) -> list[str]:
+def suites_of(results: Sequence[EvalResults]) -> list[str]:
+    """The suites the results cover, the paper's first (``SUITE_ORDER``), then any other alphabetically."""
     present = {s for r in results for s in r.per_suite()}
     return [s for s in SUITE_ORDER if s in present] + sorted(present - set(SUITE_ORDER))
 
@@ -50,11 +51,32 @@ def rate_cell(rate: Rate | None) -> str:
     return f"{100 * rate.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def percent_cell(rate: Rate) -> str:
+    """``"57% (8/14) [33, 79]"``: success %, successes / trials and the Wilson 95 % interval in %."""
+    k, n = rate.successes, rate.trials
+    if not n:
+        return "-"
+    lo, hi = rate.ci95
+    return f"{100.0 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def success_table(results: Mapping[str, EvalResults], tasks: Sequence[str]) -> str:
+    """A row per named result (e.g. the quickstart's methods): overall and per-task success."""
+    short = [t.split("/", 1)[1] for t in tasks]
+    head = "| method | overall: success % (k/n) [Wilson 95%] | " + " | ".join(short) + " |"
+    lines = [head, "|---|---|" + "---|" * len(tasks)]
+    for name, res in results.items():
+        per = res.per_task()
+        cells = [percent_cell(per[t]) if t in per else "-" for t in tasks]
+        lines.append(f"| {name} | {percent_cell(res.overall())} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def table(results: Sequence[EvalResults], title: str, reference: str = "di2") -> str:
     """One Markdown table: a row per method, a column per suite, the mean of the suite rates, and the
     paired difference to ``reference`` over the trials both evaluated (exact McNemar p)."""
     results = _sort(results)
-    suites = _suites(results)
+    suites = suites_of(results)
     ref = next((r for r in results if r.variant == reference), None)
     head = ["method", *suites, "avg (suite mean)", "all trials",
             f"Δ vs {label_of(ref) if ref is not None else PAPER_NAMES.get(reference, reference)}"]
@@ -87,7 +109,7 @@ def bar_chart(results: Sequence[EvalResults], path: str | Path, title: str) -> P
     import numpy as np
 
     results = _sort(results)
-    suites = _suites(results)
+    suites = suites_of(results)
     width = 0.8 / max(1, len(results))
     fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(suites) + 2), 4))
     x = np.arange(len(suites))
