@@ -111,3 +111,8 @@ IS_INIT = "is_init"  # bool [1]: written by torchrl's InitTracker on reset
 def codebook_index(cam: str) -> tuple[str, str, str]:
     """Index of the codeword chosen for each depth token, int64 [K]."""
     return (TOKENS, "code_index", cam)
+
+# --- written by the codebook slot (batch-level scalars, broadcast over the batch dims) ----------
+CODEBOOK = "codebook"
+CODEBOOK_LOSS = (CODEBOOK, "loss_vq")  # float: the quantiser's loss of this call over all cameras' tokens
+CODEBOOK_STATS = (CODEBOOK, "stats")  # nested: scalar statistics (DAC: perplexity, used_codes, dead_codes)

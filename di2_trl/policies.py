@@ -6,6 +6,10 @@ use it) an RGB-D deployment chain. All chains share one set of components (``.mo
 Components are resolved through a registry or an import path (``cfg.components``), so replacing
 one (e.g. the DCM) is one line of config. An import path runs code named by the config, so it is only
 imported with ``trust_code=True`` (:class:`UntrustedCodeError` otherwise); registry names always work.
+
+The one selection rule (:func:`component_choice`): ``cfg.components[slot]`` when set, else the variant's
+default (``VariantSpec.components``), else the slot's default (``text``: ``cfg.text.kind``; others: the
+first registered name). What each slot's component must provide: :mod:`di2_trl.modules.contracts`.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from torch import nn
 
 from di2_trl import keys
 from di2_trl.modules.codebook import DepthAwareCodebook, codebook_module
-from di2_trl.modules.config import ModelConfig
+from di2_trl.modules.config import ModelConfig, component_args, component_target
+from di2_trl.modules.contracts import SLOTS, check_component
 from di2_trl.modules.dcm import DCM, MLPCompletion, dcm_module
 from di2_trl.modules.depth_preprocess import depth_preprocess_module, rgb_preprocess_module
 from di2_trl.modules.fusion import (
@@ -40,7 +45,7 @@ from di2_trl.modules.head import (
     pool_module,
 )
 from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
-from di2_trl.modules.text import make_text_encoder
+from di2_trl.modules.text import make_text_encoder, text_module
 from di2_trl.modules.vit import make_vit, vit_module
 
 DepthSource = Literal["real", "pred", "q_real", "q_pred"] | None
@@ -60,7 +65,8 @@ class VariantSpec:
     prompts: bool = False
     teacher: bool = False  # depth branch used only as a distillation teacher
     rgb_only: bool = True  # the deployment chain reads no depth key
-    dcm_kind: str | None = None
+    # the variant's default component per slot (registry names); cfg.components overrides them
+    components: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
 
 VARIANTS: dict[str, VariantSpec] = {
@@ -78,11 +84,11 @@ VARIANTS: dict[str, VariantSpec] = {
     "di2_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
                               rgbd_deploy_depth="real"),
     "di2_mlp": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
-                           deploy_depth="q_pred", rgbd_deploy_depth="q_real", dcm_kind="mlp"),
+                           deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"}),
 }
 
 # --- component registry ------------------------------------------------------------------------
-Factory = Callable[[ModelConfig], nn.Module]
+Factory = Callable[..., nn.Module]  # factory(cfg: ModelConfig, **args from the components mapping form)
 REGISTRY: dict[str, dict[str, Factory]] = {
     "vit": {"vit": lambda c: make_vit(c.vit)},
     "text": {
@@ -114,12 +120,23 @@ def _dcm_in(cfg: ModelConfig) -> int:
     return cfg.width if cfg.dcm.input == "proj_rgb" else cfg.vit.width
 
 
-def _default_name(kind: str, cfg: ModelConfig, spec: VariantSpec) -> str:
+def component_choice(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec()) -> tuple[str, dict[str, Any]]:
+    """The one rule that selects slot ``kind``'s component: ``(name or import path, factory arguments)``.
+
+    ``cfg.components[kind]`` (``"name"`` or ``{target: name, **args}``) when set; else the variant's
+    default ``spec.components[kind]``; else the slot's default (``text``: ``cfg.text.kind``, the built-in
+    encoder's config; every other slot: its first registered name). The deprecated ``dcm.kind`` was
+    mapped into ``cfg.components`` when the config was made (:class:`ModelConfig`)."""
+    if kind not in REGISTRY:
+        raise KeyError(f"unknown component kind '{kind}'; kinds: {sorted(REGISTRY)}")
+    value = cfg.components.get(kind)
+    if value is not None:
+        return component_target(kind, value), component_args(value)
+    if kind in spec.components:
+        return spec.components[kind], {}
     if kind == "text":
-        return cfg.text.kind
-    if kind == "dcm":
-        return spec.dcm_kind or cfg.dcm.kind
-    return next(iter(REGISTRY[kind]))
+        return cfg.text.kind, {}
+    return next(iter(REGISTRY[kind])), {}
 
 
 class UntrustedCodeError(ValueError):
@@ -145,8 +162,10 @@ def is_import_path(name: str) -> bool:
 
 
 def import_paths(cfg: ModelConfig) -> dict[str, str]:
-    """The ``components`` slots of ``cfg`` given as import paths: ``{slot: "pkg.mod:Obj"}``."""
-    return {slot: name for slot, name in cfg.components.items() if is_import_path(str(name))}
+    """The ``components`` slots of ``cfg`` given as import paths: ``{slot: "pkg.mod:Obj"}`` (the ``target``
+    of the mapping form ``{target: "pkg.mod:Obj", ...}`` too)."""
+    targets = {slot: component_target(slot, value) for slot, value in cfg.components.items()}
+    return {slot: name for slot, name in targets.items() if is_import_path(name)}
 
 
 def check_trusted(cfg: ModelConfig, trust_code: bool, source: str | None = None) -> None:
@@ -171,12 +190,12 @@ def _import(path: str) -> Any:
 
 def build_component(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec(), *,
                     trust_code: bool = False) -> nn.Module:
-    """The component ``kind``: ``cfg.components[kind]`` (registry name or ``pkg.mod:Obj``) or the default.
+    """The component of slot ``kind`` (:func:`component_choice`): ``factory(cfg, **args)`` of a registry name
+    or of an import path ``pkg.mod:Obj``; a core module is checked against the slot's contract
+    (:mod:`di2_trl.modules.contracts`).
 
     An import path is imported only with ``trust_code=True`` (:class:`UntrustedCodeError` otherwise)."""
-    if kind not in REGISTRY:
-        raise KeyError(f"unknown component kind '{kind}'; kinds: {sorted(REGISTRY)}")
-    name = cfg.components.get(kind) or _default_name(kind, cfg, spec)
+    name, args = component_choice(kind, cfg, spec)
     if is_import_path(name):
         if not trust_code:
             raise UntrustedCodeError({kind: name})
@@ -186,9 +205,16 @@ def build_component(kind: str, cfg: ModelConfig, spec: VariantSpec = VariantSpec
     else:
         raise KeyError(f"components.{kind} = '{name}': not a registered name {sorted(REGISTRY[kind])} "
                        "nor an import path 'pkg.mod:Obj'")
-    module = factory(cfg)
+    try:
+        module = factory(cfg, **args)
+    except TypeError as err:
+        if args and "argument" in str(err):
+            raise TypeError(f"components.{kind} = '{name}' with arguments {sorted(args)}: {err}") from err
+        raise
     if not isinstance(module, nn.Module):
         raise TypeError(f"components.{kind} = '{name}' built a {type(module).__name__}, not an nn.Module")
+    if not isinstance(module, TensorDictModuleBase):
+        check_component(kind, module, f"components.{kind} = '{name}'")
     return module
 
 
@@ -242,8 +268,8 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
     cfg = cfg or ModelConfig()
     check_trusted(cfg, trust_code)
     spec = VARIANTS[variant]
-    if spec.completion and (spec.dcm_kind or cfg.dcm.kind) == "mlp" and cfg.dcm.input == "vit":
-        raise ValueError("dcm.kind='mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
+    if spec.completion and component_choice("dcm", cfg, spec)[0] == "mlp" and cfg.dcm.input == "vit":
+        raise ValueError("components.dcm = 'mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
     mods: dict[str, nn.Module] = {}
     if not from_cache:
         mods["vit"] = build_component("vit", cfg, spec, trust_code=trust_code)
@@ -258,6 +284,9 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
     mods["visual"] = VisualTokens(_slots(cfg, spec), cfg.width, prompts=spec.prompts)
     mods["fusion"] = build_component("fusion", cfg, spec, trust_code=trust_code)
     mods["head"] = build_component("head", cfg, spec, trust_code=trust_code)
+    if isinstance(mods["head"], TensorDictModuleBase):
+        raise TypeError(f"components.head built a TensorDictModule ({type(mods['head']).__name__}); the head slot "
+                        "takes a core module (HeadSlot: forward(x, mask) -> (pose, logit), in_dim, optional last())")
     modules = nn.ModuleDict(mods)
     if spec.codebook and spec.completion:
         train_depth: DepthSource = "q_pred" if cfg.di2_train_depth == "pred" else "q_real"
@@ -324,12 +353,11 @@ def _chain(modules: nn.ModuleDict, cfg: ModelConfig, spec: VariantSpec, from_cac
         ins, outs = [src(c) for c in cams], [keys.depth_q_tokens(c) for c in cams]
         idx = [keys.codebook_index(c) for c in cams]
         steps.append(_wrap("codebook", modules["codebook"], lambda m: codebook_module(m, ins, outs, idx),
-                           ins, outs + idx))
+                           ins, outs + idx + [keys.CODEBOOK_LOSS]))
     use_modality = training and spec.dropout
     if use_modality:
         steps.append(ModalityDropout(cfg.dropout_p_rgb, cfg.dropout_p_depth, like=keys.rgb_tokens(cams[0])))
-    steps.append(modules["text"] if isinstance(modules["text"], TensorDictModuleBase) else
-                 _wrap("text", modules["text"], lambda m: m, [keys.INSTRUCTION], [keys.TEXT_TOKENS, keys.TEXT_MASK]))
+    steps.append(_wrap("text", modules["text"], text_module, [keys.INSTRUCTION], [keys.TEXT_TOKENS, keys.TEXT_MASK]))
     sources = {f"rgb/{c}": keys.rgb_tokens(c) for c in cams}
     if fuse_depth is not None:
         sources.update({f"depth/{c}": _depth_key(fuse_depth, c) for c in cams})
@@ -430,7 +458,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "STAGES", "REGISTRY", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
-    "build_component", "build_vit_encoder", "check_trusted", "import_paths", "is_import_path",
+    "VARIANTS", "STAGES", "REGISTRY", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
+    "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "count_parameters", "head_in_dim",
 ]

@@ -21,7 +21,7 @@ from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.modules.config import ModelConfig
-from di2_trl.policies import VARIANTS, PolicyChains, build_policy, set_trainable, stage_modules
+from di2_trl.policies import VARIANTS, PolicyChains, build_component, build_policy, set_trainable, stage_modules
 from di2_trl.train import TrainConfig, Trainer
 from di2_trl.train.distributed import DistInfo, barrier, init_distributed
 from di2_trl.train.rundir import own_run_dir
@@ -54,7 +54,9 @@ Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline
 STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
-LOSS_STATE = "loss_state.safetensors"  # parameters owned by the loss (CRD projections), for resume
+# legacy: step checkpoints written before the loss's own state (CRD's projections) moved into the
+# trainer's train_state.safetensors ("loss/*" tensors) carry it in this side file; resume still reads it
+LOSS_STATE = "loss_state.safetensors"
 LOSS_STATE_JSON = "loss_state.json"  # its checksums, verified on resume
 LOSS_STATE_FORMAT = "di2-loss-state/1"
 
@@ -136,23 +138,32 @@ def chains_variant(cfg: RunConfig) -> str:
 
 
 class StageLoss(nn.Module):
-    """The stage's loss; ``train()``/``eval()`` reach the policy (which the TorchRL loss does not own)
-    and keep the frozen modules in eval mode (no dropout, no codebook updates)."""
+    """The stage's loss (which owns the training chain, :mod:`di2_trl.objectives`); ``train()``/``eval()``
+    keep the modules the stage freezes in eval mode (no dropout, no codebook updates)."""
 
     def __init__(self, loss: nn.Module, chains: PolicyChains, stage: str) -> None:
         super().__init__()
         self.loss = loss
-        self._chains = [chains]
         self.trainable = stage_modules(chains, stage)
+        # names → modules, for the mode switch only (a plain dict: the loss owns them through its network)
+        self._by_name: dict[str, nn.Module] = dict(chains.modules.items())
 
     def train(self, mode: bool = True) -> StageLoss:
-        super().train(mode)
-        chains = self._chains[0]
-        chains.train.train(mode)
-        for name, mod in chains.modules.items():
+        super().train(mode)  # reaches the chain through the loss's network
+        for name, mod in self._by_name.items():
             if name not in self.trainable:
                 mod.eval()
         return self
+
+    def own_parameters(self) -> list[nn.Parameter]:
+        """The loss's own parameters (CRD's projections), not the policy's."""
+        return self.loss.own_parameters()
+
+    def own_state_dict(self) -> dict[str, torch.Tensor]:
+        return self.loss.own_state_dict()
+
+    def load_own_state_dict(self, state: dict[str, torch.Tensor], source: str = "loss state") -> None:
+        self.loss.load_own_state_dict(state, source)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         return self.loss(td)
@@ -232,10 +243,8 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: b
     init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
 
     torch.manual_seed(cfg.train.seed)  # fresh modules start the same on every rank and every run
-    from di2_trl.modules.vit import make_vit
-
-    vit = make_vit(model_cfg.vit)
     # every import path left is the user's own (the run config) or was allowed by check_init_code
+    vit = build_component("vit", model_cfg, VARIANTS[variant], trust_code=True)  # the ViT slot: fills the cache
     chains = build_policy(variant, model_cfg, from_cache=cfg.use_cache, trust_code=True)
     if not cfg.use_cache:
         vit = chains.modules["vit"]
@@ -251,7 +260,7 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: b
     chains.train.train()
     params = set_trainable(chains, cfg.stage)
     loss = make_stage_loss(cfg, chains)
-    loss_params = list(loss.loss.parameters())  # CRD's projections
+    loss_params = loss.own_parameters()  # CRD's projections (the loss owns the chain too: not those)
     params += loss_params
 
     extra = {
@@ -271,13 +280,14 @@ def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: b
 
 
 def save_loss_state(d: Path, loss: nn.Module) -> None:
-    """The loss's own parameters (CRD's projections) and, in ``loss_state.json``, their checksums."""
+    """Legacy side file (``loss_state.{safetensors,json}``): kept to write old-format fixtures; the recipes
+    keep the loss's own state in the trainer's resume state instead."""
     sums = write_tensor_file(d / LOSS_STATE, loss.state_dict())
     atomic_write_json(d / LOSS_STATE_JSON, {"format": LOSS_STATE_FORMAT, "file": LOSS_STATE, **sums})
 
 
 def load_loss_state(d: Path) -> dict[str, torch.Tensor]:
-    """The loss state of checkpoint ``d``, verified against ``loss_state.json`` (a checkpoint written
+    """The legacy loss state of checkpoint ``d``, verified against ``loss_state.json`` (a checkpoint written
     before the record existed is read unverified, with a warning)."""
     if not (d / LOSS_STATE_JSON).is_file() and (d / LOSS_STATE).is_file():
         warnings.warn(f"{d}: no {LOSS_STATE_JSON} (written before checksums were recorded); "
@@ -287,6 +297,20 @@ def load_loss_state(d: Path) -> dict[str, torch.Tensor]:
     if not isinstance(record, dict) or record.get("format") != LOSS_STATE_FORMAT:
         raise CheckpointError(f"{d / LOSS_STATE_JSON}: not a loss state record of format {LOSS_STATE_FORMAT!r}")
     return read_tensor_file(d / LOSS_STATE, record, recorded_in=d / LOSS_STATE_JSON, what="loss state")
+
+
+def restore_loss_state(loss: StageLoss, d: Path, state: dict[str, torch.Tensor] | None) -> None:
+    """Resume the loss's own state from step checkpoint ``d``: the ``loss/*`` tensors of its train state, or
+    (checkpoints written before they moved there) the legacy ``loss_state.safetensors``."""
+    if not loss.own_state_dict():
+        return
+    if state:
+        loss.load_own_state_dict(state, f"{d} (train state 'loss/*')")
+    elif (d / LOSS_STATE).is_file():
+        loss.load_own_state_dict(load_loss_state(d), str(d / LOSS_STATE))
+    else:
+        raise CheckpointError(f"{d}: no state for the loss's own parameters ({sorted(loss.own_state_dict())}) in "
+                              f"its train state nor in {LOSS_STATE}; cannot resume exactly")
 
 
 def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
@@ -305,16 +329,12 @@ def _run_stage(cfg: RunConfig, resume: bool, dist: DistInfo, trust_code: bool) -
                                                              st.loss_params, st.extra, st.saved)
 
     def save_model(d: Path) -> None:
-        save_checkpoint(d, saved, extra=extra)
+        save_checkpoint(d, saved, extra=extra)  # the policy's modules only, under the same names as ever
         save_yaml(cfg, d / RUN_YAML)
-        if loss_params:
-            save_loss_state(d, loss.loss)
 
     def load_model(d: Path) -> None:
         state = read_state(d)  # verified against the checkpoint's header
         chains.modules.load_state_dict({k: v for k, v in state.items() if not k.startswith("vit.")}, strict=False)
-        if loss_params:
-            loss.loss.load_state_dict(load_loss_state(d))
 
     trainer = Trainer(
         loss, params, data.train.sample, cfg.train, out, save_model=save_model, load_model=load_model,
@@ -322,6 +342,9 @@ def _run_stage(cfg: RunConfig, resume: bool, dist: DistInfo, trust_code: bool) -
         name=f"{cfg.stage}-{cfg.variant}",
         sampler_state=lambda: sampler_state(data.train),
         load_sampler_state=lambda s: load_sampler_state(data.train, s),
+        # the loss's own parameters (CRD's projections) travel in the trainer's resume state
+        loss_state=loss.own_state_dict if loss_params else None,
+        load_loss_state=(lambda d, s: restore_loss_state(loss, d, s)) if loss_params else None,
     )
     if dist.is_main:
         check_resume_config(cfg, out, resume)

@@ -27,7 +27,7 @@ def test_hand_computed_update_closest():
         cb.embed.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
     z = torch.tensor([[2.0, 0.1], [1.5, -0.1], [3.0, 0.0]])
     cb.train()
-    zq, idx = cb(z)
+    zq, idx, loss, stats = cb(z)
     # every token is nearest (cosine) to code 0; quantised output = the codeword before the update
     assert idx.tolist() == [0, 0, 0]
     torch.testing.assert_close(zq, torch.tensor([[1.0, 0.0]] * 3))
@@ -39,18 +39,21 @@ def test_hand_computed_update_closest():
     c0 = [1.0 * (1 - a0) + 3.0 * a0, 0.0]
     c1 = [2.0 * a1, 1.0 * (1 - a1) + 0.1 * a1]
     torch.testing.assert_close(cb.embed.data, torch.tensor([c0, c1]))
-    assert cb.last_stats["used_codes"] == 1 and cb.last_stats["perplexity"] == pytest.approx(1.0)
+    assert stats["used_codes"] == 1 and float(stats["perplexity"]) == pytest.approx(1.0)
+    assert stats["dead_codes"] == 1  # p_1 = 0 < dead_threshold / N
+    # the VQ loss forward returns: with the codewords as this call updated them, on its indices
+    codes = cb.embed.detach()[idx]
+    torch.testing.assert_close(loss, 0.25 * ((z - codes) ** 2).mean() + ((codes - z) ** 2).mean())
 
 
 def test_straight_through_and_vq_loss():
     cb = _cb(num_codes=4)
     z = torch.randn(5, 2, requires_grad=True)
-    zq, idx = cb(z)
+    zq, idx, _, _ = cb(z)
     (zq * torch.arange(1.0, 3.0)).sum().backward()
     torch.testing.assert_close(z.grad, torch.tensor([[1.0, 2.0]] * 5))  # identity gradient
     z2 = torch.randn(5, 2, requires_grad=True)
-    _, idx2 = cb(z2)
-    loss = cb.vq_loss(z2, idx2)
+    _, idx2, loss, _ = cb(z2)
     codes = cb.embed[idx2].detach()
     expect = 0.25 * ((z2 - codes) ** 2).mean() + ((codes - z2) ** 2).mean()
     torch.testing.assert_close(loss, expect)
@@ -78,7 +81,7 @@ def test_frozen_in_eval_and_when_not_trainable(anchor):
 def test_shared_across_cameras_one_update():
     cb = _cb(num_codes=8)
     a, b = torch.randn(3, 4, 2), torch.randn(3, 4, 2)
-    qa, qb, ia, ib = cb(a, b)
+    qa, qb, ia, ib, _, _ = cb(a, b)
     assert qa.shape == a.shape and ia.shape == (3, 4)
     # one usage update over all 24 tokens of both cameras
     counts = torch.bincount(torch.cat([ia.flatten(), ib.flatten()]), minlength=8).float() / 24
@@ -104,16 +107,15 @@ def test_dead_codes_reinitialised_and_perplexity_rises(anchor):
         cb.train()
         for _ in range(60):
             z = _clustered(g, centres, 256)
-            _, idx = cb(z)
-            loss = cb.vq_loss(z, idx)
+            _, _, loss, _ = cb(z)
             opt.zero_grad()
             loss.backward()
             opt.step()
         cb.eval()
         z = _clustered(torch.Generator().manual_seed(5), centres, 2048)
-        zq, idx = cb(z)
+        zq, idx, _, stats = cb(z)
         moved = ((cb.embed.detach() - init).norm(dim=1) > 1e-3).sum().item()
-        results[reinit] = (cb.last_stats["perplexity"], ((zq - z) ** 2).mean().item(), moved)
+        results[reinit] = (float(stats["perplexity"]), ((zq - z) ** 2).mean().item(), moved)
     (p_plain, mse_plain, moved_plain), (p_cvq, mse_cvq, moved_cvq) = results[False], results[True]
     assert p_cvq > p_plain
     assert mse_cvq < mse_plain

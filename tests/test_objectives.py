@@ -19,6 +19,7 @@ from di2_trl.objectives import (
     CodebookLoss,
     CRDLoss,
     ModalityDropout,
+    make_loss,
     total_loss,
 )
 from di2_trl.policies import build_policy
@@ -99,9 +100,101 @@ def test_crd_infonce():
 
 def test_codebook_loss_reports_usage():
     ch = build_policy("di2", CFG)
-    out = CodebookLoss(ch.modules["codebook"], CFG.cameras, network=ch.train)(window_batch(CFG, 2, 4))
+    out = CodebookLoss(ch.train)(window_batch(CFG, 2, 4))
     assert out["loss_vq"] > 0
     assert {"perplexity", "used_codes", "dead_codes"} <= set(out.keys())
+
+
+def test_codebook_loss_is_the_codebooks_own_loss_read_from_the_tensordict():
+    ch = build_policy("di2", CFG)
+    ch.train.eval()  # no re-initialisation: the codebook is the same before and after the chain
+    td = ch.train(window_batch(CFG, 2, 4))
+    cb = ch.modules["codebook"]
+    z = torch.cat([td[keys.depth_tokens(c)].reshape(-1, CFG.width) for c in CFG.cameras])
+    zq = cb.embed[torch.cat([td[keys.codebook_index(c)].reshape(-1) for c in CFG.cameras])]
+    expect = CFG.codebook.beta * ((z - zq) ** 2).mean() + ((zq - z) ** 2).mean()  # METHOD.md's VQ loss
+    out = CodebookLoss()(td)  # no network: reads what the chain wrote
+    torch.testing.assert_close(out["loss_vq"], expect)
+    assert td[keys.CODEBOOK_LOSS].shape == td.batch_size  # a batch-level scalar, broadcast
+    # it is whatever the TensorDict holds (the loss calls nothing on the codebook), renamed with set_keys
+    td2 = TensorDict({("mine", "vq"): torch.full((2, 4), 3.0)}, batch_size=[2, 4])
+    loss = CodebookLoss()
+    with pytest.raises(KeyError, match="codebook"):
+        loss(td2)
+    loss.set_keys(loss_vq=("mine", "vq"))
+    assert float(loss(td2)["loss_vq"]) == 3.0
+
+
+def test_losses_declare_their_keys_torchrl_style():
+    td = _pred_td()
+    loss = ActionLoss()
+    assert loss.tensor_keys.pose == keys.POSE and loss.default_keys().mask == keys.MASK
+    renamed = td.rename_key_(keys.POSE, ("mine", "pose"))
+    with pytest.raises(KeyError, match="pred"):
+        loss(renamed)
+    loss.set_keys(pose=("mine", "pose"))
+    torch.testing.assert_close(loss(renamed)["loss_pose"], ActionLoss()(_pred_td())["loss_pose"])
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(posee="x")
+    # per-camera keys are prefixes: camera c reads (*prefix, c)
+    tk = _token_td()
+    for c in CFG.cameras:
+        tk[("other", c)] = tk[keys.depth_pred_tokens(c)]
+    al = AlignLoss(CFG.cameras)
+    al.set_keys(depth_pred="other")
+    torch.testing.assert_close(al(tk)["loss_align"], AlignLoss(CFG.cameras)(tk)["loss_align"])
+    assert set(CRDLoss(CFG.width).tensor_keys.__dataclass_fields__) >= {"pose", "student", "teacher", "mask"}
+
+
+def test_losses_own_the_network_they_train():
+    ch = build_policy("crd", CFG)
+    loss = make_loss("crd", "baseline", ch)
+    policy = {id(p) for p in ch.modules.parameters()}
+    assert policy <= {id(p) for p in loss.parameters()}  # registered submodule, not a hidden list
+    assert loss.network is ch.train and any(k.startswith("network.") for k in loss.state_dict())
+    # its own parameters are the projections only, in registration order
+    assert [id(p) for p in loss.own_parameters()] == [id(p) for p in (*loss.student_proj.parameters(),
+                                                                        *loss.teacher_proj.parameters())]
+    own = loss.own_state_dict()
+    assert sorted(own) == ["student_proj.bias", "student_proj.weight", "teacher_proj.bias", "teacher_proj.weight"]
+    other = make_loss("crd", "baseline", build_policy("crd", CFG))
+    other.load_own_state_dict(own)
+    torch.testing.assert_close(other.student_proj.weight, loss.student_proj.weight)
+    with pytest.raises(KeyError, match="missing"):
+        other.load_own_state_dict({})
+    assert make_loss("rgb", "baseline", build_policy("rgb", CFG)).own_state_dict() == {}
+
+
+def test_a_loss_wraps_in_ddp(tmp_path):
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    from di2_trl.policies import set_trainable
+    from tests._di2_batch import open_gates
+
+    torch.manual_seed(0)
+    ch = build_policy("crd", CFG)
+    open_gates(ch)
+    ch.train.train()
+    params = set_trainable(ch, "baseline")
+    loss = make_loss("crd", "baseline", ch)
+    batch = window_batch(CFG, 3, 4)
+    ref = total_loss(loss(batch.clone()))
+    ref.backward()
+    ref_grads = [p.grad.clone() for p in params]
+    for p in (*params, *loss.own_parameters()):
+        p.grad = None
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
+    try:
+        ddp = DDP(loss)  # every trainable parameter is the loss's: DDP averages their gradients
+        out = total_loss(ddp(batch.clone()))
+        torch.testing.assert_close(out, ref)
+        out.backward()
+        for p, g in zip(params, ref_grads, strict=True):
+            torch.testing.assert_close(p.grad, g)
+        assert all(p.grad is not None for p in loss.own_parameters())
+    finally:
+        dist.destroy_process_group()
 
 
 def test_modality_dropout_fractions_and_masks():

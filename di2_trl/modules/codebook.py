@@ -10,20 +10,28 @@ Per training step, with ``d`` the similarities [M, N] of the M flattened tokens 
 The update runs only in training mode and while the codewords are trainable, so a frozen (eval or
 ``requires_grad=False``) codebook never changes. One codebook is shared by all cameras: their tokens
 are quantised, and the codebook updated, in one call.
+
+Everything the pipeline uses comes out of ``forward`` (the codebook slot's contract,
+:class:`di2_trl.modules.contracts.CodebookSlot`): the quantised tokens and indices per camera, the VQ
+loss (computed after this call's update, on its indices) and the usage statistics; the chain's
+:class:`CodebookModule` writes them to the TensorDict, where ``CodebookLoss`` reads them.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from di2_trl import keys
 from di2_trl.modules.common import check_last_dims
 from di2_trl.modules.config import CodebookConfig
+from di2_trl.modules.contracts import broadcast_scalars
 
 
 class DepthAwareCodebook(nn.Module):
@@ -36,7 +44,6 @@ class DepthAwareCodebook(nn.Module):
         self.register_buffer("usage", torch.zeros(n))  # p_k
         self.register_buffer("pool", torch.zeros(n, dim))  # past features for the "random" anchor
         self.register_buffer("pool_filled", torch.zeros((), dtype=torch.long))
-        self.last_stats: dict[str, float] = {}
 
     @property
     def updating(self) -> bool:
@@ -55,8 +62,9 @@ class DepthAwareCodebook(nn.Module):
             idx = d.argmax(-1)
         return F.embedding(idx, self.embed), idx, d
 
-    def forward(self, *zs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Tokens per camera [..., K, D] → straight-through quantised tokens and code indices per camera."""
+    def forward(self, *zs: torch.Tensor) -> tuple[torch.Tensor | dict[str, torch.Tensor], ...]:
+        """Tokens per camera [..., K, D] → (straight-through quantised tokens per camera, code indices per
+        camera, VQ loss, usage statistics)."""
         for i, z in enumerate(zs):
             check_last_dims(z, (None, self.dim), f"codebook input {i}")
         sizes = [z.shape for z in zs]
@@ -65,7 +73,8 @@ class DepthAwareCodebook(nn.Module):
         onehot_mean = torch.bincount(idx, minlength=self.cfg.num_codes).float() / idx.numel()
         if self.updating:
             self.update(flat.detach(), d, onehot_mean)
-        self._record(onehot_mean, idx)
+        stats = self._stats(onehot_mean, idx)
+        loss = self.vq_loss(flat, idx)  # with the codewords as updated by this call
         zq_st = flat + (zq - flat).detach()  # straight-through estimator
         outs: list[torch.Tensor] = []
         start = 0
@@ -78,7 +87,7 @@ class DepthAwareCodebook(nn.Module):
             m = s[:-1].numel()
             outs.append(idx[start : start + m].reshape(s[:-1]))
             start += m
-        return tuple(outs)
+        return (*outs, loss, stats)
 
     @torch.no_grad()
     def update(self, z: torch.Tensor, d: torch.Tensor, onehot_mean: torch.Tensor) -> None:
@@ -111,17 +120,18 @@ class DepthAwareCodebook(nn.Module):
             k = min(z.shape[0], n // 2)
             self.pool[torch.randperm(n, device=z.device)[:k]] = z[torch.randperm(z.shape[0], device=z.device)[:k]]
 
-    def _record(self, onehot_mean: torch.Tensor, idx: torch.Tensor) -> None:
+    def _stats(self, onehot_mean: torch.Tensor, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         n = self.cfg.num_codes
         p = onehot_mean
-        self.last_stats = {
-            "perplexity": float(torch.exp(-(p * torch.log(p + 1e-10)).sum())),
-            "used_codes": float(torch.unique(idx).numel()),
-            "dead_codes": float((self.usage < self.cfg.dead_threshold / n).sum()),
-        }
+        with torch.no_grad():
+            return {
+                "perplexity": torch.exp(-(p * torch.log(p + 1e-10)).sum()),
+                "used_codes": torch.tensor(float(torch.unique(idx).numel())),
+                "dead_codes": (self.usage < self.cfg.dead_threshold / n).sum().float(),
+            }
 
     def vq_loss(self, z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """β‖z − sg(z_q)‖² + ‖z_q − sg(z)‖² with z_q the (raw) codewords of ``idx``."""
+        """β‖z − sg(z_q)‖² + ‖z_q − sg(z)‖² with z_q the (raw) codewords of ``idx`` (``forward`` returns it)."""
         zq = F.embedding(idx, self.embed)
         z = z.float()
         return self.cfg.beta * F.mse_loss(z, zq.detach()) + F.mse_loss(zq, z.detach())
@@ -136,6 +146,44 @@ def perplexity(indices: torch.Tensor, num_codes: int) -> float:
     return math.exp(float(-(p * torch.log(p + 1e-10)).sum()))
 
 
-def codebook_module(core: nn.Module, in_keys: Sequence, out_keys: Sequence, index_keys: Sequence) -> TensorDictModule:
+class CodebookModule(TensorDictModuleBase):
+    """The codebook slot in a chain: quantise every camera's tokens with the one shared codebook core and
+    write, besides the quantised tokens and indices, the core's VQ loss (``keys.CODEBOOK_LOSS``) and its
+    statistics (nested under ``keys.CODEBOOK_STATS``), broadcast over the batch dims."""
+
+    def __init__(self, core: nn.Module, in_keys: Sequence, out_keys: Sequence, index_keys: Sequence) -> None:
+        super().__init__()
+        if not (len(in_keys) == len(out_keys) == len(index_keys)):
+            raise ValueError(f"codebook: {len(in_keys)} in_keys, {len(out_keys)} out_keys, {len(index_keys)} "
+                             "index keys; one of each per camera")
+        self.module = core
+        self.token_keys, self.q_keys, self.index_keys = list(in_keys), list(out_keys), list(index_keys)
+        self.in_keys = list(in_keys)
+        self.out_keys = self.q_keys + self.index_keys + [keys.CODEBOOK_LOSS, keys.CODEBOOK_STATS]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        for k in self.token_keys:
+            if k not in td.keys(include_nested=True):
+                raise KeyError(f"codebook: missing input key {k!r}")
+        n = len(self.token_keys)
+        out = self.module(*[td.get(k) for k in self.token_keys])
+        name = type(self.module).__name__
+        if not isinstance(out, tuple) or len(out) != 2 * n + 2 or not isinstance(out[-1], Mapping):
+            raise TypeError(
+                f"codebook {name}: forward(*tokens) must return (*quantised, *indices, loss_vq, stats) — "
+                f"{2 * n + 2} items for {n} cameras with stats a mapping of scalars — got "
+                f"{type(out).__name__} of {len(out) if isinstance(out, tuple) else 1} items "
+                "(see CodebookSlot in di2_trl/modules/contracts.py)")
+        loss = torch.as_tensor(out[2 * n])
+        if loss.numel() != 1:
+            raise ValueError(f"codebook {name}: loss_vq must be a scalar, got shape {list(loss.shape)}")
+        for k, v in zip(self.q_keys + self.index_keys, out[: 2 * n], strict=True):
+            td.set(k, v)
+        td.set(keys.CODEBOOK_LOSS, loss.reshape(()).expand(td.batch_size))
+        td.set(keys.CODEBOOK_STATS, TensorDict(broadcast_scalars(out[-1], td.batch_size), batch_size=td.batch_size))
+        return td
+
+
+def codebook_module(core: nn.Module, in_keys: Sequence, out_keys: Sequence, index_keys: Sequence) -> CodebookModule:
     """Quantise the depth tokens of every camera with the one shared codebook."""
-    return TensorDictModule(core, in_keys=list(in_keys), out_keys=list(out_keys) + list(index_keys))
+    return CodebookModule(core, in_keys, out_keys, index_keys)

@@ -7,10 +7,12 @@ sizes of the authors' release (OpenCLIP ViT-L/14 at 224², 6-layer perceivers wi
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, Literal
+import warnings
+from typing import Any, ClassVar, Literal
 
-from di2_trl.config import Config
+from di2_trl.config import Config, ConfigError
 from di2_trl.keys import CAMERAS
+from di2_trl.modules.contracts import SLOTS
 
 
 @dataclasses.dataclass
@@ -100,7 +102,9 @@ class DCMConfig(Config):
         "dim_head": "[1, inf)",
         "ff_mult": "[1, inf)",
     }
-    kind: Literal["dcm", "mlp"] = "dcm"
+    # deprecated: choose the DCM with components.dcm ("dcm", "mlp" or an import path). "mlp" is mapped to
+    # components.dcm = "mlp" by ModelConfig (with a DeprecationWarning); "dcm", the old default, means "unset"
+    kind: Literal["dcm", "mlp"] | None = None
     tokens: int | None = None  # k; None = the perceiver's latent count
     layers: int = 2
     heads: int = 4
@@ -188,8 +192,10 @@ class ModelConfig(Config):
     warmup_train_rgb_perceiver: bool = True
     # depth the di2 fusion sees in training: the release fine-tunes on real depth through the codebook
     di2_train_depth: Literal["real", "pred"] = "real"
-    # component overrides: {"dcm": "my_pkg.my_mod:MyDCM"} or a registry name (see docs/MODULES.md)
-    components: dict[str, str] = dataclasses.field(default_factory=dict)
+    # component per slot, overriding the variant's default (the one selection rule: docs/MODULES.md):
+    # {"dcm": "mlp"} (registry name), {"dcm": "my_pkg.my_mod:MyDCM"} (import path, needs trust_code), or
+    # {"dcm": {"target": "my_pkg.my_mod:MyDCM", "hidden": 256}} (the other keys are the factory's arguments)
+    components: dict[str, str | dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -200,6 +206,54 @@ class ModelConfig(Config):
         if self.dropout_p_rgb + self.dropout_p_depth > 1:
             raise ValueError(f"dropout_p_rgb + dropout_p_depth must be <= 1, got {self.dropout_p_rgb} + "
                              f"{self.dropout_p_depth}")
+        self.components = dict(self.components)
+        for slot, value in self.components.items():
+            component_target(slot, value)  # validates the slot name and the value's form
+        self._map_deprecated_dcm_kind()
+
+    def _map_deprecated_dcm_kind(self) -> None:
+        """``dcm.kind`` (deprecated) → ``components.dcm``: the one place the old field is read."""
+        kind = self.dcm.kind
+        if kind is None:
+            return
+        if kind == "mlp":
+            chosen = self.components.get("dcm")
+            target = component_target("dcm", chosen) if chosen is not None else None
+            if target is not None and target != "mlp":
+                raise ConfigError(f"dcm.kind = 'mlp' (deprecated) conflicts with components.dcm = {chosen!r}: "
+                                  "drop dcm.kind and choose the DCM with components.dcm only")
+            if target is None:
+                warnings.warn("dcm.kind = 'mlp' is deprecated: use components: {dcm: mlp}", DeprecationWarning,
+                              stacklevel=4)
+                self.components["dcm"] = "mlp"
+        # "dcm" was the old default: it meant "the variant's DCM" (di2_mlp's spec chose the MLP over it)
+        self.dcm = dataclasses.replace(self.dcm, kind=None)
+
+
+def component_target(slot: str, value: Any) -> str:
+    """The registry name or import path of a ``components`` entry: ``"name"`` or ``{"target": "name", ...}``."""
+    if slot not in SLOTS:
+        raise ConfigError(f"components.{slot}: unknown component slot; slots: {list(SLOTS)}")
+    if isinstance(value, str):
+        target = value
+    elif isinstance(value, dict):
+        target = value.get("target")
+        if not isinstance(target, str):
+            raise ConfigError(f"components.{slot}: the mapping form needs 'target' (a registry name or "
+                              f"'pkg.mod:Obj'), got {value!r}")
+        for arg in value:
+            if not isinstance(arg, str) or not arg.isidentifier():
+                raise ConfigError(f"components.{slot}.{arg}: argument names must be identifiers")
+    else:
+        raise ConfigError(f"components.{slot} must be a name, 'pkg.mod:Obj' or {{target: ..., <args>}}, got {value!r}")
+    if not target:
+        raise ConfigError(f"components.{slot}: empty component name")
+    return target
+
+
+def component_args(value: str | dict[str, Any]) -> dict[str, Any]:
+    """The factory arguments of a ``components`` entry (``{}`` for the plain string form)."""
+    return {k: v for k, v in value.items() if k != "target"} if isinstance(value, dict) else {}
 
 
 def tiny_config() -> ModelConfig:

@@ -14,6 +14,7 @@ from torch import nn
 
 from di2_trl import keys
 from di2_trl.modules.config import HeadConfig
+from di2_trl.modules.contracts import last_from_forward
 
 
 class MaskedMaxPool(nn.Module):
@@ -66,16 +67,24 @@ class ActionHead(nn.Module):
         pose, grip = self.pose(h), self.gripper(h)
         return pose.reshape(*lead, *pose.shape[1:]), grip.reshape(*lead, *grip.shape[1:])
 
+    def last(self, window: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Outputs at frame ``n - 1`` of a window [B, T, D] whose ``n`` [B, 1] valid frames are at the front.
+        The LSTM is causal: its output at n-1 depends only on those frames."""
+        h, _ = self.lstm(window)
+        last = h.gather(1, (n - 1).unsqueeze(-1).expand(window.shape[0], 1, h.shape[-1])).squeeze(1)
+        return self.pose(last), self.gripper(last)
+
 
 class RecurrentActionHead(TensorDictModuleBase):
     """Deployment head: append this frame to the rolling window, run the LSTM over it, act.
 
-    ``[B]`` (or unbatched) frames. The window lives in ``("history", "head_in")`` [T, D] (oldest
+    ``[B]`` (or unbatched) frames; the core is any head of the slot's contract
+    (:class:`di2_trl.modules.contracts.HeadSlot`). The window lives in ``("history", "head_in")`` [T, D] (oldest
     first, valid entries at the front) and ``("history", "len")``; the updated window is written
     under ``"next"`` so that ``step_mdp`` carries it to the next step.
     """
 
-    def __init__(self, core: ActionHead, window: int) -> None:
+    def __init__(self, core: nn.Module, window: int) -> None:
         super().__init__()
         self.core = core
         self.window = window
@@ -115,10 +124,11 @@ class RecurrentActionHead(TensorDictModuleBase):
         appended = hist.scatter(1, pos.unsqueeze(-1).expand(b, 1, d), x.unsqueeze(1))
         hist = torch.where(full.unsqueeze(-1), rolled, appended)
         n = (n + 1).clamp(max=T)
-        # the LSTM is causal: its output at n-1 depends only on the n valid frames at the front
-        h, _ = self.core.lstm(hist)
-        last = h.gather(1, (n - 1).unsqueeze(-1).expand(b, 1, h.shape[-1])).squeeze(1)
-        pose, grip = self.core.pose(last), self.core.gripper(last)
+        # the head's output at frame n-1 of the window (HeadSlot: its own last(), else through forward)
+        if hasattr(self.core, "last"):
+            pose, grip = self.core.last(hist, n)
+        else:
+            pose, grip = last_from_forward(self.core, hist, n)
         action = torch.cat([pose, torch.where(grip > 0, 1.0, -1.0)], -1)
         if unbatched:
             pose, grip, action, hist, n = (t.squeeze(0) for t in (pose, grip, action, hist, n))
@@ -142,7 +152,7 @@ def head_input_module(use_proprio: bool) -> TensorDictModule:
 class TrainActionHead(TensorDictModuleBase):
     """Training head over ``[B, T]`` windows; uses ``"mask"`` (episode-start padding) when present."""
 
-    def __init__(self, core: ActionHead) -> None:
+    def __init__(self, core: nn.Module) -> None:
         super().__init__()
         self.core = core
         self.in_keys = [keys.HEAD_IN, keys.MASK]

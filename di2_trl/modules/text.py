@@ -61,17 +61,44 @@ class _TextBase(TensorDictModuleBase):
         raise NotImplementedError
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        if keys.INSTRUCTION not in td.keys():
-            raise KeyError(f"text encoder: missing input key {keys.INSTRUCTION!r}; present: {list(td.keys())}")
-        strings = strings_for_batch(td[keys.INSTRUCTION], td.batch_size)
-        uniq = list(dict.fromkeys(strings))
-        tok, mask = self.encode(uniq)
-        index = torch.tensor([uniq.index(s) for s in strings] if len(uniq) > 1 else [0] * len(strings))
-        tok = tok[index].reshape(*td.batch_size, *tok.shape[1:])
-        mask = mask[index].reshape(*td.batch_size, mask.shape[-1])
-        td.set(keys.TEXT_TOKENS, tok)
-        td.set(keys.TEXT_MASK, mask)
-        return td
+        return encode_instructions(td, self.encode)
+
+
+def encode_instructions(td: TensorDictBase, encode: Any) -> TensorDictBase:
+    """Encode each unique instruction of ``td`` once with ``encode(strings) -> (tokens [N, L, D], mask [N, L])``
+    and write ``TEXT_TOKENS`` [*B, L, D] / ``TEXT_MASK`` [*B, L]."""
+    if keys.INSTRUCTION not in td.keys():
+        raise KeyError(f"text encoder: missing input key {keys.INSTRUCTION!r}; present: {list(td.keys())}")
+    strings = strings_for_batch(td[keys.INSTRUCTION], td.batch_size)
+    uniq = list(dict.fromkeys(strings))
+    tok, mask = encode(uniq)
+    if tok.dim() != 3 or mask.shape != tok.shape[:2]:
+        raise ValueError(f"text encoder: encode({len(uniq)} strings) must give tokens [N, L, D] and a mask [N, L], "
+                         f"got {list(tok.shape)} and {list(mask.shape)}")
+    index = torch.tensor([uniq.index(s) for s in strings] if len(uniq) > 1 else [0] * len(strings))
+    tok = tok[index].reshape(*td.batch_size, *tok.shape[1:])
+    mask = mask[index].reshape(*td.batch_size, mask.shape[-1])
+    td.set(keys.TEXT_TOKENS, tok)
+    td.set(keys.TEXT_MASK, mask.bool())
+    return td
+
+
+class TextModule(TensorDictModuleBase):
+    """A core text encoder (``forward(strings) -> (tokens [N, L, D], mask [N, L])``, the text slot's core
+    contract) in a chain: reads ``"instruction"``, writes ``TEXT_TOKENS`` / ``TEXT_MASK``."""
+
+    def __init__(self, core: nn.Module) -> None:
+        super().__init__()
+        self.module = core
+        self.in_keys = [keys.INSTRUCTION]
+        self.out_keys = [keys.TEXT_TOKENS, keys.TEXT_MASK]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return encode_instructions(td, self.module)
+
+
+def text_module(core: nn.Module) -> TextModule:
+    return TextModule(core)
 
 
 class HashedTextEncoder(_TextBase):

@@ -20,6 +20,7 @@ STATE_TENSORS = "train_state.safetensors"
 STATE_JSON = "train_state.json"
 STATE_FORMAT = "di2-train-state/2"  # /2: records the checksums of STATE_TENSORS ("tensors")
 OLD_STATE_FORMAT = "di2-train-state/1"  # no checksums: still resumed from, with a warning
+MODULE_PREFIX = "loss/"  # tensors of the loss's own parameters (not in the model checkpoint)
 
 
 def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -61,7 +62,10 @@ def save_train_state(
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     rng_per_rank: list[tuple[dict[str, torch.Tensor], dict[str, Any]]],
     extra: dict[str, Any] | None = None,
+    module_state: dict[str, torch.Tensor] | None = None,
 ) -> None:
+    """``module_state``: tensors of modules outside the model checkpoint (a loss's own parameters), stored
+    as ``loss/<name>`` and returned by :func:`load_train_state` as ``meta["module_state"]``."""
     opt = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, Any]] = {}
@@ -74,6 +78,8 @@ def save_train_state(
     for rank, (rt, _) in enumerate(rng_per_rank):
         for name, t in rt.items():
             tensors[f"rng/{rank}/{name}"] = t.contiguous()
+    for name, t in (module_state or {}).items():
+        tensors[f"{MODULE_PREFIX}{name}"] = t.detach().contiguous().clone()
     sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
     # written inside a checkpoint directory that is itself renamed into place atomically
     sums = write_tensor_file(directory / STATE_TENSORS, tensors)
@@ -126,6 +132,7 @@ def load_train_state(
         raise ValueError(f"{directory}: saved by {ranks} ranks, cannot resume rank {rank}")
     rng = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"rng/{rank}/")}
     set_rng_state(rng, meta["rng_meta"][rank])
+    meta["module_state"] = {k[len(MODULE_PREFIX):]: v for k, v in tensors.items() if k.startswith(MODULE_PREFIX)}
     return meta
 
 

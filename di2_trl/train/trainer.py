@@ -34,6 +34,8 @@ LATEST = "latest.json"
 
 SaveModel = Callable[[Path], None]
 LoadModel = Callable[[Path], None]
+LossState = Callable[[], dict[str, torch.Tensor]]
+LoadLossState = Callable[[Path, "dict[str, torch.Tensor] | None"], None]
 
 
 def total_loss(out: TensorDictBase) -> torch.Tensor:
@@ -97,7 +99,10 @@ class Trainer:
 
     ``sample()`` returns one training batch; ``val_batches()`` yields the held-out batches.
     ``save_model(dir)`` / ``load_model(dir)`` persist the model part of a checkpoint (weights +
-    config); the trainer adds optimizer, scheduler and RNG state beside it.
+    config); the trainer adds optimizer, scheduler and RNG state beside it, and — with ``loss_state()``
+    (tensors of the loss's own parameters, e.g. CRD's projections, which are not the model's) — those as
+    the ``loss/*`` tensors of its verified resume state, given back to ``load_loss_state(dir, tensors)``
+    (``None`` when the state has none: a checkpoint written before).
     """
 
     def __init__(
@@ -116,6 +121,8 @@ class Trainer:
         on_step: Callable[[int, dict[str, float]], None] | None = None,
         sampler_state: Callable[[], dict[str, Any]] | None = None,
         load_sampler_state: Callable[[dict[str, Any]], None] | None = None,
+        loss_state: LossState | None = None,
+        load_loss_state: LoadLossState | None = None,
     ) -> None:
         self.loss_module = loss_module
         self.params = params
@@ -131,6 +138,8 @@ class Trainer:
         # the data sampler's own RNG/cursor (JSON-able, one per rank): saved so a resume draws the same batches
         self.sampler_state = sampler_state
         self.load_sampler_state = load_sampler_state
+        self.loss_state = loss_state
+        self.load_loss_state = load_loss_state
         self.optimizer = make_optimizer(params, cfg)
         self.scheduler = make_scheduler(self.optimizer, cfg)
         self.step = 0
@@ -165,6 +174,7 @@ class Trainer:
                     optimizer=self.optimizer,
                     scheduler=self.scheduler,
                     rng_per_rank=rngs,  # type: ignore[arg-type]
+                    module_state=self.loss_state() if self.loss_state is not None else None,
                     extra={"world_size": self.dist.world_size, "history_len": len(self.history),
                            **({"sampler": samplers} if samplers is not None else {})},
                 )
@@ -185,6 +195,8 @@ class Trainer:
         if saved_world != self.dist.world_size:
             raise ValueError(f"{path}: saved with {saved_world} processes, resumed with {self.dist.world_size}")
         self.step = int(meta["step"])
+        if self.load_loss_state is not None:
+            self.load_loss_state(path, meta.get("module_state") or None)
         if self.load_sampler_state is not None:
             saved = meta.get("extra", {}).get("sampler")
             if saved is None:
