@@ -72,7 +72,7 @@ def _override_slots(overrides: list[str]) -> set[str]:
             value = yaml.safe_load(raw) if raw else {}
             slots |= set(value) if isinstance(value, dict) else set()
         elif key.startswith("components."):
-            slots.add(key.split(".", 1)[1])
+            slots.add(key.split(".")[1])  # components.dcm=... or components.dcm.target=...
     return slots
 
 

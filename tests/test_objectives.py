@@ -187,6 +187,7 @@ def test_a_loss_wraps_in_ddp(tmp_path):
     dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
     try:
         ddp = DDP(loss)  # every trainable parameter is the loss's: DDP averages their gradients
+        assert {id(p) for p in (*params, *loss.own_parameters())} <= {id(p) for p in ddp.parameters()}
         out = total_loss(ddp(batch.clone()))
         torch.testing.assert_close(out, ref)
         out.backward()

@@ -313,3 +313,53 @@ def test_config_options_build_and_run(change):
         # the codebook quantises the predicted tokens in training too
         torch.testing.assert_close(out[keys.depth_q_tokens("front")],
                                    ch.modules["codebook"](out[keys.depth_pred_tokens("front")])[0])
+
+
+def test_one_rule_selects_each_slot():
+    import warnings
+
+    from di2_trl.config import ConfigError
+    from di2_trl.policies import VARIANTS, component_choice
+
+    # the variant's default, overridden by components (string or mapping form)
+    assert component_choice("dcm", CFG, VARIANTS["di2"]) == ("dcm", {})
+    assert component_choice("dcm", CFG, VARIANTS["di2_mlp"]) == ("mlp", {})
+    assert component_choice("dcm", CFG.replace(components={"dcm": "dcm"}), VARIANTS["di2_mlp"]) == ("dcm", {})
+    assert component_choice("dcm", CFG.replace(components={"dcm": {"target": "p.m:X", "hidden": 4}}),
+                            VARIANTS["di2"]) == ("p.m:X", {"hidden": 4})
+    assert component_choice("text", CFG.replace(text={"kind": "minilm"}), VARIANTS["rgb"]) == ("minilm", {})
+    assert type(build_policy("di2_mlp", CFG).modules["dcm"]).__name__ == "MLPCompletion"
+    # the deprecated dcm.kind is mapped to components.dcm in one place, with a warning; a conflict is an error
+    with pytest.warns(DeprecationWarning, match="components: {dcm: mlp}"):
+        old = CFG.replace(dcm={**CFG.dcm.to_dict(), "kind": "mlp"})
+    assert old.components == {"dcm": "mlp"} and old.dcm.kind is None
+    assert type(build_policy("di2", old).modules["dcm"]).__name__ == "MLPCompletion"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        legacy_default = CFG.replace(dcm={**CFG.dcm.to_dict(), "kind": "dcm"})  # the old default: "unset"
+    assert legacy_default.components == {} and legacy_default == CFG
+    assert type(build_policy("di2_mlp", legacy_default).modules["dcm"]).__name__ == "MLPCompletion"
+    with pytest.raises(ConfigError, match="dcm.kind = 'mlp' .* conflicts with components.dcm"):
+        CFG.replace(dcm={**CFG.dcm.to_dict(), "kind": "mlp"}, components={"dcm": "my.mod:DCM"})
+    with pytest.raises(ConfigError, match="unknown component slot"):
+        CFG.replace(components={"dmc": "dcm"})
+    with pytest.raises(ConfigError, match="needs 'target'"):
+        CFG.replace(components={"dcm": {"hidden": 3}})
+
+
+def test_the_mapping_form_passes_arguments_and_its_target_needs_trust(tmp_path, monkeypatch):
+    from tests.helpers.untrusted import MODULE, marker_module
+
+    marker = marker_module(tmp_path, monkeypatch)
+    cfg = CFG.replace(components={"dcm": {"target": "tests.helpers.user_components:TinyDCM", "hidden": 5},
+                                  "head": {"target": f"{MODULE}:head"}})
+    monkeypatch.setattr(policies, "_import", lambda p: pytest.fail(f"imported {p} without trust_code"))
+    with pytest.raises(UntrustedCodeError) as err:
+        build_policy("di2", cfg)
+    assert err.value.paths == {"dcm": "tests.helpers.user_components:TinyDCM", "head": f"{MODULE}:head"}
+    assert not marker.exists()
+    monkeypatch.undo()
+    marker_module(tmp_path, monkeypatch)
+    ch = build_policy("di2", cfg, trust_code=True)
+    assert ch.modules["dcm"].net[0].out_features == 5 and marker.exists()
+    assert policies.import_paths(cfg) == err.value.paths

@@ -329,3 +329,65 @@ def test_cli_train_trust_code_flag(data, pretrained, tmp_path, capsys):
     with pytest.raises(TypeError, match="built a NoneType"):  # --trust-code reaches the import
         main(["train", "rgb", "--config", str(tmp_path / "c.yaml"), f"out_dir={tmp_path / 'o'}", "train.steps=1",
               "--trust-code"])
+
+
+def _cut_at(run: Path, out: Path, step: int) -> Path:
+    """A copy of run dir ``run`` as a run killed after its checkpoint at ``step`` would have left it."""
+    import json
+    import shutil
+
+    shutil.copytree(run, out, ignore=shutil.ignore_patterns("*.lock", "lock"))
+    shutil.rmtree(out / "model")
+    for ck in (out / "checkpoints").glob("step_*"):
+        if int(ck.name.split("_")[1]) > step:
+            shutil.rmtree(ck)
+    (out / "checkpoints" / "latest.json").write_text(json.dumps({"path": f"step_{step:07d}", "step": step}))
+    return out
+
+
+def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretrained, tmp_path):
+    import json
+
+    from di2_trl.checkpoint import write_tensor_file
+    from di2_trl.io import atomic_write_json
+    from di2_trl.train.state import STATE_JSON, STATE_TENSORS
+
+    warm = run_stage(tiny_run(data, tmp_path / "warm", stage="warmup", variant="di2", init_from=str(pretrained),
+                              train={"steps": 2}))
+
+    def cfg(out):
+        return tiny_run(data, out, stage="baseline", variant="crd", init_from=str(pretrained), teacher_from=str(warm),
+                        train={"steps": 6, "ckpt_every": 3, "val_every": 3})
+
+    full = tmp_path / "full"
+    run_stage(cfg(full))
+    step = full / "checkpoints" / "step_0000003"
+    assert not (step / common.LOSS_STATE).exists()  # no side file: the loss's own state is in the train state
+    proj = {k: v for k, v in load_file(str(step / STATE_TENSORS)).items() if k.startswith("loss/")}
+    assert sorted(proj) == ["loss/student_proj.bias", "loss/student_proj.weight", "loss/teacher_proj.bias",
+                            "loss/teacher_proj.weight"]
+    assert not any(k.startswith("student_proj") for k in _state(full / "model"))  # the checkpoint: policy only
+
+    def losses(out):
+        rows = (out / "logs" / "baseline-crd" / "scalars" / "loss_crd.csv").read_text().split()
+        return [float(r.split(",")[1]) for r in rows]
+
+    cut = _cut_at(full, tmp_path / "cut", 3)
+    save_yaml(cfg(cut), cut / common.RUN_YAML)
+    run_stage(cfg(cut), resume=True)
+    assert losses(cut) == pytest.approx(losses(full), rel=1e-6, abs=1e-7) and len(losses(cut)) == 6
+    # a step checkpoint written before: the projections in loss_state.safetensors, none in the train state
+    old = _cut_at(full, tmp_path / "old", 3)
+    save_yaml(cfg(old), old / common.RUN_YAML)
+    ck = old / "checkpoints" / "step_0000003"
+    tensors = {k: v for k, v in load_file(str(ck / STATE_TENSORS)).items() if not k.startswith("loss/")}
+    meta = json.loads((ck / STATE_JSON).read_text())
+    meta["tensors"] = {"file": STATE_TENSORS, **write_tensor_file(ck / STATE_TENSORS, tensors)}
+    atomic_write_json(ck / STATE_JSON, meta)
+    with pytest.raises(common.CheckpointError, match="no state for the loss's own parameters"):
+        run_stage(cfg(old), resume=True)
+    sums = write_tensor_file(ck / common.LOSS_STATE, {k[len("loss/"):]: v for k, v in proj.items()})
+    atomic_write_json(ck / common.LOSS_STATE_JSON, {"format": common.LOSS_STATE_FORMAT, "file": common.LOSS_STATE,
+                                                    **sums})
+    run_stage(cfg(old), resume=True)
+    assert losses(old) == pytest.approx(losses(full), rel=1e-6, abs=1e-7)

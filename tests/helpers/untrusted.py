@@ -41,7 +41,7 @@ def marker_module(root: Path, monkeypatch) -> Path:
     return marker
 
 
-def with_components(ckpt: Path, out: Path, components: dict[str, str]) -> Path:
+def with_components(ckpt: Path, out: Path, components: dict) -> Path:
     """A copy of checkpoint ``ckpt`` whose header's config names ``components`` (weights unchanged)."""
     shutil.copytree(ckpt, out)
     header = json.loads((out / HEADER).read_text())
