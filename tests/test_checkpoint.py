@@ -114,8 +114,9 @@ def test_import_path_in_a_checkpoint_is_refused_unless_trusted(tmp_path, monkeyp
     torch.testing.assert_close(ch.modules["head"].lstm.weight_hh_l0, read_weights(ck)["head.lstm.weight_hh_l0"])
     # the mapping form {target: path, ...}: its target is an import path like any other
     mapped = with_components(ck, tmp_path / "mapped", {"head": {"target": f"{MODULE}:head"}})
-    with pytest.raises(UntrustedCodeError, match=f"components.head = '{MODULE}:head'"):
+    with pytest.raises(UntrustedCodeError, match=f"components.head = '{MODULE}:head'") as err:
         load_checkpoint(mapped)
+    assert str(mapped / HEADER) in str(err.value)  # refused by the header check, before anything is built
     ch = load_checkpoint(mapped, trust_code=True)
     torch.testing.assert_close(ch.modules["head"].lstm.weight_hh_l0, read_weights(ck)["head.lstm.weight_hh_l0"])
 

@@ -138,11 +138,12 @@ def test_losses_declare_their_keys_torchrl_style():
         loss.set_keys(posee="x")
     # per-camera keys are prefixes: camera c reads (*prefix, c)
     tk = _token_td()
+    ref = AlignLoss(CFG.cameras)(tk)["loss_align"]
     for c in CFG.cameras:
-        tk[("other", c)] = tk[keys.depth_pred_tokens(c)]
+        tk.rename_key_(keys.depth_pred_tokens(c), ("other", c))
     al = AlignLoss(CFG.cameras)
     al.set_keys(depth_pred="other")
-    torch.testing.assert_close(al(tk)["loss_align"], AlignLoss(CFG.cameras)(tk)["loss_align"])
+    torch.testing.assert_close(al(tk)["loss_align"], ref)
     assert set(CRDLoss(CFG.width).tensor_keys.__dataclass_fields__) >= {"pose", "student", "teacher", "mask"}
 
 

@@ -1,6 +1,7 @@
 """DI² components, one file each; every one is (or is wrapped as) a TensorDictModule with declared keys."""
 
-from di2_trl.modules.codebook import DepthAwareCodebook, codebook_module
+from di2_trl.modules import contracts
+from di2_trl.modules.codebook import CodebookModule, DepthAwareCodebook, codebook_module
 from di2_trl.modules.config import (
     CodebookConfig,
     DCMConfig,
@@ -24,11 +25,12 @@ from di2_trl.modules.depth_preprocess import (
 from di2_trl.modules.fusion import GatedFusion, ModalityDropout, VisualTokens, VisualTokensModule, fusion_module
 from di2_trl.modules.head import ActionHead, RecurrentActionHead, TrainActionHead, head_input_module, pool_module
 from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
-from di2_trl.modules.text import HashedTextEncoder, MiniLMTextEncoder, make_text_encoder
+from di2_trl.modules.text import HashedTextEncoder, MiniLMTextEncoder, TextModule, make_text_encoder, text_module
 from di2_trl.modules.vit import ViT, load_vit_weights, make_vit, vit_module
 
 __all__ = [
-    "ActionHead", "CodebookConfig", "DCM", "DCMConfig", "DepthAwareCodebook", "DepthPreprocess", "FusionConfig",
+    "ActionHead", "CodebookConfig", "CodebookModule", "TextModule", "contracts", "text_module",
+    "DCM", "DCMConfig", "DepthAwareCodebook", "DepthPreprocess", "FusionConfig",
     "GatedFusion", "HashedTextEncoder", "HeadConfig", "MLPCompletion", "MiniLMTextEncoder", "ModalityDropout",
     "ModelConfig", "PerceiverConfig", "PerceiverResampler", "PreprocessConfig", "RGBNormalize",
     "RecurrentActionHead", "TextConfig", "TrainActionHead", "ViT", "ViTConfig", "VisualTokens",
