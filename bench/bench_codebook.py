@@ -69,8 +69,7 @@ def train_dac(train: torch.Tensor, cfg: CodebookConfig, steps: int, batch: int, 
     opt = torch.optim.Adam(cb.parameters(), lr=3e-3)
     for _ in range(steps):
         z = train[torch.randint(len(train), (batch,), generator=g)]
-        _, idx = cb(z)
-        loss = cb.vq_loss(z, idx)
+        _, _, loss, _ = cb(z)  # (quantised, indices, VQ loss, stats): the loss forward computed
         opt.zero_grad()
         loss.backward()
         opt.step()
