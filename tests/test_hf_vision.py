@@ -64,3 +64,27 @@ def test_bad_backbones_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(BackboneError, match="image_mean"):
         HFVisionBackbone(path, image_size=32, width=32, mean=(0.48, 0.45, 0.40), std=(0.26, 0.26, 0.27))
     HFVisionBackbone(path, image_size=32, width=32, mean=(0.5,) * 3, std=(0.5,) * 3)
+
+
+def test_hf_backbone_through_the_vit_slot_and_checkpoints(tmp_path: Path) -> None:
+    from di2_trl.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
+    from di2_trl.modules.config import tiny_config
+    from di2_trl.policies import build_policy
+
+    path, model, prefix = _save(tmp_path, "clip")
+    cfg = tiny_config().replace(components={"vit": {"target": "hf", "path": str(path)}})
+    chains = build_policy("di2", cfg)  # a registry name and a directory: no code named, no trust needed
+    assert isinstance(chains.modules["vit"], HFVisionBackbone)
+    x = torch.rand(3, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(chains.modules["vit"](x), model(pixel_values=x).last_hidden_state[:, prefix:])
+    ck = save_checkpoint(tmp_path / "ck", chains)
+    back = load_checkpoint(ck)
+    assert isinstance(back.modules["vit"], HFVisionBackbone)
+    for k, v in chains.modules.state_dict().items():
+        assert torch.equal(back.modules.state_dict()[k], v)
+    with pytest.raises(CheckpointError, match="vit"):
+        load_weights(build_policy("di2", tiny_config()), ck)  # the project's ViT: another backbone
+    (path / "model.safetensors").rename(path / "gone.safetensors")
+    with pytest.raises(BackboneError, match="cannot load"):
+        build_policy("di2", cfg)

@@ -78,12 +78,13 @@ def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
     not copied), so it needs nothing private of the policy builder."""
     if not (chains.spec.codebook and chains.spec.completion):
         return None
-    from di2_trl.policies import build_policy
+    from di2_trl.policies import VARIANTS, build_policy, component_choice
 
     cfg = chains.cfg
-    kind = chains.spec.dcm_kind or cfg.dcm.kind  # di2_mlp: the variant, not the config, says MLP
-    if kind != cfg.dcm.kind:
-        cfg = cfg.replace(dcm=cfg.dcm.replace(kind=kind))
+    # di2_mlp: the variant, not the config, says MLP; the twin must build the same DCM
+    name, args = component_choice("dcm", cfg, chains.spec)
+    if component_choice("dcm", cfg, VARIANTS[BYPASS_VARIANT]) != (name, args):
+        cfg = cfg.replace(components={**cfg.components, "dcm": {"target": name, **args} if args else name})
     with torch.random.fork_rng(devices=[]):  # a fresh init must not move the caller's RNG
         # the import paths of cfg were already imported (or refused) when ``chains`` were built
         twin = build_policy(BYPASS_VARIANT, cfg, from_cache=chains.from_cache, trust_code=True)

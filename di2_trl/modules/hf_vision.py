@@ -68,7 +68,9 @@ class HFVisionBackbone(nn.Module):
         kind = read_backbone_config(path)["model_type"]
         cls_name, prefix = SUPPORTED[kind]
         try:
-            self.model = getattr(transformers, cls_name).from_pretrained(str(path), local_files_only=True)
+            # safetensors only: a pickled pytorch_model.bin would run code while loading
+            self.model = getattr(transformers, cls_name).from_pretrained(str(path), local_files_only=True,
+                                                                        use_safetensors=True)
         except (OSError, ValueError) as err:
             raise BackboneError(f"{path}: cannot load {cls_name} ({err})") from err
         vc = _vision_config(self.model.config)

@@ -61,7 +61,8 @@ def test_a_second_concurrent_training_is_refused(data: Path, tmp_path: Path) -> 
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_weights(data: Path, tmp_path: Path) -> None:
-    long = {"steps": 120, "ckpt_every": 10, "val_every": 60, "log_every": 5}
+    # one thread in both processes: the reference runs inside pytest, whose thread count earlier tests may change
+    long = {"steps": 120, "ckpt_every": 10, "val_every": 60, "log_every": 5, "num_threads": 1}
     ref = run_stage(tiny_run(data, tmp_path / "ref", train=long))
     cfg_file = tmp_path / "run.yaml"
     save_yaml(tiny_run(data, tmp_path / "killed", train=long), cfg_file)
