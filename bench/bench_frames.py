@@ -1,8 +1,9 @@
-"""The compressed dataset layout against the raw one: bytes per frame, conversion time, window
+"""A compressed dataset layout (zstd by default, or zlib) against the raw one: bytes per frame, conversion time, window
 sampling (images), feature-cache build and cached sampling — measured in interleaved rounds on the
 same dataset, reported as ratios; and the paper-scale dataset size it implies.
 
     python bench/bench_frames.py [--dataset DIR | --size 128 --demos 4 --task goal/open_drawer ...] [--rounds 3]
+                                 [--layout zstd|zlib]
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=4)
     ap.add_argument("--task", action="append", default=[])
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--layout", choices=("zstd", "zlib"), default="zstd")
     ap.add_argument("--batches", type=int, default=20)
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -60,7 +62,7 @@ def main() -> None:
         args.dataset = collect(cfg, tmp / "raw", workers=2, progress=False)
     raw = open_dataset(args.dataset)
     t0 = time.perf_counter()
-    z = combine_datasets([raw], tmp / "zlib", layout="zlib")
+    z = combine_datasets([raw], tmp / args.layout, layout=args.layout)
     convert_s = time.perf_counter() - t0
     per_frame = {d.layout: sum(a["bytes"] for a in d.manifest["arrays"].values()) / d.num_steps for d in (raw, z)}
     size = raw.manifest["cameras"][raw.cameras[0]]["height"]
@@ -94,14 +96,15 @@ def main() -> None:
     out = {
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch threads 2",
         "dataset": str(args.dataset), "frames": raw.num_steps, "image_size": size,
-        "bytes_per_frame": per_frame, "bytes_ratio_raw_over_zlib": per_frame["raw"] / per_frame["zlib"],
+        "bytes_per_frame": per_frame, "bytes_ratio_raw_over_compressed": per_frame["raw"] / per_frame[z.layout],
         "convert_s": convert_s,
         "median_over_rounds": {k: med(k) for k in rows[0]},
-        "ratios_zlib_over_raw": {
-            "sample_images": med("sample_images_ms_zlib") / med("sample_images_ms_raw"),
-            "sample_images_prefetch2": med("sample_images_prefetch2_ms_zlib") / med("sample_images_prefetch2_ms_raw"),
-            "cache_build": med("cache_build_s_zlib") / med("cache_build_s_raw"),
-            "sample_cached": med("sample_cached_ms_zlib") / med("sample_cached_ms_raw"),
+        "ratios_compressed_over_raw": {
+            "sample_images": med(f"sample_images_ms_{z.layout}") / med("sample_images_ms_raw"),
+            "sample_images_prefetch2": med(f"sample_images_prefetch2_ms_{z.layout}")
+            / med("sample_images_prefetch2_ms_raw"),
+            "cache_build": med(f"cache_build_s_{z.layout}") / med("cache_build_s_raw"),
+            "sample_cached": med(f"sample_cached_ms_{z.layout}") / med("sample_cached_ms_raw"),
         },
         "paper_scale_GB": {lay: per_frame[lay] * PAPER_EPISODES * steps / 1e9 for lay in per_frame},
         "paper_scale_assumption": f"{PAPER_EPISODES} episodes x {steps:.1f} steps (mean expert length, 4 suites)",

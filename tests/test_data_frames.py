@@ -1,4 +1,4 @@
-"""The compressed dataset layout (images as zlib chunks): lossless, read the same by every reader
+"""The compressed dataset layouts (images as zstd or zlib chunks): lossless, read the same by every reader
 (rows, episodes, window batches, the feature cache, the frame check), and damage is a clear error."""
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from di2_trl.modules.config import tiny_config
 from di2_trl.policies import build_vit_encoder
 
 
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory: pytest.TempPathFactory):
+@pytest.fixture(scope="module", params=["zstd", "zlib"])
+def pair(tmp_path_factory: pytest.TempPathFactory, request):
     root = tmp_path_factory.mktemp("frames")
     raw = make_synthetic_dataset(root / "raw", episodes_per_task=3, tasks=2, size=32)
-    z = combine_datasets([raw], root / "z", layout="zlib", chunk=5)  # chunks straddle episodes
+    z = combine_datasets([raw], root / "z", layout=request.param, chunk=5)  # chunks straddle episodes
     return open_dataset(raw), z
 
 
@@ -38,7 +38,7 @@ def _same(a, b) -> None:
 
 def test_every_reader_sees_the_same_frames(pair) -> None:
     raw, z = pair
-    assert z.layout == "zlib" and keys.rgb("front") not in z.data.keys(True)
+    assert z.layout in ("zstd", "zlib") and keys.rgb("front") not in z.data.keys(True)
     _same(raw.rows(slice(None)), z.rows(slice(None)))
     idx = torch.tensor([7, 0, 7, raw.num_steps - 1, 3])  # any order, repeats
     _same(raw.rows(idx), z.rows(idx))
@@ -55,13 +55,27 @@ def test_every_reader_sees_the_same_frames(pair) -> None:
     _same(raw.rows(slice(None)), back.rows(slice(None)))
 
 
+def test_threads_may_read_at_once(pair) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    raw, z = pair
+    g = torch.Generator().manual_seed(0)
+    batches = [torch.randint(0, raw.num_steps, (40,), generator=g) for _ in range(60)]
+    z.frames._cache_chunks = 0  # every read inflates
+    with ThreadPoolExecutor(4) as pool:  # as a buffer's prefetch threads and the cache's read-ahead do
+        got = list(pool.map(lambda rows: z.rows(rows, [keys.rgb("wrist"), keys.depth("front")]), batches))
+    for rows, td in zip(batches, got, strict=True):
+        assert torch.equal(td.get(keys.rgb("wrist")), raw.data.get(keys.rgb("wrist"))[rows])
+        assert torch.equal(td.get(keys.depth("front")), raw.data.get(keys.depth("front"))[rows])
+
+
 def test_it_is_smaller_on_rendered_frames(tmp_path: Path) -> None:
     cfg = CollectConfig(suite="goal", tasks=["open_drawer"], demos=1, seed=3, size=32)
     raw = open_dataset(collect(cfg, tmp_path / "raw", workers=1, progress=False))
-    z = open_dataset(collect(cfg.replace(layout="zlib"), tmp_path / "z", workers=1, progress=False), verify="full")
+    z = open_dataset(collect(cfg.replace(layout="zstd"), tmp_path / "z", workers=1, progress=False), verify="full")
     _same(raw.rows(slice(None)), z.rows(slice(None)))
     size = {d.layout: sum(a["bytes"] for a in d.manifest["arrays"].values()) for d in (raw, z)}
-    assert size["zlib"] * 3 < size["raw"], size
+    assert size["zstd"] * 3 < size["raw"], size
 
 
 def _copy(z, tmp_path: Path) -> Path:
@@ -76,14 +90,14 @@ def _copy(z, tmp_path: Path) -> Path:
 def test_damage_is_a_clear_error(pair, tmp_path: Path, capsys) -> None:
     _, z = pair
     root = _copy(z, tmp_path)
-    blob = root / "frames" / "rgb.front.zlib"
+    blob = root / "frames" / f"rgb.front.{z.layout}"
     raw = bytearray(blob.read_bytes())
     raw[10] ^= 0xFF
     blob.write_bytes(bytes(raw))
-    with pytest.raises(DatasetError, match=r"rgb.front.zlib.*sha256"):
+    with pytest.raises(DatasetError, match=r"rgb.front.z.*sha256"):
         open_dataset(root, verify="full")
     ds = open_dataset(root, verify="size")
-    with pytest.raises(DatasetError, match=r"rgb.front.zlib: chunk 0 is corrupted|chunk 0 holds"):
+    with pytest.raises(DatasetError, match=r"rgb.front.z[a-z]+: chunk 0 (is corrupted|holds)"):
         ds.rows(slice(0, 3))
     assert main(["info", str(root), "--verify", "full"]) == 2
     assert "sha256" in capsys.readouterr().err

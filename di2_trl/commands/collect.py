@@ -21,8 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-failed", action="store_true",
                    help="keep unsuccessful episodes too (never one whose physics diverged)")
     p.add_argument("--expert-noise", type=float, default=0.0, help="std of noise on the expert's pose actions")
-    p.add_argument("--layout", choices=("raw", "zlib"), default="raw",
-                   help="image storage: raw memory maps, or lossless zlib chunks (~10x smaller; see docs/CONTRACTS.md)")
+    p.add_argument("--layout", choices=("raw", "zstd", "zlib"), default="raw",
+                   help="image storage: raw memory maps, or lossless compressed chunks (zstd: 10-20x smaller; "
+                        "see docs/CONTRACTS.md)")
     p.add_argument("--no-progress", action="store_true")
 
 

@@ -1,4 +1,4 @@
-"""``di2 convert SRC --out DST --layout raw|zlib``: rewrite a dataset in another image storage layout."""
+"""``di2 convert SRC --out DST --layout raw|zstd|zlib``: rewrite a dataset in another image storage layout."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ HELP = "rewrite a dataset with its images stored raw or compressed (lossless; th
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("src", help="dataset directory")
     p.add_argument("--out", required=True, help="new dataset directory")
-    p.add_argument("--layout", choices=("raw", "zlib"), default="zlib", help="image storage of the new dataset")
-    p.add_argument("--chunk", type=int, default=None, help="frames per compressed blob (zlib; default 8)")
+    p.add_argument("--layout", choices=("raw", "zstd", "zlib"), default="zstd", help="image storage of the new dataset")
+    p.add_argument("--chunk", type=int, default=None, help="frames per compressed blob (compressed layouts; default 8)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -59,7 +59,8 @@ class CollectConfig(Config):
     expert_noise: float = 0.0  # std of Gaussian noise on the expert's 6 pose dims (per-episode RNG)
     max_attempts_factor: int = 10  # give up on a task after demos * factor + 10 attempts
     env: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra EnvConfig fields
-    layout: Literal["raw", "zlib"] = "raw"  # image storage of the dataset (zlib: lossless, ~10x smaller)
+    # image storage of the dataset (zstd / zlib: lossless, 10-20x smaller; di2_trl.data.frames)
+    layout: Literal["raw", "zstd", "zlib"] = "raw"
 
     def __post_init__(self) -> None:
         super().__post_init__()

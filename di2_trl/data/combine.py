@@ -19,8 +19,8 @@ from di2_trl.data.storage import Dataset, open_dataset, write_dataset
 class CombineConfig(Config):
     BOUNDS: ClassVar[dict[str, str]] = {"chunk": "[1, 4096]"}
     sources: list[str] = dataclasses.field(default_factory=list)
-    layout: Literal["raw", "zlib"] = "raw"  # how the new dataset stores its images (di2_trl.data.frames)
-    chunk: int = DEFAULT_CHUNK  # frames per compressed blob (layout zlib)
+    layout: Literal["raw", "zstd", "zlib"] = "raw"  # how the new dataset stores its images (di2_trl.data.frames)
+    chunk: int = DEFAULT_CHUNK  # frames per compressed blob (compressed layouts)
 
 
 class _Episodes(Sequence):

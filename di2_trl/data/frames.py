@@ -1,13 +1,13 @@
-"""The compressed dataset layout: images stored as zlib-compressed chunks of consecutive frames.
+"""The compressed dataset layouts: images stored as compressed chunks of consecutive frames (zstd or zlib).
 
 A raw dataset keeps every image in ``data/`` as a memory map (128 px, two cameras: 160 kB a frame).
 Rendered tabletop frames compress losslessly by an order of magnitude (flat shading, a static
-scene), so ``layout: "zlib"`` moves the image columns (``("rgb", cam)`` uint8 and ``("depth", cam)``
-uint16 mm) into ``frames/``: for each key one file of concatenated zlib blobs, ``chunk`` frames a
-blob, and an offsets table. Everything else stays in ``data/``. Both are lossless: a frame read back
-is byte-identical to the one written. Readers go through :meth:`FrameStore.get` (random rows:
-only the chunks they touch are inflated; a small cache keeps the last ones for the consecutive
-frames of a window).
+scene), so ``layout: "zstd"`` (or ``"zlib"``, the standard library's, slower to read) moves the image
+columns (``("rgb", cam)`` uint8 and ``("depth", cam)`` uint16 mm) into ``frames/``: for each key one
+file of concatenated compressed blobs, ``chunk`` frames a blob, and an offsets table. Everything else
+stays in ``data/``. Both codecs are lossless: a frame read back is byte-identical to the one written.
+Readers go through :meth:`FrameStore.get` (random rows: only the chunks they touch are inflated; a
+small cache keeps the last ones for the consecutive frames of a window).
 """
 
 from __future__ import annotations
@@ -27,9 +27,31 @@ from di2_trl.data.manifest import DatasetError, key_name
 from di2_trl.io import sha256_file
 
 FRAMES_DIR = "frames"
-LAYOUTS = ("raw", "zlib")
 DEFAULT_CHUNK = 8  # frames per blob: a 12-frame window touches 2-3 blobs
-ZLIB_LEVEL = 1  # measured on 64 px renders: 8-23x smaller, 160-430 MB/s to write, 250-770 MB/s to read
+# measured on the quickstart's 64 px frames (docs/BENCHMARKS.md): zlib-1 12x smaller, 410 MB/s to inflate;
+# zstd-3 21x smaller, 2.4 GB/s
+LEVELS = {"zlib": 1, "zstd": 3}
+LAYOUTS = ("raw", *LEVELS)
+
+
+def _codec(name: str) -> tuple[Any, Any, type[Exception]]:
+    """(compress(bytes), decompress(bytes), its error type) of a codec."""
+    if name == "zlib":
+        return (lambda b: zlib.compress(b, LEVELS["zlib"])), zlib.decompress, zlib.error
+    if name == "zstd":
+        import zstandard  # noqa: PLC0415
+
+        # with its content checksum, a damaged blob is an error when read, as zlib's adler32 makes it
+        cctx = zstandard.ZstdCompressor(level=LEVELS["zstd"], write_checksum=True)
+        local = threading.local()  # a zstd context is not thread-safe: one per reading thread
+
+        def decompress(blob: bytes) -> bytes:
+            if not hasattr(local, "dctx"):
+                local.dctx = zstandard.ZstdDecompressor()
+            return local.dctx.decompress(blob)
+
+        return cctx.compress, decompress, zstandard.ZstdError
+    raise DatasetError(f"unknown frame codec {name!r}; known: {sorted(LEVELS)}")
 
 
 def is_frame_key(key: Any) -> bool:
@@ -37,9 +59,9 @@ def is_frame_key(key: Any) -> bool:
     return isinstance(key, tuple) and len(key) == 2 and key[0] in ("rgb", "depth")
 
 
-def _names(key: tuple[str, str]) -> tuple[str, str]:
+def _names(key: tuple[str, str], codec: str) -> tuple[str, str]:
     name = key_name(key)
-    return f"{name}.zlib", f"{name}.offsets.json"
+    return f"{name}.{codec}", f"{name}.offsets.json"
 
 
 class FrameWriter:
@@ -47,9 +69,10 @@ class FrameWriter:
     directory renamed to it when complete): frames are appended episode by episode and compressed
     ``chunk`` at a time."""
 
-    def __init__(self, directory: Path, key: tuple[str, str], chunk: int = DEFAULT_CHUNK) -> None:
-        self.dir, self.key, self.chunk = directory, key, chunk
-        self.blob_file, self.off_file = _names(key)
+    def __init__(self, directory: Path, key: tuple[str, str], chunk: int = DEFAULT_CHUNK, codec: str = "zstd") -> None:
+        self.dir, self.key, self.chunk, self.codec = directory, key, chunk, codec
+        self._compress = _codec(codec)[0]
+        self.blob_file, self.off_file = _names(key, codec)
         self._fh = open(directory / self.blob_file, "wb")  # noqa: SIM115 - closed in close()
         self._pending: list[torch.Tensor] = []
         self._count = 0
@@ -66,7 +89,7 @@ class FrameWriter:
 
     def _flush(self, n: int) -> None:
         block = torch.cat(self._pending) if len(self._pending) > 1 else self._pending[0]
-        blob = zlib.compress(block[:n].contiguous().numpy().tobytes(), ZLIB_LEVEL)
+        blob = self._compress(block[:n].contiguous().numpy().tobytes())
         self._fh.write(blob)
         self.offsets.append(self.offsets[-1] + len(blob))
         self._pending = [block[n:]] if block.shape[0] > n else []
@@ -83,6 +106,7 @@ class FrameWriter:
         dtype, shape = self._frame
         return {"file": f"{FRAMES_DIR}/{self.blob_file}", "offsets": f"{FRAMES_DIR}/{self.off_file}",
                 "dtype": str(dtype).removeprefix("torch."), "shape": [self._count, *shape], "chunk": self.chunk,
+                "codec": self.codec,
                 "bytes": self.offsets[-1], "sha256": sha256_file(self.dir / self.blob_file),
                 "offsets_sha256": sha256_file(self.dir / self.off_file)}
 
@@ -96,6 +120,7 @@ class FrameStore:
         self._offsets: dict[tuple[str, str], list[int]] = {}
         self._cache: OrderedDict[tuple[tuple[str, str], int], torch.Tensor] = OrderedDict()
         self._cache_chunks = cache_chunks
+        self._decoders: dict[tuple[str, str], tuple[Any, type[Exception]]] = {}
         for name, e in entries.items():
             key = tuple(name.split("."))
             if not is_frame_key(key):
@@ -113,7 +138,8 @@ class FrameStore:
             if size != e["bytes"]:
                 raise DatasetError(f"{root / e['file']}: {size} bytes, the manifest says {e['bytes']} (truncated?)")
             self._entries[key], self._offsets[key] = e, offsets  # type: ignore[index]
-        # pread: no shared file offset, so prefetch threads can read at once (zlib releases the GIL)
+            self._decoders[key] = _codec(e.get("codec", "zlib"))[1:]  # type: ignore[index]
+        # pread: no shared file offset, so prefetch threads can read at once (both codecs release the GIL)
         self._fd = {k: os.open(root / e["file"], os.O_RDONLY) for k, e in self._entries.items()}
         self._lock = threading.Lock()
 
@@ -137,9 +163,10 @@ class FrameStore:
         e, off = self._entries[key], self._offsets[key]
         raw = os.pread(self._fd[key], off[c + 1] - off[c], off[c])
         n = min(e["chunk"], e["shape"][0] - c * e["chunk"])
+        decompress, error = self._decoders[key]
         try:
-            data = zlib.decompress(raw)
-        except zlib.error as err:
+            data = decompress(raw)
+        except error as err:
             raise DatasetError(f"{self.root / e['file']}: chunk {c} is corrupted ({err})") from err
         dtype = getattr(torch, e["dtype"])
         t = torch.frombuffer(bytearray(data), dtype=dtype)
@@ -162,14 +189,19 @@ class FrameStore:
         rows = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
         if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= n):
             raise IndexError(f"{self.root}: rows outside [0, {n}) of {key}")
-        out = torch.empty((rows.numel(), *e["shape"][1:]), dtype=getattr(torch, e["dtype"]))
-        signed = _SIGNED.get(out.dtype, out.dtype)  # torch has no index_put for uint16: copy the same bytes
+        dtype = getattr(torch, e["dtype"])
+        signed = _SIGNED.get(dtype, dtype)  # torch has no cat / index kernels for uint16: move the same bytes
         chunk = e["chunk"]
         cids = rows // chunk
-        for c in torch.unique(cids).tolist():
-            sel = (cids == c).nonzero().flatten()
-            out.view(signed)[sel] = self._chunk(key, c).view(signed)[rows[sel] - c * chunk]
-        return out
+        uniq = torch.unique(cids)  # sorted: one inflate per touched chunk, then one gather
+        parts = [self._chunk(key, c).view(signed) for c in uniq.tolist()]
+        if not parts:
+            return torch.empty((0, *e["shape"][1:]), dtype=dtype)
+        sizes = torch.tensor([p.shape[0] for p in parts])
+        starts = torch.cumsum(sizes, 0) - sizes
+        idx = starts[torch.searchsorted(uniq, cids)] + (rows - cids * chunk)
+        blocks = parts[0] if len(parts) == 1 else torch.cat(parts)
+        return blocks.index_select(0, idx).view(dtype)
 
     def close(self) -> None:
         for fd in self._fd.values():

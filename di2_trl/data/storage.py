@@ -32,7 +32,7 @@ from di2_trl.data.frames import (
     DEFAULT_CHUNK,
     FRAMES_DIR,
     LAYOUTS,
-    ZLIB_LEVEL,
+    LEVELS,
     FrameStore,
     FrameWriter,
     is_frame_key,
@@ -137,7 +137,8 @@ def write_dataset(
     """Write ``(steps [L], final [1], info)`` episodes as one dataset. ``info["task_index"]`` is
     authoritative for the task column; episodes are renumbered in order. Stale ``data``/``final``
     left by an interrupted run are rebuilt; a directory holding a manifest is never overwritten.
-    ``layout="zlib"`` stores the image columns compressed (:mod:`di2_trl.data.frames`), losslessly."""
+    ``layout="zstd"`` or ``"zlib"`` stores the image columns compressed (:mod:`di2_trl.data.frames`),
+    losslessly."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     root = Path(root)
@@ -156,7 +157,7 @@ def write_dataset(
     n = sum(s.shape[0] for s, _, _ in episodes)
     for sub in (mf.DATA_DIR, mf.FINAL_DIR, FRAMES_DIR):
         shutil.rmtree(root / sub, ignore_errors=True)
-    frame_keys = [k for k in ref_steps.keys(True, True) if is_frame_key(k)] if layout == "zlib" else []
+    frame_keys = [k for k in ref_steps.keys(True, True) if is_frame_key(k)] if layout != "raw" else []
     table = []
     with atomic_dir(root / mf.DATA_DIR) as tmp:
         data = memmap_like_allocated(ref_steps[0].exclude(*frame_keys).expand(n), tmp)
@@ -178,7 +179,7 @@ def write_dataset(
     if frame_keys:
         with atomic_dir(root / FRAMES_DIR) as tmp:
             for k in frame_keys:
-                w = FrameWriter(tmp, k, chunk)
+                w = FrameWriter(tmp, k, chunk, codec=layout)
                 for s, _, _ in episodes:
                     w.append(s.get(k))
                 frames[f"{FRAMES_DIR}:{mf.key_name(k)}"] = w.close()
@@ -194,7 +195,7 @@ def write_dataset(
         "depth": {"dtype": "uint16", "units": "mm", "scale_m": 0.001, "missing_value": 0},
         "image_orientation": mf.IMAGE_ORIENTATION,
         "layout": "TED: root = step t; next = step t+1 flags (observations stored once; see final/)",
-        **({"image_storage": {"codec": "zlib", "level": ZLIB_LEVEL, "chunk": chunk}} if frame_keys else {}),
+        **({"image_storage": {"codec": layout, "level": LEVELS[layout], "chunk": chunk}} if frame_keys else {}),
         "tasks": tasks,
         "num_steps": n,
         "num_episodes": len(episodes),
@@ -248,7 +249,7 @@ class Dataset:
 
     @property
     def layout(self) -> str:
-        return "zlib" if self.frames is not None else "raw"
+        return self.manifest.get("image_storage", {}).get("codec", "raw") if self.frames is not None else "raw"
 
     def rows(self, index: slice | torch.Tensor, keys_: Sequence[Any] | None = None) -> TensorDict:
         """Steps ``index`` (a slice or integer rows) as a TensorDict, images included (decoded from
@@ -442,7 +443,8 @@ def describe(man: dict[str, Any]) -> str:
         f"steps       {man['num_steps']} in {len(eps)} episodes",
         "cameras     " + ", ".join(f"{c} {v.get('height')}x{v.get('width')}" for c, v in man["cameras"].items()),
         f"depth       {man['depth']['dtype']} {man['depth']['units']} (0 = missing)",
-        "images      " + (f"zlib chunks of {man['image_storage']['chunk']} frames (lossless)" if "image_storage" in man
+        "images      " + (f"{man['image_storage']['codec']} chunks of {man['image_storage']['chunk']} frames (lossless)"
+                          if "image_storage" in man
                           else "raw memory maps"),
         f"seed        {man.get('seed')}",
     ]
