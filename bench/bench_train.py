@@ -17,23 +17,38 @@ from pathlib import Path
 import torch
 
 from di2_trl.config import load_yaml
-from di2_trl.train.trainer import total_loss
-from recipes.common import CONFIG_DIR, RunConfig, prepare_stage, run_stage
+from di2_trl.objectives import make_loss
+from di2_trl.train.distributed import DistInfo
+from di2_trl.train.loop import total_loss
+from recipes.common import (
+    CONFIG_DIR,
+    RunConfig,
+    StageLoss,
+    action_loss_kw,
+    run_stage,
+    set_trainable,
+    stage_data,
+    stage_model,
+)
 
 STAGES = [("pretrain", "rgb"), ("warmup", "di2"), ("align", "di2"), ("codebook", "di2"), ("finetune", "di2"),
           ("baseline", "rgb"), ("baseline", "cmkd")]
 
 
 def time_stage(cfg: RunConfig, steps: int) -> dict[str, float]:
-    st = prepare_stage(cfg)
-    opt = torch.optim.AdamW(st.params, lr=1e-4)
-    st.loss.train()
+    chains = stage_model(cfg).chains  # the recipe's first steps: model, data, trainable set, loss
+    data = stage_data(cfg, chains, DistInfo())
+    params = set_trainable(chains, cfg.stage)
+    kw = {} if cfg.stage in ("align", "codebook") else action_loss_kw(cfg)
+    loss_module = StageLoss(make_loss(cfg.variant, cfg.stage, chains, **kw), chains, cfg.stage)
+    opt = torch.optim.AdamW(params + loss_module.own_parameters(), lr=1e-4)
+    loss_module.train()
     wait = busy = 0.0
     for i in range(steps + 1):  # the first step warms up allocators: not counted
         t0 = time.perf_counter()
-        batch = st.data.train.sample()
+        batch = data.train.sample()
         t1 = time.perf_counter()
-        loss = total_loss(st.loss(batch))
+        loss = total_loss(loss_module(batch))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

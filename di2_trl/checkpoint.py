@@ -118,7 +118,9 @@ def save_checkpoint(path: str | Path, chains: PolicyChains, *, extra: dict[str, 
     atomic_write_json(path / HEADER, {
         "format_version": FORMAT_VERSION,
         "variant": chains.variant,
-        "from_cache": chains.from_cache,
+        # the chains always hold their ViT, so a checkpoint runs on images (the chains it is loaded into start
+        # from cached features only when load_checkpoint is asked to); checkpoints written before could lack it
+        "from_cache": False,
         "config": chains.cfg.to_dict(),
         "tensors": {k: [list(v.shape), str(v.dtype).removeprefix("torch.")] for k, v in state.items()},
         "weights_sha256": sums["sha256"],

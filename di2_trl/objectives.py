@@ -35,7 +35,7 @@ from torchrl.objectives import LossModule
 from di2_trl import keys
 from di2_trl.modules.contracts import batch_scalar
 from di2_trl.modules.fusion import ModalityDropout  # noqa: F401 - re-exported: the Data Aug / MM Prompt dropout
-from di2_trl.train.trainer import total_loss  # noqa: F401 - one definition, re-exported
+from di2_trl.train.loop import total_loss  # noqa: F401 - one definition, re-exported
 
 NETWORK = "network"  # the attribute (and state_dict prefix) of the network a loss owns
 

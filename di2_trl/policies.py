@@ -19,6 +19,7 @@ import importlib
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
+import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
@@ -87,6 +88,21 @@ VARIANTS: dict[str, VariantSpec] = {
     "di2_mlp": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
                            deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"}),
 }
+
+# the one list of the training stages and of the variants each trains (recipes, CLI and configs import these)
+STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
+DI2_STAGES: tuple[str, ...] = ("warmup", "align", "codebook", "finetune")  # the stages of a DI² variant
+DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp", "di2_no_dac", "di2_gt")
+BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
+# the depth tokens a stage's training chain fuses when not the variant's own: warm-up trains the fusion on
+# RGB + *real, unquantised* depth tokens (METHOD.md stage 1), before the DCM and the codebook are trained
+STAGE_TRAIN_DEPTH: dict[str, DepthSource] = {"warmup": "real"}
+
+
+def stage_train_depth(stage: str, variant: str) -> DepthSource:
+    """The depth tokens the training chain of ``variant`` fuses at ``stage`` (None: the variant's default)."""
+    return STAGE_TRAIN_DEPTH.get(stage) if VARIANTS[variant].depth_branch and not VARIANTS[variant].teacher else None
+
 
 # --- component registry ------------------------------------------------------------------------
 Factory = Callable[..., nn.Module]  # factory(cfg: ModelConfig, **args from the components mapping form)
@@ -262,8 +278,11 @@ class PolicyChains:
 
 
 def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool = False, *,
-                 trust_code: bool = False) -> PolicyChains:
+                 train_depth: DepthSource = None, trust_code: bool = False) -> PolicyChains:
     """Build the training / deployment chains of ``variant`` (see :data:`VARIANTS`).
+
+    ``train_depth``: the depth tokens the training chain fuses instead of the variant's (a stage's own
+    source, :func:`stage_train_depth`: warm-up fuses real depth); the chain then computes only those.
 
     ``cfg.components`` given as import paths (``pkg.mod:Obj``) are imported only with ``trust_code=True``;
     otherwise :class:`UntrustedCodeError` lists them all before anything is imported or built."""
@@ -275,16 +294,21 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
     if spec.completion and component_choice("dcm", cfg, spec)[0] == "mlp" and cfg.dcm.input == "vit":
         raise ValueError("components.dcm = 'mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
     mods: dict[str, nn.Module] = {}
-    if not from_cache:
-        mods["vit"] = build_component("vit", cfg, spec, trust_code=trust_code)
+    # the ViT is always a module of the chains (and of every checkpoint); from_cache only decides that the
+    # chains start from its cached features instead of running it
+    mods["vit"] = build_component("vit", cfg, spec, trust_code=trust_code)
     mods["text"] = build_component("text", cfg, spec, trust_code=trust_code)
     mods["proj_rgb"] = build_component("proj_rgb", cfg, spec, trust_code=trust_code)
     if spec.depth_branch:
         mods["proj_depth"] = build_component("proj_depth", cfg, spec, trust_code=trust_code)
-    if spec.completion:
-        mods["dcm"] = build_component("dcm", cfg, spec, trust_code=trust_code)
-    if spec.codebook:
-        mods["codebook"] = build_component("codebook", cfg, spec, trust_code=trust_code)
+    # the DCM and the codebook draw their initialisation from a copy of the generator: having them does not
+    # shift the initialisation of the modules built after them (a DI² chain's fresh fusion slots start as an
+    # RGB-D chain's would, and the DCM starts the same whether built at warm-up or later)
+    with torch.random.fork_rng(devices=[]):
+        if spec.completion:
+            mods["dcm"] = build_component("dcm", cfg, spec, trust_code=trust_code)
+        if spec.codebook:
+            mods["codebook"] = build_component("codebook", cfg, spec, trust_code=trust_code)
     mods["visual"] = VisualTokens(_slots(cfg, spec), cfg.width, prompts=spec.prompts)
     mods["fusion"] = build_component("fusion", cfg, spec, trust_code=trust_code)
     mods["head"] = build_component("head", cfg, spec, trust_code=trust_code)
@@ -292,13 +316,17 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
         raise TypeError(f"components.head built a TensorDictModule ({type(mods['head']).__name__}); the head slot "
                         "takes a core module (HeadSlot: forward(x, mask) -> (pose, logit), in_dim, optional last())")
     modules = nn.ModuleDict(mods)
-    if spec.codebook and spec.completion:
-        train_depth: DepthSource = "q_pred" if cfg.di2_train_depth == "pred" else "q_real"
+    if train_depth is not None:  # a stage's own depth source (warm-up: real depth): computes only what it fuses
+        extras = False
+    elif spec.codebook and spec.completion:
+        train_depth = "q_pred" if cfg.di2_train_depth == "pred" else "q_real"
+        extras = True
     elif spec.completion:
         train_depth = "pred" if cfg.di2_train_depth == "pred" else "real"
+        extras = True
     else:
-        train_depth = spec.train_depth
-    train = _chain(modules, cfg, spec, from_cache, train_depth, training=True, modality=RGBD)
+        train_depth, extras = spec.train_depth, True
+    train = _chain(modules, cfg, spec, from_cache, train_depth, training=True, modality=RGBD, extras=extras)
     deploy = _chain(modules, cfg, spec, from_cache, spec.deploy_depth, training=False, modality=RGB_ONLY)
     rgbd = None
     if spec.rgbd_deploy_depth is not None:
@@ -319,16 +347,18 @@ def _depth_key(source: DepthSource, cam: str) -> tuple:
 
 
 def _chain(modules: nn.ModuleDict, cfg: ModelConfig, spec: VariantSpec, from_cache: bool,
-           fuse_depth: DepthSource, *, training: bool, modality: int) -> TensorDictSequential:
+           fuse_depth: DepthSource, *, training: bool, modality: int, extras: bool = True) -> TensorDictSequential:
     cams = list(cfg.cameras)
-    # which depth tokens this chain computes
-    need_real = training and spec.depth_branch or fuse_depth in ("real", "q_real")
-    need_pred = spec.completion and (training or fuse_depth in ("pred", "q_pred"))
+    # which depth tokens this chain computes; a training chain with ``extras`` also computes those its
+    # stages' losses read (real depth tokens for distillation, the DCM's for align, the codebook's)
+    extra = training and extras
+    need_real = extra and spec.depth_branch or fuse_depth in ("real", "q_real")
+    need_pred = spec.completion and (extra or fuse_depth in ("pred", "q_pred"))
     q_source = None
     if spec.codebook:
         if fuse_depth in ("q_real", "q_pred"):
             q_source = "real" if fuse_depth == "q_real" else "pred"
-        elif training:
+        elif extra:
             q_source = "real"
     need_real = need_real or q_source == "real"
     need_pred = need_pred or q_source == "pred"
@@ -404,7 +434,6 @@ def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
 
 
 # --- per-stage trainable parameters ---------------------------------------------------------------
-STAGES = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 _LM_SIDE = {"text", "visual", "fusion", "head"}
 
 
@@ -462,7 +491,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "STAGES", "REGISTRY", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
+    "VARIANTS", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "STAGE_TRAIN_DEPTH", "REGISTRY",
+    "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "count_parameters", "head_in_dim",
 ]

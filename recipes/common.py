@@ -1,13 +1,17 @@
-"""What every recipe shares: the run config, the stage's model, loss and trainer, and the checkpoint
-format of a run. Data lives in ``recipes/data.py``, weight initialisation in ``recipes/weights.py``.
+"""What every stage recipe is made of: the run config, the stage's model with its weights, data, loss
+wrapper, run directory and checkpoints. Data lives in ``recipes/data.py``, weight initialisation in
+``recipes/weights.py``; the loop's helpers (optimiser, validation, logging, step checkpoints, resume) in
+:mod:`di2_trl.train.loop`.
 
-A recipe is ``main(cfg, resume) -> Path``: it calls :func:`run_stage` with its stage; this module
-does the rest so the recipe files stay short and readable.
+A recipe is ``main(cfg, resume, overwrite, *, trust_code) -> Path`` in ``recipes/<stage>.py`` and shows its
+stage top to bottom: config → data → model and weights → trainable set → loss → optimiser → the loop →
+save. :func:`run_stage` runs the recipe of ``cfg.stage``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import warnings
 from pathlib import Path
 from typing import Any, Literal
@@ -21,10 +25,23 @@ from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.modules.config import ModelConfig
-from di2_trl.policies import VARIANTS, PolicyChains, build_component, build_policy, set_trainable, stage_modules
-from di2_trl.train import TrainConfig, Trainer
-from di2_trl.train.distributed import DistInfo, barrier, init_distributed
-from di2_trl.train.rundir import own_run_dir
+from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
+    BASELINE_VARIANTS,
+    DI2_STAGES,
+    DI2_VARIANTS,
+    STAGES,
+    VARIANTS,
+    PolicyChains,
+    build_policy,
+    set_trainable,
+    stage_modules,
+    stage_train_depth,
+)
+from di2_trl.train import TrainConfig
+from di2_trl.train.distributed import DistInfo, barrier, init_distributed  # noqa: F401 - re-exported
+from di2_trl.train.logging import make_logger
+from di2_trl.train.loop import RunState
+from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
 
 # re-exported: the pieces a recipe is made of
 from recipes.data import (  # noqa: F401
@@ -44,14 +61,12 @@ from recipes.weights import (  # noqa: F401
     SHIPPED_DIR,
     check_init_code,
     effective_model_config,
-    full_chains,
     init_weights,
     read_state,
     resolve_checkpoint,
 )
 
 Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline"]
-STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 # legacy: step checkpoints written before the loss's own state (CRD's projections) moved into the
@@ -59,9 +74,6 @@ RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 LOSS_STATE = "loss_state.safetensors"
 LOSS_STATE_JSON = "loss_state.json"  # its checksums, verified on resume
 LOSS_STATE_FORMAT = "di2-loss-state/1"
-
-DI2_VARIANTS = ("di2", "di2_mlp", "di2_no_dac", "di2_gt")
-BASELINE_VARIANTS = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
 
 
 @dataclasses.dataclass
@@ -98,7 +110,7 @@ class RunConfig(Config):
         super().__post_init__()
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' is not one of {sorted(VARIANTS)}")
-        if self.stage in ("warmup", "align", "codebook", "finetune") and self.variant not in DI2_VARIANTS:
+        if self.stage in DI2_STAGES and self.variant not in DI2_VARIANTS:
             raise ValueError(f"stage '{self.stage}' is a DI² stage: variant must be one of {list(DI2_VARIANTS)}, "
                              f"got '{self.variant}' (baselines use stage 'baseline')")
         if self.stage == "baseline" and self.variant not in BASELINE_VARIANTS:
@@ -130,11 +142,51 @@ def default_config_path(stage: str) -> Path:
 
 
 # ------------------------------------------------------------------------------------------ model
-def chains_variant(cfg: RunConfig) -> str:
-    """The variant whose training chain a stage runs. Warm-up trains on RGB + *real* depth tokens
-    (METHOD.md), which is the rgbd chain over the same modules (the di2 chain quantises the depth
-    tokens with a codebook that is not trained yet)."""
-    return "rgbd" if cfg.stage == "warmup" else cfg.variant
+@dataclasses.dataclass
+class StageModel:
+    """The stage's chains (the frozen ViT among their modules) and where their weights came from."""
+
+    chains: PolicyChains
+    init_from: Path | None  # the checkpoint the weights came from (None: fresh, pre-training)
+    init_modules: list[str]  # the modules loaded from it; the others start fresh
+
+
+def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
+    """Build the stage's chains of ``cfg.variant`` and load ``init_from`` (and ``teacher_from``'s depth branch).
+
+    The model config is the init checkpoint's + ``model_overrides`` (``cfg.model`` without one). Import paths
+    among the components that come from the ``init_from`` checkpoint are imported only with ``trust_code``;
+    those of the run's own ``model`` / ``model_overrides`` always are. The training chain fuses the stage's
+    depth source (:func:`di2_trl.policies.stage_train_depth`: warm-up, real depth) and starts from the cached
+    ViT features with ``use_cache``; the ViT is a module of the chains either way."""
+    if cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    model_cfg = effective_model_config(cfg)
+    check_init_code(cfg, model_cfg, trust_code)
+    check_config(cfg, model_cfg)
+    init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
+    torch.manual_seed(cfg.train.seed)  # fresh modules start the same on every rank and every run
+    # every import path left is the user's own (the run config) or was allowed by check_init_code
+    chains = build_policy(cfg.variant, model_cfg, from_cache=cfg.use_cache,
+                          train_depth=stage_train_depth(cfg.stage, cfg.variant), trust_code=True)
+    loaded = init_weights(chains, init) if init is not None else []
+    if cfg.teacher_from:
+        init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), only={"proj_depth"})
+    return StageModel(chains, init, loaded)
+
+
+def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
+    """The run's dataset as training / held-out window buffers; with ``use_cache`` they read the frozen-ViT
+    features (the dataset's cache for this ViT, built by rank 0 on first use; RGB only for pre-training)."""
+    ds = open_run_dataset(cfg, dist)
+    features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size,
+                              depth=cfg.stage != "pretrain") if cfg.use_cache else None)
+    return make_data(cfg, ds, features, dist)
+
+
+def action_loss_kw(cfg: RunConfig) -> dict[str, Any]:
+    """The action loss's settings (``cfg.loss``), for ActionLoss / CMKDLoss / CRDLoss."""
+    return {"pose_loss": cfg.loss.pose_loss, "gripper_weight": cfg.loss.gripper_weight}
 
 
 class StageLoss(nn.Module):
@@ -169,19 +221,6 @@ class StageLoss(nn.Module):
         return self.loss(td)
 
 
-def make_stage_loss(cfg: RunConfig, chains: PolicyChains) -> StageLoss:
-    from di2_trl.objectives import make_loss
-
-    kw: dict[str, Any] = {}
-    if cfg.stage not in ("align", "codebook"):
-        kw = {"pose_loss": cfg.loss.pose_loss, "gripper_weight": cfg.loss.gripper_weight}
-        if chains.variant == "cmkd":
-            kw["weight"] = cfg.loss.kd_weight
-        if chains.variant == "crd":
-            kw |= {"weight": cfg.loss.crd_weight, "temperature": cfg.loss.crd_temperature}
-    return StageLoss(make_loss(chains.variant, cfg.stage, chains, **kw), chains, cfg.stage)
-
-
 def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
     if cfg.window.window != model_cfg.head.window:
         raise ConfigError(f"window.window = {cfg.window.window} but the policy's history is "
@@ -214,70 +253,75 @@ def check_resume_config(cfg: RunConfig, out: Path, resume: bool) -> None:
                           + "\n(use another out_dir, or drop --resume to start over)")
 
 
-@dataclasses.dataclass
-class StageSetup:
-    """Everything a stage trains with (also what bench/bench_train.py times)."""
-
-    chains: PolicyChains
-    vit: nn.Module
-    data: RunData
-    loss: StageLoss
-    params: list[nn.Parameter]
-    loss_params: list[nn.Parameter]
-    extra: dict[str, Any]
-    saved: PolicyChains
-
-
-def prepare_stage(cfg: RunConfig, dist: DistInfo | None = None, *, trust_code: bool = False) -> StageSetup:
-    """Build the stage's model (initialised from ``init_from``), data and loss.
-
-    Import paths among the model's components that come from the ``init_from`` checkpoint are imported
-    only with ``trust_code=True``; those of the run's own ``model`` / ``model_overrides`` always are."""
-    dist = dist or DistInfo()
-    if cfg.train.num_threads:
-        torch.set_num_threads(cfg.train.num_threads)
-    model_cfg = effective_model_config(cfg)
-    check_init_code(cfg, model_cfg, trust_code)
-    check_config(cfg, model_cfg)
-    variant = chains_variant(cfg)
-    init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
-
-    torch.manual_seed(cfg.train.seed)  # fresh modules start the same on every rank and every run
-    # every import path left is the user's own (the run config) or was allowed by check_init_code
-    vit = build_component("vit", model_cfg, VARIANTS[variant], trust_code=True)  # the ViT slot: fills the cache
-    chains = build_policy(variant, model_cfg, from_cache=cfg.use_cache, trust_code=True)
-    if not cfg.use_cache:
-        vit = chains.modules["vit"]
-    loaded = init_weights(chains, init, vit) if init is not None else []
-    if cfg.teacher_from:
-        init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), None, only={"proj_depth"})
-
-    ds = open_run_dataset(cfg, dist)
-    features = (feature_cache(ds, model_cfg, vit, dist, cfg.cache_batch_size, depth=cfg.stage != "pretrain")
-                if cfg.use_cache else None)
-    data = make_data(cfg, ds, features, dist)
-
-    chains.train.train()
-    params = set_trainable(chains, cfg.stage)
-    loss = make_stage_loss(cfg, chains)
-    loss_params = loss.own_parameters()  # CRD's projections (the loss owns the chain too: not those)
-    params += loss_params
-
-    extra = {
+def checkpoint_extra(cfg: RunConfig, model: StageModel, data: RunData) -> dict[str, Any]:
+    """What a checkpoint of this run records beside the weights (``checkpoint.json`` ``extra``)."""
+    ds = data.dataset
+    return {
         "stage": cfg.stage,
         "variant": cfg.variant,
         "env": data.env,
         "tasks": list(ds.task_names),
         "instructions": list(ds.instructions),
         "datasets": [str(Path(d)) for d in cfg.datasets],
-        "init_from": str(init) if init is not None else "",
-        "init_modules": loaded,
-        "trained_modules": sorted(stage_modules(chains, cfg.stage)),
+        "init_from": str(model.init_from) if model.init_from is not None else "",
+        "init_modules": model.init_modules,
+        "trained_modules": sorted(stage_modules(model.chains, cfg.stage)),
         "image_size": image_size(ds),
         "split": data.split,
         "run_config": cfg.to_dict(),
     }
-    return StageSetup(chains, vit, data, loss, params, loss_params, extra, full_chains(chains, vit))
+
+
+def stage_run_state(cfg: RunConfig, model: StageModel, data: RunData, loss: StageLoss,
+                    optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+                    dist: DistInfo, resume: bool) -> RunState:
+    """What the stage's step checkpoints hold (:func:`di2_trl.train.loop.save_step_checkpoint`): the chains'
+    weights + ``run.yaml``, and — in the verified train state — the sampler of every rank and the loss's own
+    parameters (CRD's projections). Rank 0 checks a resumed run's config and writes ``run.yaml``."""
+    out, chains, extra = Path(cfg.out_dir), model.chains, checkpoint_extra(cfg, model, data)
+
+    def save_model(d: Path) -> None:
+        save_checkpoint(d, chains, extra=extra)
+        save_yaml(cfg, d / RUN_YAML)
+
+    def load_model(d: Path) -> None:
+        chains.modules.load_state_dict(read_state(d))  # verified against the checkpoint's header
+
+    own = bool(loss.own_parameters())
+    if dist.is_main:
+        check_resume_config(cfg, out, resume)
+        out.mkdir(parents=True, exist_ok=True)
+        save_yaml(cfg, out / RUN_YAML)
+    return RunState(out, optimizer, scheduler, save_model, load_model, dist, cfg.train.keep_checkpoints,
+                    sampler_state=lambda: sampler_state(data.train),
+                    load_sampler_state=lambda s: load_sampler_state(data.train, s),
+                    loss_state=loss.own_state_dict if own else None,
+                    load_loss_state=(lambda d, s: restore_loss_state(loss, d, s)) if own else None)
+
+
+def run_name(cfg: RunConfig) -> str:
+    return f"{cfg.stage}-{cfg.variant}"
+
+
+def stage_logger(cfg: RunConfig, dist: DistInfo) -> Any:
+    """The run's TorchRL logger (``<out_dir>/logs/<stage>-<variant>/``), on rank 0 only."""
+    return make_logger(cfg.train.logger, Path(cfg.out_dir) / "logs", run_name(cfg)) if dist.is_main else None
+
+
+def save_final(cfg: RunConfig, model: StageModel, data: RunData, summary: dict[str, Any], step: int,
+               dist: DistInfo) -> Path:
+    """``<out_dir>/model``: the run's final checkpoint (what the next stage starts from), its ``extra``
+    with the run's summary and step count."""
+    final = Path(cfg.out_dir) / MODEL_DIR
+    if dist.is_main:
+        if final.exists():
+            shutil.rmtree(final)
+        with atomic_dir(final) as tmp:
+            save_checkpoint(tmp, model.chains, extra={**checkpoint_extra(cfg, model, data), "summary": summary,
+                                                      "steps": step})
+            save_yaml(cfg, tmp / RUN_YAML)
+    barrier(dist)
+    return final
 
 
 def save_loss_state(d: Path, loss: nn.Module) -> None:
@@ -315,56 +359,11 @@ def restore_loss_state(loss: StageLoss, d: Path, state: dict[str, torch.Tensor] 
 
 
 def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
-    """Train one stage; returns ``<out_dir>/model``, the final checkpoint (also under checkpoints/).
-    An ``out_dir`` holding a run needs ``resume`` (continue it) or ``overwrite`` (replace it);
-    ``trust_code``: see :func:`prepare_stage`."""
-    dist = init_distributed()
-    with own_run_dir(cfg.out_dir, resume=resume, overwrite=overwrite, is_main=dist.is_main):
-        return _run_stage(cfg, resume, dist, trust_code)
+    """Run the recipe of ``cfg.stage`` (``recipes/<stage>.py``'s ``main``); returns ``<out_dir>/model``."""
+    import importlib
 
-
-def _run_stage(cfg: RunConfig, resume: bool, dist: DistInfo, trust_code: bool) -> Path:
-    out = Path(cfg.out_dir)
-    st = prepare_stage(cfg, dist, trust_code=trust_code)
-    chains, data, loss, params, loss_params, extra, saved = (st.chains, st.data, st.loss, st.params,
-                                                             st.loss_params, st.extra, st.saved)
-
-    def save_model(d: Path) -> None:
-        save_checkpoint(d, saved, extra=extra)  # the policy's modules only, under the same names as ever
-        save_yaml(cfg, d / RUN_YAML)
-
-    def load_model(d: Path) -> None:
-        state = read_state(d)  # verified against the checkpoint's header
-        chains.modules.load_state_dict({k: v for k, v in state.items() if not k.startswith("vit.")}, strict=False)
-
-    trainer = Trainer(
-        loss, params, data.train.sample, cfg.train, out, save_model=save_model, load_model=load_model,
-        val_batches=lambda: val_batches(data, cfg.train.val_batches), dist_info=dist,
-        name=f"{cfg.stage}-{cfg.variant}",
-        sampler_state=lambda: sampler_state(data.train),
-        load_sampler_state=lambda s: load_sampler_state(data.train, s),
-        # the loss's own parameters (CRD's projections) travel in the trainer's resume state
-        loss_state=loss.own_state_dict if loss_params else None,
-        load_loss_state=(lambda d, s: restore_loss_state(loss, d, s)) if loss_params else None,
-    )
-    if dist.is_main:
-        check_resume_config(cfg, out, resume)
-        out.mkdir(parents=True, exist_ok=True)
-        save_yaml(cfg, out / RUN_YAML)
-    summary = trainer.fit(resume=resume)
-    final = out / MODEL_DIR
-    if dist.is_main:
-        extra["summary"] = summary
-        extra["steps"] = trainer.step
-        if final.exists():
-            import shutil
-
-            shutil.rmtree(final)
-        with atomic_dir(final) as tmp:
-            save_checkpoint(tmp, saved, extra=extra)
-            save_yaml(cfg, tmp / RUN_YAML)
-    barrier(dist)
-    return final
+    recipe = importlib.import_module(f"recipes.{cfg.stage}")
+    return recipe.main(cfg, resume=resume, overwrite=overwrite, trust_code=trust_code)
 
 
 def cli(stage: str, argv: list[str] | None = None) -> Path:

@@ -14,9 +14,9 @@ from pathlib import Path
 from di2_trl.config import Config
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import read_json
-from di2_trl.policies import VARIANTS
+from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
 from di2_trl.train import OptimConfig, TrainConfig
-from recipes.common import BASELINE_VARIANTS, DI2_VARIANTS, MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
+from recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
 
 
 def _train(steps: int, lr: float = 1e-4, name: str = "adamw") -> TrainConfig:
@@ -88,7 +88,7 @@ def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig
 def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,
          trust_code: bool = False) -> dict[str, Path]:
     """Returns {stage or baseline name: final checkpoint dir}. ``trust_code``: import the components that
-    ``init_from``'s config names by import path (see :func:`recipes.common.prepare_stage`)."""
+    ``init_from``'s config names by import path (see :func:`recipes.common.stage_model`)."""
     root = Path(p.out_dir)
     results: dict[str, Path] = {}
     init = p.init_from

@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 from di2_trl.config import Config
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+from di2_trl.policies import BASELINE_VARIANTS
 
 # one task per suite for `small`: chosen so that every skill family appears (pick-place into a
 # container, relational pick-place, the drawer, a two-stage task)
@@ -37,7 +38,7 @@ SMALL_TASKS = (
     "goal/red_cube_in_bowl",
     "long/open_drawer_push_can",
 )
-BASELINES = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
+BASELINES = BASELINE_VARIANTS  # the one list: di2_trl.policies
 ABLATIONS = ("di2_mlp", "di2_no_dac")
 DEPTH_INPUT = ("rgbd", "data_aug", "mm_prompt")  # + DI² with real depth (Ours*)
 OURS_STAR = "Ours* (DI² with real depth)"

@@ -1,16 +1,13 @@
 """Where a stage's weights come from: resolving ``init_from`` (the shipped policy, a checkpoint or a
-run directory), the model config it implies, copying matching modules into a new variant, and the
-chains as saved (with the frozen ViT)."""
+run directory), the model config it implies and copying a checkpoint's modules into the stage's chains."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 import yaml
-from torch import nn
 
 import di2_trl
 from di2_trl.checkpoint import HEADER, checkpoint_dir, read_header, read_weights
@@ -25,6 +22,8 @@ ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
 SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
 SHIPPED_DIR = ASSETS / "pretrained_rgb"
 MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
+RGB_SLOTS = "visual.slot_embed"  # the fusion's slot embeddings: rgb/<cam>... (then depth/<cam>... with depth)
+PROMPTS = "visual.prompts"  # MM Prompt's missing-modality prompts (no other variant has them)
 
 
 def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
@@ -89,46 +88,36 @@ def check_init_code(cfg: RunConfig, model: ModelConfig, trust_code: bool) -> Non
         raise UntrustedCodeError(inherited, f"init_from = '{cfg.init_from}' ({source})")
 
 
-def init_weights(chains: PolicyChains, ckpt: Path, vit: nn.Module | None, *, only: set[str] | None = None) -> list[str]:
-    """Copy the checkpoint's weights into every module of ``chains`` it has (``only``: these modules).
-    A stage adds modules (a depth perceiver, the DCM, the codebook): those start fresh. A module present
-    in both must match exactly. Returns the names of the modules loaded."""
+def init_weights(chains: PolicyChains, ckpt: Path, *, only: set[str] | None = None) -> list[str]:
+    """Copy the checkpoint's weights (verified, :func:`read_state`) into every module of ``chains`` it has
+    (``only``: these modules); returns the names of the modules loaded.
+
+    A module present in both must match exactly; a module the checkpoint lacks starts fresh — that is how
+    a stage starts from the previous one (the DI² stages all build the same ``di2`` chains, so nothing is
+    converted) and a variant from the pre-trained RGB policy. The one rule across variants: an RGB policy's
+    ``visual.slot_embed`` (rows ``rgb/<cam>...``) initialises the RGB slots of a variant that also fuses depth
+    (rows ``rgb/<cam>...`` then ``depth/<cam>...``); the depth slots, and MM Prompt's ``visual.prompts``, keep
+    their fresh initialisation."""
     state = read_state(ckpt)
     own = chains.modules.state_dict()
     loaded: set[str] = set()
     take: dict[str, torch.Tensor] = {}
     for k, v in state.items():
         mod = k.split(".", 1)[0]
-        if mod == "vit" or (only is not None and mod not in only) or mod not in chains.modules:
+        if (only is not None and mod not in only) or mod not in chains.modules:
             continue
         if k not in own:
-            if k == "visual.prompts":  # an MM-Prompt checkpoint into a variant without prompts
-                continue
             raise ValueError(f"{ckpt}: tensor '{k}' has no counterpart in variant '{chains.variant}'")
-        if k == "visual.slot_embed" and v.shape[0] < own[k].shape[0] and v.shape[1:] == own[k].shape[1:]:
-            # an RGB policy into an RGB-D one: slots are ordered rgb/<cam>... then depth/<cam>..., so the
-            # checkpoint's rows are the RGB slots; the depth slots keep their fresh init
-            v = torch.cat([v, own[k][v.shape[0]:]])
+        if k == RGB_SLOTS and v.shape[0] < own[k].shape[0] and v.shape[1:] == own[k].shape[1:]:
+            v = torch.cat([v, own[k][v.shape[0]:]])  # an RGB policy's slots into an RGB-D variant's
         if own[k].shape != v.shape:
             raise ValueError(f"{ckpt}: '{k}' is {list(v.shape)} in the checkpoint, {list(own[k].shape)} in the model "
                              "(model config differs from the checkpoint's)")
         take[k] = v
         loaded.add(mod)
     for mod in loaded:
-        missing = [k for k in own if k.startswith(mod + ".") and k not in take and k != "visual.prompts"]
+        missing = [k for k in own if k.startswith(mod + ".") and k not in take and k != PROMPTS]
         if missing:
             raise ValueError(f"{ckpt}: module '{mod}' is incomplete in the checkpoint (missing {missing[:5]})")
     chains.modules.load_state_dict(take, strict=False)
-    if vit is not None:
-        vstate = {k.split(".", 1)[1]: v for k, v in state.items() if k.startswith("vit.")}
-        if vstate:
-            vit.load_state_dict(vstate)
     return sorted(loaded)
-
-
-def full_chains(chains: PolicyChains, vit: nn.Module) -> PolicyChains:
-    """The chains as saved: cache-fed training chains plus the frozen ViT, so a checkpoint runs on images."""
-    if "vit" in chains.modules:
-        return chains
-    mods = nn.ModuleDict({"vit": vit, **dict(chains.modules.items())})
-    return dataclasses.replace(chains, modules=mods, from_cache=False)

@@ -120,16 +120,16 @@ def test_resume_after_kill_continues_identically(data, pretrained, tmp_path, mon
     class Killed(Exception):
         pass
 
-    class KilledTrainer(common.Trainer):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
+    import recipes.baseline as recipe
 
-            def kill(step, _):
-                if step == 6:  # two steps past the checkpoint at step 4: lost work
-                    raise Killed
-            self.on_step = kill
+    log_scalars = recipe.log_scalars
 
-    monkeypatch.setattr(common, "Trainer", KilledTrainer)
+    def killed(logger, metrics, step):
+        log_scalars(logger, metrics, step)
+        if step == 6:  # two steps past the checkpoint at step 4: lost work
+            raise Killed
+
+    monkeypatch.setattr(recipe, "log_scalars", killed)
     with pytest.raises(Killed):
         run_stage(cfg(tmp_path / "cut"))
     monkeypatch.undo()

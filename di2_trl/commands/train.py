@@ -6,14 +6,19 @@ import argparse
 
 HELP = "train a stage (pretrain, warmup, align, codebook, finetune), a baseline, or the whole pipeline"
 
-DI2_STAGES = ("pretrain", "warmup", "align", "codebook", "finetune")
-BASELINES = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
-CHOICES = (*DI2_STAGES, "baseline", *BASELINES, "pipeline")
+
+
+def choices() -> tuple[str, ...]:
+    """The stages, the baseline names (each = stage 'baseline' with that variant) and 'pipeline'."""
+    from di2_trl.policies import BASELINE_VARIANTS, STAGES
+
+    return (*STAGES, *BASELINE_VARIANTS, "pipeline")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("stage", choices=CHOICES, metavar="STAGE",
-                   help=f"one of {', '.join(CHOICES)} (a baseline name = stage 'baseline' with that variant)")
+    stages = choices()
+    p.add_argument("stage", choices=stages, metavar="STAGE",
+                   help=f"one of {', '.join(stages)} (a baseline name = stage 'baseline' with that variant)")
     p.add_argument("--config", default=None, help="YAML config (default: the stage's recipes/configs/<stage>.yaml)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in out_dir")
@@ -72,9 +77,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name}: {path}")
         return 0
 
+    from di2_trl.policies import BASELINE_VARIANTS
     from recipes.common import load_run_config, run_stage
 
-    if args.stage in BASELINES:
+    if args.stage in BASELINE_VARIANTS:
         stage, over = "baseline", [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]
     else:
         stage, over = args.stage, list(args.overrides)

@@ -95,7 +95,7 @@ def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
 
 
 # ------------------------------------------------------------------------------- held-out episodes
-SPLIT_KEY = "split"  # checkpoint.json extra[SPLIT_KEY]: written by recipes.common.prepare_stage
+SPLIT_KEY = "split"  # checkpoint.json extra[SPLIT_KEY]: written by recipes.common.checkpoint_extra
 
 
 @dataclass(frozen=True)

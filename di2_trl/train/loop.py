@@ -1,0 +1,274 @@
+"""The plain pieces a training loop is written with (the recipes write their loop themselves, TorchRL
+sota-implementations / CleanRL style): optimiser and schedule, the loss total with its non-finite check,
+validation, logging, step checkpoints with exact resumption, the summary.
+
+A step checkpoint ``<out>/checkpoints/step_NNNNNNN/`` holds the model (``RunState.save_model``) and the
+verified training state (:mod:`di2_trl.train.state`): optimizer, scheduler, the RNG streams of every rank,
+each rank's data-sampler state and the loss's own parameters (``loss/*``); ``latest.json`` points to the
+newest; only the last ``keep`` are kept. Resuming restores all of it and truncates the CSV logs to the
+step, so no step is logged twice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.train.config import TrainConfig
+from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, broadcast_parameters, gather_objects
+from di2_trl.train.logging import truncate_csv_logs
+from di2_trl.train.state import load_train_state, rng_state, save_train_state
+
+CKPT_DIR = "checkpoints"
+LATEST = "latest.json"
+SUMMARY = "summary.json"
+
+
+# --- optimisation ----------------------------------------------------------------------------------
+def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
+    if not params:
+        raise ValueError("no trainable parameters: check the stage's trainable set")
+    o = cfg.optim
+    if o.name == "adamw":
+        return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay, betas=o.betas)
+    return torch.optim.Adam(params, lr=o.lr, weight_decay=0.0, betas=o.betas)
+
+
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    warm, total, kind = cfg.optim.warmup_steps, cfg.steps, cfg.optim.schedule
+
+    def factor(step: int) -> float:
+        if warm and step < warm:
+            return (step + 1) / warm
+        if kind == "cosine":
+            progress = (step - warm) / max(1, total - warm)
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+        return 1.0
+
+    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+@contextlib.contextmanager
+def deterministic_algorithms(on: bool) -> Iterator[None]:
+    """``torch.use_deterministic_algorithms`` for the duration, then the caller's setting again.
+
+    With more than one intra-op thread, CPU ``index_put_(accumulate=True)`` (the backward of
+    advanced indexing) adds floats atomically in thread order, so two runs of the same training
+    differed after the first step; the deterministic kernel is serial. ``warn_only``: an op with
+    no deterministic kernel (or cuBLAS without ``CUBLAS_WORKSPACE_CONFIG``) warns, never fails."""
+    prev = torch.are_deterministic_algorithms_enabled()
+    prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    if on:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
+
+
+def total_loss(out: TensorDictBase) -> torch.Tensor:
+    """The sum of the ``loss_*`` entries of a loss module's output."""
+    keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
+    if not keys:
+        raise KeyError(f"the loss module returned no 'loss_*' entry (keys: {sorted(map(str, out.keys()))})")
+    return sum(out[k] for k in keys)
+
+
+def finite_loss(out: TensorDictBase, name: str, step: int) -> torch.Tensor:
+    """:func:`total_loss`, refusing a non-finite value (``FloatingPointError`` naming the run and step)."""
+    loss = total_loss(out)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"{name}: non-finite loss {float(loss)} at step {step}")
+    return loss
+
+
+def scalars(out: TensorDictBase) -> dict[str, float]:
+    return {
+        k: float(v.detach().float().mean())
+        for k, v in out.items()
+        if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() >= 1 and v.is_floating_point()
+    }
+
+
+def clip_gradients(params: list[torch.nn.Parameter], max_norm: float) -> None:
+    """``clip_grad_norm_`` when ``max_norm > 0`` (0 turns clipping off)."""
+    if max_norm > 0:
+        torch.nn.utils.clip_grad_norm_(params, max_norm)
+
+
+def due(step: int, every: int, last: int) -> bool:
+    """Whether step ``step`` (1-based) is one of every ``every`` steps, or the last."""
+    return step % every == 0 or step == last
+
+
+# --- validation and logging ------------------------------------------------------------------------
+def validate(loss_module: torch.nn.Module, batches: Iterable[TensorDictBase], dist: DistInfo) -> dict[str, float]:
+    """The mean of each scalar of ``loss_module`` over ``batches`` (no gradients, eval mode), averaged over
+    ranks, as ``val/<name>`` (``val/loss``: the total)."""
+    loss_module.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    with torch.no_grad():
+        for batch in batches:
+            out = loss_module(batch)
+            for k, v in scalars(out).items():
+                sums[k] = sums.get(k, 0.0) + v
+            sums["loss"] = sums.get("loss", 0.0) + float(total_loss(out))
+            n += 1
+    loss_module.train()
+    return {f"val/{k}": all_reduce_mean(v / max(1, n), dist) for k, v in sums.items()}
+
+
+def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> None:
+    """Every entry of ``metrics`` at ``step`` (rank 0 holds the logger; ``None``: nothing is logged)."""
+    if logger is None:
+        return
+    for k, v in metrics.items():
+        logger.log_scalar(k, v, step=step)
+
+
+class StepMeter:
+    """The progress bar and the fraction of the loop's time spent waiting for data (``data_wait_frac``)."""
+
+    def __init__(self, name: str, steps: int, start: int, dist: DistInfo) -> None:
+        self.bar = tqdm(total=steps, initial=start, desc=name, disable=not dist.is_main, dynamic_ncols=True,
+                        leave=False)
+        self.wait = self.busy = 0.0
+        self._t = time.perf_counter()
+
+    def sample(self, draw: Callable[[], TensorDictBase]) -> TensorDictBase:
+        t0 = time.perf_counter()
+        batch = draw()
+        self._t = time.perf_counter()
+        self.wait += self._t - t0
+        return batch
+
+    def step(self, loss: float) -> None:
+        self.busy += time.perf_counter() - self._t
+        self.bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+        self.bar.update(1)
+
+    @property
+    def data_wait_frac(self) -> float:
+        return self.wait / max(1e-9, self.wait + self.busy)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+# --- step checkpoints and resumption ---------------------------------------------------------------
+@dataclass
+class RunState:
+    """What a step checkpoint saves beside the model, and how a resume gives it back.
+
+    ``save_model(dir)`` / ``load_model(dir)``: the model part (weights + config); ``sampler_state()`` /
+    ``load_sampler_state(state)``: this rank's data-sampler RNG and cursor (JSON-able); ``loss_state()`` /
+    ``load_loss_state(dir, tensors)``: the loss's own parameters (CRD's projections, not the model's),
+    ``None`` given back when the checkpoint has none."""
+
+    out_dir: Path
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    save_model: Callable[[Path], None]
+    load_model: Callable[[Path], None]
+    dist: DistInfo = DistInfo()
+    keep: int = 2
+    sampler_state: Callable[[], dict[str, Any]] | None = None
+    load_sampler_state: Callable[[dict[str, Any]], None] | None = None
+    loss_state: Callable[[], dict[str, torch.Tensor]] | None = None
+    load_loss_state: Callable[[Path, dict[str, torch.Tensor] | None], None] | None = None
+
+    @property
+    def ckpt_root(self) -> Path:
+        return Path(self.out_dir) / CKPT_DIR
+
+
+def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    """The step checkpoint ``<out_dir>/checkpoints/latest.json`` points to (None: no checkpoint yet)."""
+    pointer = Path(out_dir) / CKPT_DIR / LATEST
+    if not pointer.is_file():
+        return None
+    path = pointer.parent / read_json(pointer, "checkpoint pointer")["path"]
+    if not path.is_dir():
+        raise FileNotFoundError(f"{pointer} points to a missing checkpoint: {path}")
+    return path
+
+
+def save_step_checkpoint(run: RunState, step: int, history_len: int | None = None) -> Path:
+    """Write ``step_NNNNNNN`` atomically (all ranks call it: RNG and sampler states are gathered), point
+    ``latest.json`` to it and prune all but the newest ``run.keep``."""
+    rngs = gather_objects(rng_state(), run.dist)
+    samplers = gather_objects(run.sampler_state(), run.dist) if run.sampler_state is not None else None
+    final = run.ckpt_root / f"step_{step:07d}"
+    if run.dist.is_main:
+        if final.exists():  # re-saving the same step after a resume
+            shutil.rmtree(final)
+        with atomic_dir(final) as tmp:
+            run.save_model(tmp)
+            save_train_state(
+                tmp, step=step, optimizer=run.optimizer, scheduler=run.scheduler,
+                rng_per_rank=rngs,  # type: ignore[arg-type]
+                module_state=run.loss_state() if run.loss_state is not None else None,
+                extra={"world_size": run.dist.world_size, "history_len": step if history_len is None else history_len,
+                       **({"sampler": samplers} if samplers is not None else {})},
+            )
+        atomic_write_json(run.ckpt_root / LATEST, {"path": final.name, "step": step})
+        for old in sorted(run.ckpt_root.glob("step_*"))[: -run.keep]:
+            shutil.rmtree(old, ignore_errors=True)
+    barrier(run.dist)
+    return final
+
+
+def resume_state(run: RunState) -> int | None:
+    """Restore the latest step checkpoint (model, optimizer, scheduler, this rank's RNG and sampler, the
+    loss's own state) and truncate the CSV logs to its step; returns the step (None: no checkpoint)."""
+    path = latest_checkpoint(run.out_dir)
+    if path is None:
+        return None
+    run.load_model(path)
+    meta = load_train_state(path, optimizer=run.optimizer, scheduler=run.scheduler, rank=run.dist.rank)
+    saved_world = meta.get("extra", {}).get("world_size", 1)
+    if saved_world != run.dist.world_size:
+        raise ValueError(f"{path}: saved with {saved_world} processes, resumed with {run.dist.world_size}")
+    step = int(meta["step"])
+    if run.load_loss_state is not None:
+        run.load_loss_state(path, meta.get("module_state") or None)
+    if run.load_sampler_state is not None:
+        saved = meta.get("extra", {}).get("sampler")
+        if saved is None:
+            raise ValueError(f"{path}: no sampler state in the checkpoint; cannot resume the data stream exactly")
+        run.load_sampler_state(saved[run.dist.rank])
+    if run.dist.is_main:
+        truncate_csv_logs(Path(run.out_dir) / "logs", step)
+    return step
+
+
+def start_state(run: RunState, params: list[torch.nn.Parameter], seed: int, resume: bool) -> int:
+    """The step a loop starts after: the resumed one (``resume`` and a checkpoint), else 0 — a fresh start
+    clears old log rows, starts every rank from rank 0's weights and seeds each rank's RNG."""
+    step = resume_state(run) if resume else None
+    if step is not None:
+        return step
+    if run.dist.is_main:
+        truncate_csv_logs(Path(run.out_dir) / "logs", -1)
+    torch.manual_seed(seed)
+    broadcast_parameters(params, run.dist)
+    torch.manual_seed(seed + 1000 * run.dist.rank)
+    return 0
+
+
+def write_summary(out_dir: str | Path, summary: dict[str, Any], dist: DistInfo) -> None:
+    if dist.is_main:
+        atomic_write_json(Path(out_dir) / SUMMARY, summary)
