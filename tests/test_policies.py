@@ -68,7 +68,8 @@ def test_rgb_only_deploy_lists_no_depth_key_for_all_variants():
 
 def test_from_cache_starts_from_vit_features():
     ch = build_policy("di2", CFG, from_cache=True)
-    assert "vit" not in ch.modules
+    # the ViT is always a module of the chains (and saved); a cache-fed chain only skips running it
+    assert "vit" in ch.modules and not any(m is ch.modules["vit"] for m in ch.train.modules())
     assert keys.vit_rgb("front") in ch.train.in_keys and keys.rgb("front") not in ch.train.in_keys
     assert keys.vit_depth("front") in ch.train.in_keys
     B, T, n = 2, 3, (CFG.vit.image_size // CFG.vit.patch) ** 2
@@ -269,7 +270,7 @@ def test_cached_features_give_the_image_chain_outputs():
     img = build_policy("di2", CFG)
     torch.manual_seed(0)
     cached = build_policy("di2", CFG, from_cache=True)
-    cached.modules.load_state_dict({k: v for k, v in img.modules.state_dict().items() if not k.startswith("vit.")})
+    cached.modules.load_state_dict(img.modules.state_dict())  # the same modules, the ViT included
     enc = build_vit_encoder(CFG)  # seeded ViT init: the same encoder the image chain holds
     for a, b in zip(enc.parameters(), img.modules["vit"].parameters(), strict=True):
         torch.testing.assert_close(a, b)
