@@ -236,6 +236,14 @@ def test_pretrain_can_train_the_vit_on_images_and_later_stages_cache_it(data, tm
     after = _state(warm)
     assert torch.equal(before["vit.pos"], after["vit.pos"])  # the pre-trained ViT, frozen, fed the cache
     assert read_header(warm)["config"]["vit"]["freeze"] is True
+    # a warm-up checkpoint is a di2 checkpoint: the DCM and codebook are in it, untouched, and align loads it all
+    assert read_header(warm)["variant"] == "di2" and {"dcm", "codebook"} <= {k.split(".")[0] for k in after}
+    assert "dcm" not in read_header(warm)["extra"]["trained_modules"]
+    al = run_stage(tiny_run(data, tmp_path / "al", stage="align", variant="di2", init_from=str(warm),
+                            train={"steps": 1}))
+    loaded = read_header(al)["extra"]["init_modules"]
+    assert {"vit", "dcm", "codebook", "proj_depth"} <= set(loaded)
+    assert all(torch.equal(after[k], _state(al)[k]) for k in after if k.startswith("codebook."))
 
 
 def test_init_from_a_corrupted_checkpoint_is_refused(data, pretrained, tmp_path):
