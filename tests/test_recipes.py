@@ -120,16 +120,16 @@ def test_resume_after_kill_continues_identically(data, pretrained, tmp_path, mon
     class Killed(Exception):
         pass
 
-    class KilledTrainer(common.Trainer):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
+    import recipes.baseline as recipe
 
-            def kill(step, _):
-                if step == 6:  # two steps past the checkpoint at step 4: lost work
-                    raise Killed
-            self.on_step = kill
+    log_scalars = recipe.log_scalars
 
-    monkeypatch.setattr(common, "Trainer", KilledTrainer)
+    def killed(logger, metrics, step):
+        log_scalars(logger, metrics, step)
+        if step == 6:  # two steps past the checkpoint at step 4: lost work
+            raise Killed
+
+    monkeypatch.setattr(recipe, "log_scalars", killed)
     with pytest.raises(Killed):
         run_stage(cfg(tmp_path / "cut"))
     monkeypatch.undo()
@@ -236,6 +236,14 @@ def test_pretrain_can_train_the_vit_on_images_and_later_stages_cache_it(data, tm
     after = _state(warm)
     assert torch.equal(before["vit.pos"], after["vit.pos"])  # the pre-trained ViT, frozen, fed the cache
     assert read_header(warm)["config"]["vit"]["freeze"] is True
+    # a warm-up checkpoint is a di2 checkpoint: the DCM and codebook are in it, untouched, and align loads it all
+    assert read_header(warm)["variant"] == "di2" and {"dcm", "codebook"} <= {k.split(".")[0] for k in after}
+    assert "dcm" not in read_header(warm)["extra"]["trained_modules"]
+    al = run_stage(tiny_run(data, tmp_path / "al", stage="align", variant="di2", init_from=str(warm),
+                            train={"steps": 1}))
+    loaded = read_header(al)["extra"]["init_modules"]
+    assert {"vit", "dcm", "codebook", "proj_depth"} <= set(loaded)
+    assert all(torch.equal(after[k], _state(al)[k]) for k in after if k.startswith("codebook."))
 
 
 def test_init_from_a_corrupted_checkpoint_is_refused(data, pretrained, tmp_path):
