@@ -31,8 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def make(task: str, size: int, render: bool = True, strings: bool = True):
-    import envs
-
+    from di2_trl import envs
     return envs.make_env(task, envs.EnvConfig(height=size, width=size, render=render), expert=True,
                          strings=strings)
 
@@ -59,9 +58,8 @@ class _BatchFactory:
         self.k, self.serial, self.inner = k, serial, _Factory(task, size, strings=False)
 
     def __call__(self):
+        from di2_trl.envs.vector import VectorEnv
         from torchrl.envs import SerialEnv
-
-        from envs.vector import VectorEnv
 
         return SerialEnv(self.k, self.inner) if self.serial else VectorEnv([self.inner] * self.k)
 
@@ -127,8 +125,7 @@ def _rate(env, env_steps: int, width: int) -> float:
 
 def main() -> int:
     import torch
-
-    from envs.parallel import SleepyParallelEnv
+    from di2_trl.envs.parallel import SleepyParallelEnv
 
     torch.set_num_threads(1)
     load = os.getloadavg()[0]

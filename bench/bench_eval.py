@@ -25,7 +25,7 @@ import torch
 
 def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, backend: str,
              envs_per_worker: int = 1) -> dict[str, float]:
-    import envs
+    from di2_trl import envs
     from di2_trl.evaluation.loading import load_for_eval, make_env_config
     from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes
     from di2_trl.evaluation.runner import make_policy

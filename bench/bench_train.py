@@ -15,12 +15,7 @@ import time
 from pathlib import Path
 
 import torch
-
-from di2_trl.config import load_yaml
-from di2_trl.objectives import make_loss
-from di2_trl.train.distributed import DistInfo
-from di2_trl.train.loop import total_loss
-from recipes.common import (
+from di2_trl.recipes.common import (
     CONFIG_DIR,
     RunConfig,
     StageLoss,
@@ -30,6 +25,11 @@ from recipes.common import (
     stage_data,
     stage_model,
 )
+
+from di2_trl.config import load_yaml
+from di2_trl.objectives import make_loss
+from di2_trl.train.distributed import DistInfo
+from di2_trl.train.loop import total_loss
 
 STAGES = [("pretrain", "rgb"), ("warmup", "di2"), ("align", "di2"), ("codebook", "di2"), ("finetune", "di2"),
           ("baseline", "rgb"), ("baseline", "cmkd")]

@@ -22,8 +22,7 @@ def run_task(args: tuple[str, int, float]) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    import envs
-    from di2_trl import keys
+    from di2_trl import envs, keys
 
     name, n_seeds, noise = args
     task = envs.get_task(name)
@@ -56,7 +55,7 @@ def run_task(args: tuple[str, int, float]) -> dict:
 
 
 def main() -> int:
-    import envs
+    from di2_trl import envs
     from di2_trl.io import atomic_write_json, atomic_write_text
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -11,12 +11,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # oversubscribe the cores when envs run in parallel workers
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
-from envs.experts import ExpertPolicy  # noqa: E402
-from envs.parallel import SleepyParallelEnv  # noqa: E402
-from envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
-from envs.tasks.spec import TaskSpec  # noqa: E402
-from envs.vector import VectorEnv, make_vector_env  # noqa: E402
+from di2_trl.envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
+from di2_trl.envs.experts import ExpertPolicy  # noqa: E402
+from di2_trl.envs.parallel import SleepyParallelEnv  # noqa: E402
+from di2_trl.envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
+from di2_trl.envs.tasks.spec import TaskSpec  # noqa: E402
+from di2_trl.envs.vector import VectorEnv, make_vector_env  # noqa: E402
 
 __all__ = [
     "EnvConfig",

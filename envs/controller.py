@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-
-from envs.arm import HOME_QPOS, JOINT_LIMITS, ArmHandles
+from di2_trl.envs.arm import HOME_QPOS, JOINT_LIMITS, ArmHandles
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:

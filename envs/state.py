@@ -6,8 +6,7 @@ import math
 
 import mujoco
 import numpy as np
-
-from envs.world import World
+from di2_trl.envs.world import World
 
 
 class SceneState:

@@ -111,7 +111,7 @@ def make_vector_env(
 ) -> VectorEnv:
     """``num_envs`` envs of task ``"suite/task"`` as one env of batch ``[num_envs]``; ``init_seeds``,
     if given, is one queue of initial states per env (see :func:`envs.make_env`)."""
-    from envs.env import make_env
+    from di2_trl.envs.env import make_env
 
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")

@@ -17,6 +17,29 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+
+# re-exported: the pieces a recipe is made of
+from di2_trl.recipes.data import (  # noqa: F401
+    FeaturesToFloat,
+    RunData,
+    feature_cache,
+    image_size,
+    load_sampler_state,
+    make_data,
+    open_run_dataset,
+    sampler_state,
+    val_batches,
+)
+from di2_trl.recipes.weights import (  # noqa: F401
+    MODEL_DIR,
+    SHIPPED,
+    SHIPPED_DIR,
+    check_init_code,
+    effective_model_config,
+    init_weights,
+    read_state,
+    resolve_checkpoint,
+)
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -42,29 +65,6 @@ from di2_trl.train.distributed import DistInfo, barrier, init_distributed  # noq
 from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import RunState
 from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
-
-# re-exported: the pieces a recipe is made of
-from recipes.data import (  # noqa: F401
-    FeaturesToFloat,
-    RunData,
-    feature_cache,
-    image_size,
-    load_sampler_state,
-    make_data,
-    open_run_dataset,
-    sampler_state,
-    val_batches,
-)
-from recipes.weights import (  # noqa: F401
-    MODEL_DIR,
-    SHIPPED,
-    SHIPPED_DIR,
-    check_init_code,
-    effective_model_config,
-    init_weights,
-    read_state,
-    resolve_checkpoint,
-)
 
 Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline"]
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -362,7 +362,7 @@ def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, 
     """Run the recipe of ``cfg.stage`` (``recipes/<stage>.py``'s ``main``); returns ``<out_dir>/model``."""
     import importlib
 
-    recipe = importlib.import_module(f"recipes.{cfg.stage}")
+    recipe = importlib.import_module(f"di2_trl.recipes.{cfg.stage}")
     return recipe.main(cfg, resume=resume, overwrite=overwrite, trust_code=trust_code)
 
 

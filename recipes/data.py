@@ -20,7 +20,7 @@ from di2_trl.modules.config import ModelConfig
 from di2_trl.train.distributed import DistInfo, barrier
 
 if TYPE_CHECKING:
-    from recipes.common import RunConfig
+    from di2_trl.recipes.common import RunConfig
 
 
 class FeaturesToFloat(Transform):

@@ -11,12 +11,13 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
+
 from di2_trl.config import Config
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import read_json
 from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
 from di2_trl.train import OptimConfig, TrainConfig
-from recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
 
 
 def _train(steps: int, lr: float = 1e-4, name: str = "adamw") -> TrainConfig:
@@ -114,8 +115,9 @@ def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,
 def cli(argv: list[str] | None = None) -> dict[str, Path]:
     import argparse
 
+    from di2_trl.recipes.common import CONFIG_DIR
+
     from di2_trl.config import load_yaml
-    from recipes.common import CONFIG_DIR
 
     ap = argparse.ArgumentParser(prog="recipes/pipeline.py", description="run the whole DI² sequence")
     ap.add_argument("--config", default=str(CONFIG_DIR / "pipeline.yaml"))

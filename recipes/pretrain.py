@@ -13,6 +13,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.recipes.common import (
+    RunConfig,
+    StageLoss,
+    action_loss_kw,
+    cli,
+    run_name,
+    save_final,
+    set_trainable,
+    stage_data,
+    stage_logger,
+    stage_model,
+    stage_run_state,
+    val_batches,
+)
+
 from di2_trl.objectives import ActionLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
@@ -31,20 +46,6 @@ from di2_trl.train.loop import (
     write_summary,
 )
 from di2_trl.train.rundir import own_run_dir
-from recipes.common import (
-    RunConfig,
-    StageLoss,
-    action_loss_kw,
-    cli,
-    run_name,
-    save_final,
-    set_trainable,
-    stage_data,
-    stage_logger,
-    stage_model,
-    stage_run_state,
-    val_batches,
-)
 
 STAGE = "pretrain"
 

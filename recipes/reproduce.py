@@ -71,8 +71,7 @@ class ReproduceConfig(Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        import envs
-
+        from di2_trl import envs
         if not self.tasks:
             raise ValueError("reproduce: tasks is empty")
         for t in self.tasks:
@@ -92,8 +91,7 @@ def preset(scale: str) -> dict[str, Any]:
     if scale == "small":
         return {"scale": "small"}
     if scale == "paper":
-        import envs
-
+        from di2_trl import envs
         tasks = [t for s in ("spatial", "object", "goal", "long") for t in envs.list_tasks(s)]
         return {"scale": "paper", "tasks": tasks, "demos": 50, "trials": 50, "out_dir": "runs/reproduce_paper",
                 "warmup_steps": 20000, "align_steps": 20000, "codebook_steps": 5000, "finetune_steps": 20000,
@@ -151,7 +149,7 @@ def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
 def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
               baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
     """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
-    from recipes import pipeline
+    from di2_trl.recipes import pipeline
 
     _, window = pipeline.init_policy_shape(init)
     common = {"batch_size": cfg.batch_size, "log_every": 10, "val_batches": 4}
@@ -231,11 +229,12 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
     K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
     and the report shows both."""
+    from di2_trl.recipes import pipeline
+    from di2_trl.recipes.common import resolve_checkpoint
+
     from di2_trl.config import save_yaml
     from di2_trl.evaluation.report import build_report
     from di2_trl.evaluation.study_report import claims, results_markdown
-    from recipes import pipeline
-    from recipes.common import resolve_checkpoint
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -286,9 +285,10 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
+    from di2_trl.recipes.common import resolve_checkpoint
+
     from di2_trl.evaluation.runner import EvalConfig, evaluate
     from di2_trl.evaluation.study_report import compare
-    from recipes.common import resolve_checkpoint
 
     if factor < 1:
         raise ValueError(f"the budget factor must be >= 1, got {factor}")

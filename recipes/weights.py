@@ -16,7 +16,7 @@ from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
 
 if TYPE_CHECKING:
-    from recipes.common import RunConfig
+    from di2_trl.recipes.common import RunConfig
 
 ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
 SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy

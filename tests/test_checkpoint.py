@@ -167,7 +167,8 @@ def test_a_weights_file_given_for_its_directory(tmp_path):
 def test_shipped_checkpoint_still_verifies(tmp_path):
     import shutil
 
-    from recipes.weights import SHIPPED_DIR
+    from di2_trl.recipes.weights import SHIPPED_DIR
+
     from tests.helpers.untrusted import flip_byte
 
     header = read_header(SHIPPED_DIR)

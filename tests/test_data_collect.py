@@ -122,7 +122,7 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
 def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """All tasks of a round run in the same ParallelEnv (its envs switch task envs between episodes),
     and the stored arrays do not depend on how the episodes were spread over workers and envs."""
-    from envs import episodes, parallel
+    from di2_trl.envs import episodes, parallel
 
     starts = []
 
@@ -152,8 +152,7 @@ def _diverging_env_fn(bad_seeds: set[int], at_step: int = 2):
     """``collect(env_fn=...)``: the real env, whose physics blows up (a NaN velocity just before ``mj_step``,
     which MuJoCo answers by resetting the scene to its default pose mid-step) at step ``at_step`` of the
     episodes starting from one of ``bad_seeds``."""
-    import envs
-
+    from di2_trl import envs
     def make(task, env_cfg, **kwargs):
         env = envs.make_env(task, env_cfg, **kwargs)
         apply = env.controller.apply

@@ -65,8 +65,7 @@ def test_transform_in_the_real_env_keeps_specs_valid() -> None:
     from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import check_env_specs
 
-    import envs
-
+    from di2_trl import envs
     base = envs.make_env("goal/red_cube_on_plate", envs.EnvConfig(height=16, width=16), seed=0)
     env = TransformedEnv(base, DepthNoise(severity=2.0, seed=0))
     check_env_specs(env)  # holes (0 m) are below the near plane: the spec is widened accordingly

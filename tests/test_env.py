@@ -9,8 +9,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from di2_trl import keys
+from di2_trl import envs, keys
 
 SMALL = envs.EnvConfig(height=32, width=32)
 NORENDER = envs.EnvConfig(height=16, width=16, render=False)
@@ -134,7 +133,7 @@ def _corrupt_before_physics(env, field, value):
 def test_mujoco_auto_reset_is_a_divergence(field, value, monkeypatch):
     """MuJoCo answers a bad qpos/qvel by resetting the data to the default pose mid-step (a finite, calm
     state) and a bad ctrl by zeroing the controls: the episode must end as diverged, never as a success."""
-    import envs.env as env_module
+    import di2_trl.envs.env as env_module
 
     monkeypatch.setattr(env_module, "task_success", lambda state, task: True)  # any finite state "succeeds"
     env = envs.make_env("goal/open_drawer", NORENDER, seed=0)
@@ -282,9 +281,8 @@ def test_parallel_env_and_collector():
 
 def test_sleepy_parallel_env_equals_serial_env():
     """The blocking wait must never hand back a step before both workers wrote it."""
+    from di2_trl.envs.parallel import SleepyParallelEnv
     from torchrl.envs import SerialEnv
-
-    from envs.parallel import SleepyParallelEnv
 
     def rollout(env):
         env.set_seed(3)
@@ -328,7 +326,7 @@ def test_real_panda_meshes_option_same_physics():
 
 def test_shared_scene_render_equals_per_camera_render():
     """The renderer builds the scene once per frame; each camera must still see exactly its own image."""
-    from envs.render import CameraRenderer
+    from di2_trl.envs.render import CameraRenderer
 
     env = envs.make_env("goal/red_cube_on_plate", SMALL, seed=0)
     env.reset()

@@ -7,19 +7,18 @@ import functools
 
 import pytest
 import torch
+from di2_trl.envs.episodes import run_episodes
+from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv
 from tensordict import TensorDict
 
 from di2_trl import keys
 from di2_trl.data.collect import EpisodeNoiseExpert, _noise_gen
-from envs.episodes import run_episodes
-from envs.queue import QUEUE_ITEM, EpisodeQueueEnv
 
 ENV = {"height": 16, "width": 16, "max_steps": 3}
 
 
 def _task_env(task, init_seeds):
-    import envs
-
+    from di2_trl import envs
     return envs.make_env(task, envs.EnvConfig(**ENV), init_seeds=list(init_seeds), expert=True, strings=False)
 
 
@@ -43,8 +42,7 @@ def _init_tracker():
 
 
 def test_every_item_once_with_its_index_and_the_same_trajectory_in_one_or_several_envs():
-    import envs
-
+    from di2_trl import envs
     seeds = envs.get_task("goal/open_drawer").eval_seeds
     # a seed twice (two items, told apart by index, not by (task, seed)) and a task switch in a queue
     items = [("goal/open_drawer", seeds[0]), ("goal/close_drawer", seeds[0]), ("goal/open_drawer", seeds[1]),

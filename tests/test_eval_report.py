@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-import envs
+from di2_trl import envs
 from di2_trl.evaluation.report import build_report
 from di2_trl.evaluation.results import NONFINITE_ACTION, Episode, EvalRecordError, EvalResults
 

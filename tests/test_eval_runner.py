@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from di2_trl.envs.queue import split_queue, split_slots
 
 from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
@@ -15,7 +16,6 @@ from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, traj_task
 from di2_trl.evaluation.runner import EvalConfig, evaluate
 from di2_trl.modules.config import tiny_config
 from di2_trl.policies import build_policy
-from envs.queue import split_queue, split_slots
 
 TASK = "spatial/bowl_behind_plate"
 ENV = {"height": 32, "width": 32}
@@ -171,8 +171,7 @@ def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):
 
 
 def test_task_queue_env_switches_tasks_with_the_right_frames():
-    import envs
-
+    from di2_trl import envs
     seeds = [envs.get_task(t).eval_seeds[i] for t, i in ((TASK, 0), ("goal/open_drawer", 1))]
     q = [(TASK, seeds[0]), ("goal/open_drawer", seeds[1])]
     env = TaskQueueEnv(q, ENV, "rgbd")

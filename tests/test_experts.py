@@ -6,8 +6,7 @@ import math
 
 import pytest
 
-import envs
-from di2_trl import keys
+from di2_trl import envs, keys
 
 CASES = ["spatial/bowl_left_of_plate", "object/green_cube_in_basket", "goal/push_can_to_mark",
          "long/open_drawer_and_put_red_cube_in"]
@@ -43,7 +42,7 @@ def test_expert_solves_hard_layouts(name, seed):
 
 
 def test_grasp_axis_turns_away_from_an_obstacle():
-    from envs.experts import _grasp_yaw
+    from di2_trl.envs.experts import _grasp_yaw
 
     env = envs.make_env("base/small_red_cube_in_basket", envs.EnvConfig(render=False), init_seeds=[1000047019],
                         expert=True)

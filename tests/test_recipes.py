@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from di2_trl.recipes import common
+from di2_trl.recipes.common import RunConfig, load_run_config, run_stage
 from safetensors.torch import load_file
 
 from di2_trl.checkpoint import load_checkpoint, read_header
@@ -17,8 +19,6 @@ from di2_trl.data.storage import open_dataset
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.data.windows import split_episodes
 from di2_trl.modules.config import tiny_config
-from recipes import common
-from recipes.common import RunConfig, load_run_config, run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -120,7 +120,7 @@ def test_resume_after_kill_continues_identically(data, pretrained, tmp_path, mon
     class Killed(Exception):
         pass
 
-    import recipes.baseline as recipe
+    import di2_trl.recipes.baseline as recipe
 
     log_scalars = recipe.log_scalars
 
@@ -194,7 +194,7 @@ def test_ddp_two_processes_on_a_recipe(data, tmp_path):
     save_yaml(cfg, tmp_path / "c.yaml")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29541",
-           "-m", "recipes.pretrain", "--config", str(tmp_path / "c.yaml")]
+           "-m", "di2_trl.recipes.pretrain", "--config", str(tmp_path / "c.yaml")]
     subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300, cwd=ROOT)
     header = read_header(tmp_path / "out" / "model")
     assert header["extra"]["steps"] == 2
@@ -204,7 +204,7 @@ def test_ddp_two_processes_on_a_recipe(data, tmp_path):
 
 
 def test_shipped_policy_and_packaged_configs():
-    from recipes.pipeline import PipelineConfig
+    from di2_trl.recipes.pipeline import PipelineConfig
 
     path = common.resolve_checkpoint("shipped")
     header = read_header(path)

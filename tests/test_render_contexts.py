@@ -11,8 +11,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-import envs
-from di2_trl import keys
+from di2_trl import envs, keys
 from di2_trl.data.collect import CollectConfig, collect
 from di2_trl.data.storage import open_dataset
 from di2_trl.evaluation.rollout import collect_episodes, traj_task

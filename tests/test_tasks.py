@@ -7,9 +7,9 @@ import itertools
 import mujoco
 import numpy as np
 import pytest
+from di2_trl.envs.tasks.spec import EVAL_SEED_BASE, N_EVAL_SEEDS
 
-import envs
-from envs.tasks.spec import EVAL_SEED_BASE, N_EVAL_SEEDS
+from di2_trl import envs
 
 TARGETS = ("spatial", "object", "goal", "long")
 
@@ -110,7 +110,7 @@ def test_object_sets_are_not_all_identical():
 
 
 def test_layout_placement_jitters_one_nominal_layout_per_task():
-    from envs.tasks.spec import nominal_layout
+    from di2_trl.envs.tasks.spec import nominal_layout
 
     t = envs.get_task("spatial/bowl_behind_plate")
     nominal, _ = nominal_layout(t)

@@ -6,11 +6,10 @@ import functools
 
 import pytest
 import torch
+from di2_trl.envs import VectorEnv, make_vector_env
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from di2_trl import keys
-from envs import VectorEnv, make_vector_env
+from di2_trl import envs, keys
 
 TASK = "goal/red_cube_on_plate"
 

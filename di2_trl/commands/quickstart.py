@@ -9,7 +9,7 @@ HELP = "collect a small RGB-D dataset, run DI² and the RGB baseline from the sh
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from recipes.quickstart import DEFAULT_TASKS
+    from di2_trl.recipes.quickstart import DEFAULT_TASKS
 
     p.add_argument("--out", required=True, help="output directory (rerun the same command to resume)")
     p.add_argument("--task", action="append", default=[], help=f"target task (repeatable; default: {DEFAULT_TASKS})")
@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from recipes.quickstart import run as run_quickstart
+    from di2_trl.recipes.quickstart import run as run_quickstart
 
     out = Path(args.out)
     summary = run_quickstart(out, tasks=args.task, demos=args.demos, size=args.size, steps=args.steps,

@@ -25,8 +25,8 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from di2_trl.evaluation.study_report import publish
-    from recipes.reproduce import load_config
-    from recipes.reproduce import run as run_study
+    from di2_trl.recipes.reproduce import load_config
+    from di2_trl.recipes.reproduce import run as run_study
 
     cfg = load_config(args.scale, list(args.overrides))
     if args.print_config:

@@ -34,7 +34,7 @@ def side_by_side(td, cams) -> np.ndarray:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
-    import envs  # noqa: PLC0415
+    from di2_trl import envs  # noqa: PLC0415
     from di2_trl.io import atomic_write_json  # noqa: PLC0415
 
     task = envs.get_task(args.task)

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import envs  # noqa: PLC0415 - keep `di2 --help` fast
+    from di2_trl import envs  # noqa: PLC0415 - keep `di2 --help` fast
 
     suites = [args.suite] if args.suite else envs.list_suites()
     table: dict[str, list[dict]] = {}

@@ -65,8 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
     _split(args)
     if args.stage == "pipeline":
-        from recipes import pipeline
-        from recipes.common import CONFIG_DIR
+        from di2_trl.recipes import pipeline
+        from di2_trl.recipes.common import CONFIG_DIR
 
         pcfg = load_yaml(pipeline.PipelineConfig, args.config or CONFIG_DIR / "pipeline.yaml", args.overrides)
         if args.print_config:
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     from di2_trl.policies import BASELINE_VARIANTS
-    from recipes.common import load_run_config, run_stage
+    from di2_trl.recipes.common import load_run_config, run_stage
 
     if args.stage in BASELINE_VARIANTS:
         stage, over = "baseline", [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]

@@ -173,7 +173,7 @@ def _collect(
     cfg: CollectConfig, out: Path, *, workers: int, envs_per_worker: int, progress: bool,
     env_fn: Callable[..., Any] | None,
 ) -> Path:
-    import envs  # the simulator is needed only here
+    from di2_trl import envs  # the simulator is needed only here
 
     tasks = list(cfg.tasks) or envs.list_tasks(cfg.suite)
     tasks = [t if "/" in t else f"{cfg.suite}/{t}" for t in tasks]
@@ -300,7 +300,7 @@ def _run_attempts(
     the driver yields it."""
     from torchrl.envs import InitTracker
 
-    from envs.episodes import run_episodes
+    from di2_trl.envs.episodes import run_episodes
 
     seeds = [episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan]
     items = [(tasks[ti], seed) for (ti, _), seed in zip(plan, seeds, strict=True)]

@@ -26,7 +26,7 @@ _HISTORY = [keys.HISTORY_FEATURES, keys.HISTORY_LEN]
 
 
 def _env_norm(env: Mapping[str, Any], source: str) -> dict[str, Any]:
-    from envs import EnvConfig
+    from di2_trl.envs import EnvConfig
 
     try:
         d = EnvConfig.from_dict(dict(env), source=source).to_dict()

@@ -92,7 +92,7 @@ def load_for_eval(path: str | Path, modality: str, variant: str | None = None, *
 
 def make_env_config(env: dict[str, Any], *, max_steps: int | None, cameras: tuple[str, ...], source: str):
     """The EnvConfig to evaluate in: the training data's, with the step limit overridden."""
-    from envs import EnvConfig
+    from di2_trl.envs import EnvConfig
 
     data = dict(env)
     if max_steps is not None:

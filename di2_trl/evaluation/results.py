@@ -91,8 +91,7 @@ def episode_from_record(rec: Any, where: str, *, task: str | None = None, init_i
     that index, a ``failure`` that agrees with ``success`` / ``diverged`` (derived when absent), no unknown
     field; ``task`` / ``init_index``: what the record's file name says. Raises :class:`EvalRecordError`
     naming ``where`` (the file, and the entry in it) and the field."""
-    import envs
-
+    from di2_trl import envs
     def bad(msg: str) -> EvalRecordError:
         return EvalRecordError(f"{where}: {msg}")
 

@@ -28,8 +28,8 @@ from torchrl.envs import (
 )
 
 from di2_trl import keys
-from envs.episodes import run_episodes
-from envs.queue import EpisodeQueueEnv
+from di2_trl.envs.episodes import run_episodes
+from di2_trl.envs.queue import EpisodeQueueEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -73,8 +73,7 @@ def make_task_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int],
                   depth_noise: float, noise_seed: int) -> EnvBase:
     """The env of one task as the policy sees it: no depth for ``rgb``, noisy depth if asked; a NaN/inf
     action ends the episode (``nonfinite_action``) rather than raising."""
-    import envs
-
+    from di2_trl import envs
     cfg = envs.EnvConfig.from_dict(env_cfg, source="eval env config")
     # a NaN/inf action from the policy fails its episode (failure "non-finite action") instead of the evaluation
     env = envs.make_env(task, cfg, init_seeds=list(init_seeds), nonfinite_action="fail")

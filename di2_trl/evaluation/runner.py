@@ -98,8 +98,7 @@ def episode_name(task: str, index: int) -> str:
 def resolve_tasks(tasks: Sequence[str], suite: str | None = None) -> list[str]:
     """Full task names: ``tasks`` (``suite/task`` or bare names within ``suite``), else all of ``suite``.
     Raises listing the valid names before anything is written."""
-    import envs
-
+    from di2_trl import envs
     if suite is not None:
         valid = envs.list_tasks(suite)  # ValueError listing the suites
     if not tasks:
@@ -196,8 +195,7 @@ def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
 def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
              cfg: EvalConfig | None = None) -> EvalResults:
     """Evaluate ``checkpoint`` on ``tasks`` (full ``suite/task`` names); see the module docstring."""
-    import envs
-
+    from di2_trl import envs
     cfg = cfg or EvalConfig()
     ckpt, out = Path(checkpoint), Path(out_dir)
     tasks = resolve_tasks(tasks)

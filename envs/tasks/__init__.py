@@ -3,21 +3,22 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 from functools import cache
 
-from envs.tasks.spec import TaskSpec, eval_seeds_for
+from di2_trl.envs.tasks.spec import TaskSpec, eval_seeds_for
 
 SUITES: tuple[str, ...] = ("spatial", "object", "goal", "long", "base")
 
 
 @cache
 def _registry() -> dict[str, dict[str, TaskSpec]]:
-    from envs.tasks import goal  # noqa: PLC0415 - suites import the registry's helpers
+    from di2_trl.envs.tasks import goal  # noqa: PLC0415 - suites import the registry's helpers
 
     modules = {"goal": goal}
     for name in ("spatial", "object", "long", "base"):
         try:
-            modules[name] = __import__(f"envs.tasks.{name}", fromlist=["tasks"])
+            modules[name] = importlib.import_module(f"di2_trl.envs.tasks.{name}")
         except ModuleNotFoundError:
             continue
     reg: dict[str, dict[str, TaskSpec]] = {}

@@ -4,7 +4,7 @@ None repeats a target-suite task (a test checks names and instructions)."""
 
 from __future__ import annotations
 
-from envs.tasks.common import (
+from di2_trl.envs.tasks.common import (
     CAB_DRAWER_OPEN,
     basket,
     bowl,
@@ -16,7 +16,7 @@ from envs.tasks.common import (
     plate,
     zone,
 )
-from envs.tasks.spec import Drawer, Place, Push, TaskSpec
+from di2_trl.envs.tasks.spec import Drawer, Place, Push, TaskSpec
 
 RIGHT_CABINET = (0.74, -0.17)  # the target suites keep the cabinet on the left
 

@@ -6,8 +6,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
-
-from envs.tasks.spec import (
+from di2_trl.envs.tasks.spec import (
     REGION_HIGH,
     REGION_LOW,
     Drawer,
@@ -21,7 +20,7 @@ from envs.tasks.spec import (
     footprint,
     scatter,
 )
-from envs.world import ObjSpec
+from di2_trl.envs.world import ObjSpec
 
 CAB_DRAWER_OPEN = 0.13
 

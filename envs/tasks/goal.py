@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from envs.tasks.common import (
+from di2_trl.envs.tasks.common import (
     CAB_DRAWER_OPEN,
     bowl,
     cabinet,
@@ -13,7 +13,7 @@ from envs.tasks.common import (
     plate,
     zone,
 )
-from envs.tasks.spec import Drawer, Place, Push, TaskSpec
+from di2_trl.envs.tasks.spec import Drawer, Place, Push, TaskSpec
 
 OBJECTS = (cube("red"), cube("blue"), can("green"), plate("white"), bowl("black"), zone("yellow"), cabinet("white"))
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from envs.tasks.common import basket, bowl, can, cube, default_sampler, make_task, phrase
-from envs.tasks.spec import Place, TaskSpec
+from di2_trl.envs.tasks.common import basket, bowl, can, cube, default_sampler, make_task, phrase
+from di2_trl.envs.tasks.spec import Place, TaskSpec
 
 POOL = (can("red"), can("green"), can("blue"), can("yellow"), can("white"), cube("orange"), cube("purple"),
         cube("blue"), cube("green"), bowl("black"))

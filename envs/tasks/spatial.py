@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from envs.tasks.common import bowl, can, cube, make_task, plate
-from envs.tasks.spec import REGION_HIGH, REGION_LOW, Layout, Place, PlacementError, TaskSpec, scatter
+from di2_trl.envs.tasks.common import bowl, can, cube, make_task, plate
+from di2_trl.envs.tasks.spec import REGION_HIGH, REGION_LOW, Layout, Place, PlacementError, TaskSpec, scatter
 
 TARGET, OTHER = "black_bowl_1", "black_bowl_2"
 OBJECTS = (bowl("black", TARGET), bowl("black", OTHER), plate("white"), cube("yellow"), can("red"))

@@ -8,10 +8,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from envs.objects import CAB_HALF, CUBE_SIZES
-from envs.state import SceneState
-from envs.world import ObjSpec
+from di2_trl.envs.objects import CAB_HALF, CUBE_SIZES
+from di2_trl.envs.state import SceneState
+from di2_trl.envs.world import ObjSpec
 
 N_EVAL_SEEDS = 50
 EVAL_SEED_BASE = 1_000_000_000  # evaluation seeds live at and above this; demonstration seeds below
