@@ -10,18 +10,31 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
-from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, run_stage
+from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config, run_stage
 
 from di2_trl.config import Config
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import read_json
 from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
-from di2_trl.train import OptimConfig, TrainConfig
+from di2_trl.train import TrainConfig
+
+TrainOverrides = dict[str, Any]
 
 
-def _train(steps: int, lr: float = 1e-4, name: str = "adamw") -> TrainConfig:
-    return TrainConfig(steps=steps, optim=OptimConfig(name=name, lr=lr))  # type: ignore[arg-type]
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def stage_train(stage: str, overrides: TrainOverrides | None = None) -> TrainConfig:
+    """The ``train`` section of the stage's own config (``recipes/configs/<stage>.yaml``, the one source of
+    its hyperparameters) with ``overrides`` merged in (nested: ``{"optim": {"lr": 3e-4}}`` keeps the rest)."""
+    base = load_run_config(None, stage=stage).train.to_dict()
+    return TrainConfig.from_dict(_merge(base, overrides or {}), source=f"pipeline: {stage} (over {stage}.yaml)")
 
 
 @dataclasses.dataclass
@@ -34,14 +47,15 @@ class PipelineConfig(Config):
     init_from: str = SHIPPED
     use_cache: bool = True
     out_dir: str = "runs/di2"
-    warmup: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
-    align: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
-    codebook: TrainConfig = dataclasses.field(default_factory=lambda: _train(500, 3e-4, "adam"))
-    finetune: TrainConfig = dataclasses.field(default_factory=lambda: _train(1000))
-    # baselines fine-tuned on the same data, from the same init; by default with the action-loss
-    # budget of DI² (warm-up + fine-tune steps)
+    # each stage's training: its own config's ``train`` (recipes/configs/<stage>.yaml) with these overrides
+    warmup: TrainOverrides = dataclasses.field(default_factory=dict)
+    align: TrainOverrides = dataclasses.field(default_factory=dict)
+    codebook: TrainOverrides = dataclasses.field(default_factory=dict)
+    finetune: TrainOverrides = dataclasses.field(default_factory=dict)
+    # baselines fine-tuned on the same data, from the same init; by default (None) with the action-loss
+    # budget of DI² (the warm-up's training for warm-up + fine-tune steps), else baseline.yaml's + these
     baselines: list[str] = dataclasses.field(default_factory=list)
-    baseline: TrainConfig | None = None
+    baseline: TrainOverrides | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -50,6 +64,15 @@ class PipelineConfig(Config):
         bad = [b for b in self.baselines if b not in BASELINE_VARIANTS]
         if bad:
             raise ValueError(f"baselines {bad} are not baseline variants {list(BASELINE_VARIANTS)}")
+        for stage in (*stages_of(self.variant), *(["baseline"] if self.baselines else [])):
+            self.train_of(stage)  # a bad override is an error now, not after the first stages have run
+
+    def train_of(self, stage: str) -> TrainConfig:
+        """The resolved training config of ``stage`` (or ``"baseline"``) in this pipeline."""
+        if stage == "baseline" and self.baseline is None:
+            warm, fine = self.train_of("warmup"), self.train_of("finetune")
+            return warm.replace(steps=warm.steps + fine.steps)
+        return stage_train(stage, getattr(self, stage))
 
 
 def init_policy_shape(init: str | Path) -> tuple[int, int]:
@@ -95,13 +118,13 @@ def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,
     init = p.init_from
     for stage in stages_of(p.variant):
         out = root / stage
-        train = getattr(p, stage)
+        train = p.train_of(stage)
         if not (resume and _finished(out, train.steps)):
             run_stage(stage_config(p, stage, p.variant, train, init, out), resume=resume and out.exists(),
                       overwrite=overwrite, trust_code=trust_code)
         results[stage] = out / MODEL_DIR
         init = str(out / MODEL_DIR)
-    budget = p.baseline or p.warmup.replace(steps=p.warmup.steps + p.finetune.steps)
+    budget = p.train_of("baseline")
     for name in p.baselines:
         out = root / "baselines" / name
         teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""

@@ -408,3 +408,21 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
                                                     **sums})
     run_stage(cfg(old), resume=True)
     assert losses(old) == pytest.approx(losses(full), rel=1e-6, abs=1e-7)
+
+
+def test_pipeline_stages_train_as_their_own_configs_say():
+    """One source per hyperparameter: a pipeline stage is its stage YAML's ``train`` plus the overrides."""
+    from di2_trl.recipes.pipeline import PipelineConfig, stage_train
+
+    from di2_trl.config import load_yaml
+
+    p = load_yaml(PipelineConfig, common.CONFIG_DIR / "pipeline.yaml")
+    for stage in ("warmup", "align", "finetune"):
+        assert p.train_of(stage) == load_run_config(None, stage=stage).train
+    want = load_run_config(None, stage="codebook").train
+    assert p.train_of("codebook") == want.replace(steps=500)  # the pipeline's one override
+    assert p.train_of("baseline").steps == p.train_of("warmup").steps + p.train_of("finetune").steps
+    nested = stage_train("warmup", {"optim": {"lr": 3e-4}})
+    assert nested.optim.lr == 3e-4 and nested.optim.weight_decay == want.optim.weight_decay
+    with pytest.raises(ConfigError, match="unknown key 'optim.lrr'"):
+        PipelineConfig(warmup={"optim": {"lrr": 1.0}})

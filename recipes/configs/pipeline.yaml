@@ -6,9 +6,10 @@ init_from: shipped
 use_cache: true
 out_dir: runs/di2
 window: {window: 12, stride: 6, val_fraction: 0.1}
-warmup:   {steps: 1000, batch_size: 8, ckpt_every: 250, val_every: 250, optim: {name: adamw, lr: 1.0e-4}}
-align:    {steps: 1000, batch_size: 8, ckpt_every: 250, val_every: 250, optim: {name: adamw, lr: 1.0e-4}}
-codebook: {steps: 500, batch_size: 8, ckpt_every: 250, val_every: 250, optim: {name: adam, lr: 3.0e-4, warmup_steps: 0}}
-finetune: {steps: 1000, batch_size: 8, ckpt_every: 250, val_every: 250, optim: {name: adamw, lr: 1.0e-4}}
+# each stage trains as its own config says (recipes/configs/<stage>.yaml); here only what the pipeline changes
+warmup: {}
+align: {}
+codebook: {steps: 500}   # half of codebook.yaml's 1000: the pipeline's budget for the codebook
+finetune: {}
 baselines: []
 baseline: null         # null: the DI² action-loss budget (warm-up + fine-tune steps)
