@@ -58,8 +58,9 @@ class _BatchFactory:
         self.k, self.serial, self.inner = k, serial, _Factory(task, size, strings=False)
 
     def __call__(self):
-        from di2_trl.envs.vector import VectorEnv
         from torchrl.envs import SerialEnv
+
+        from di2_trl.envs.vector import VectorEnv
 
         return SerialEnv(self.k, self.inner) if self.serial else VectorEnv([self.inner] * self.k)
 
@@ -125,6 +126,7 @@ def _rate(env, env_steps: int, width: int) -> float:
 
 def main() -> int:
     import torch
+
     from di2_trl.envs.parallel import SleepyParallelEnv
 
     torch.set_num_threads(1)

@@ -15,6 +15,9 @@ import time
 from pathlib import Path
 
 import torch
+
+from di2_trl.config import load_yaml
+from di2_trl.objectives import make_loss
 from di2_trl.recipes.common import (
     CONFIG_DIR,
     RunConfig,
@@ -25,9 +28,6 @@ from di2_trl.recipes.common import (
     stage_data,
     stage_model,
 )
-
-from di2_trl.config import load_yaml
-from di2_trl.objectives import make_loss
 from di2_trl.train.distributed import DistInfo
 from di2_trl.train.loop import total_loss
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from di2_trl.envs.arm import HOME_QPOS, JOINT_LIMITS, ArmHandles
 
 

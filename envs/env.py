@@ -9,6 +9,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from di2_trl import keys
+from di2_trl.config import Config
 from di2_trl.envs.cameras import CAMERA_NAMES, extrinsics, intrinsics
 from di2_trl.envs.controller import DiffIKController, mat_to_quat
 from di2_trl.envs.experts import TaskExpert
@@ -17,12 +23,6 @@ from di2_trl.envs.state import SceneState
 from di2_trl.envs.tasks import get_task
 from di2_trl.envs.tasks.spec import EVAL_SEED_BASE, PlacementError, TaskSpec, jittered_layout, task_success
 from di2_trl.envs.world import build_world
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
-
-from di2_trl import keys
-from di2_trl.config import Config
 
 PROPRIO_DIM = 15  # ee pos (3), ee quat wxyz (4), gripper opening (1), joint positions (7)
 MAX_QVEL = 1e3  # |qvel| above this (rad/s, m/s) is a blow-up of the simulation, not motion of the scene

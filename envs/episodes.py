@@ -17,14 +17,15 @@ import functools
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Literal
 
-from di2_trl.envs.parallel import SleepyParallelEnv
-from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv, TaskEnvFactory, split_slots
-from di2_trl.envs.vector import VectorEnv
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType
+
+from di2_trl.envs.parallel import SleepyParallelEnv
+from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv, TaskEnvFactory, split_slots
+from di2_trl.envs.vector import VectorEnv
 
 # slot index (one per queue env, worker-major) -> that queue env's task-env factory
 SlotFactory = Callable[[int], TaskEnvFactory]

@@ -11,11 +11,12 @@ import math
 
 import numpy as np
 import torch
+from tensordict.nn import TensorDictModule
+
 from di2_trl.envs.controller import mat_to_axis_angle
 from di2_trl.envs.objects import CAB_HALF
 from di2_trl.envs.state import SceneState
 from di2_trl.envs.tasks.spec import Drawer, Place, Push, Stage, TaskSpec
-from tensordict.nn import TensorDictModule
 
 POS_SCALE = 0.05
 ROT_SCALE = 0.5

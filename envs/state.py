@@ -6,6 +6,7 @@ import math
 
 import mujoco
 import numpy as np
+
 from di2_trl.envs.world import World
 
 

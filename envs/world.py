@@ -7,10 +7,11 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from dm_control import mjcf
+
 from di2_trl.envs.arm import ArmHandles, build_arm
 from di2_trl.envs.cameras import FRONT_FOVY, FRONT_POS, FRONT_TARGET, WRIST_FOVY, look_at_xyaxes
 from di2_trl.envs.objects import BUILDERS, ObjectInfo
-from dm_control import mjcf
 
 TABLE_HALF = (0.75, 0.6)
 TABLE_CENTER_X = 0.45

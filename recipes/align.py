@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.objectives import AlignLoss
 from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
@@ -23,8 +24,6 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-
-from di2_trl.objectives import AlignLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
     StepMeter,
@@ -62,7 +61,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # trainable: the DCM only
         params = set_trainable(chains, STAGE)
         # loss: MSE between the DCM's predicted depth tokens and the frozen depth branch's, per camera
-        loss = StageLoss(AlignLoss(list(chains.cfg.cameras), chains.train), chains, STAGE)
+        loss = StageLoss(AlignLoss(list(chains.cfg.cameras), chains.train), chains, STAGE, cfg.train)
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold

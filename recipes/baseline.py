@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.objectives import ActionLoss, CMKDLoss, CRDLoss
 from di2_trl.recipes.common import (
     BASELINE_VARIANTS,
     RunConfig,
@@ -26,8 +27,6 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-
-from di2_trl.objectives import ActionLoss, CMKDLoss, CRDLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
     StepMeter,
@@ -76,7 +75,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
                            temperature=cfg.loss.crd_temperature, **kw)
         else:
             core = ActionLoss(chains.train, **kw)
-        loss = StageLoss(core, chains, STAGE)
+        loss = StageLoss(core, chains, STAGE, cfg.train)
         params += loss.own_parameters()
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.objectives import CodebookLoss
 from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
@@ -24,8 +25,6 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-
-from di2_trl.objectives import CodebookLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
     StepMeter,
@@ -63,7 +62,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # trainable: the codebook only (its re-initialisation runs in train mode)
         params = set_trainable(chains, STAGE)
         # loss: the codebook's VQ loss β‖z − sg(z_q)‖² + ‖z_q − sg(z)‖² and its usage statistics
-        loss = StageLoss(CodebookLoss(chains.train), chains, STAGE)
+        loss = StageLoss(CodebookLoss(chains.train), chains, STAGE, cfg.train)
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold

@@ -17,6 +17,26 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, save_checkpoint, write_tensor_file
+from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
+from di2_trl.data.windows import WindowConfig
+from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.modules.config import ModelConfig
+from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
+    BASELINE_VARIANTS,
+    DI2_STAGES,
+    DI2_VARIANTS,
+    STAGES,
+    VARIANTS,
+    PolicyChains,
+    build_policy,
+    set_trainable,
+    stage_modules,
+    stage_train_depth,
+)
 
 # re-exported: the pieces a recipe is made of
 from di2_trl.recipes.data import (  # noqa: F401
@@ -40,27 +60,8 @@ from di2_trl.recipes.weights import (  # noqa: F401
     read_state,
     resolve_checkpoint,
 )
-from tensordict import TensorDictBase
-from torch import nn
-
-from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, save_checkpoint, write_tensor_file
-from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
-from di2_trl.data.windows import WindowConfig
-from di2_trl.io import atomic_dir, atomic_write_json, read_json
-from di2_trl.modules.config import ModelConfig
-from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
-    BASELINE_VARIANTS,
-    DI2_STAGES,
-    DI2_VARIANTS,
-    STAGES,
-    VARIANTS,
-    PolicyChains,
-    build_policy,
-    set_trainable,
-    stage_modules,
-    stage_train_depth,
-)
 from di2_trl.train import TrainConfig
+from di2_trl.train.config import resolve_device
 from di2_trl.train.distributed import DistInfo, barrier, init_distributed  # noqa: F401 - re-exported
 from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import RunState
@@ -180,7 +181,7 @@ def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
     features (the dataset's cache for this ViT, built by rank 0 on first use; RGB only for pre-training)."""
     ds = open_run_dataset(cfg, dist)
     features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size,
-                              depth=cfg.stage != "pretrain") if cfg.use_cache else None)
+                              depth=cfg.stage != "pretrain", device=cfg.train.device) if cfg.use_cache else None)
     return make_data(cfg, ds, features, dist)
 
 
@@ -193,12 +194,19 @@ class StageLoss(nn.Module):
     """The stage's loss (which owns the training chain, :mod:`di2_trl.objectives`); ``train()``/``eval()``
     keep the modules the stage freezes in eval mode (no dropout, no codebook updates)."""
 
-    def __init__(self, loss: nn.Module, chains: PolicyChains, stage: str) -> None:
+    def __init__(self, loss: nn.Module, chains: PolicyChains, stage: str, train: TrainConfig | None = None) -> None:
         super().__init__()
         self.loss = loss
         self.trainable = stage_modules(chains, stage)
         # names → modules, for the mode switch only (a plain dict: the loss owns them through its network)
         self._by_name: dict[str, nn.Module] = dict(chains.modules.items())
+        # train.device / train.precision: the loss (and the chain it owns) lives on the device, every batch
+        # is moved there (pinned first on CUDA), the forward runs under bf16 autocast if asked
+        self.device = resolve_device(train.device if train is not None else "cpu")
+        self.bf16 = train is not None and train.precision == "bf16"
+        self.loss.to(self.device)
+        for mod in self._by_name.values():  # the frozen modules too (the ViT of an image-fed chain)
+            mod.to(self.device)
 
     def train(self, mode: bool = True) -> StageLoss:
         super().train(mode)  # reaches the chain through the loss's network
@@ -218,7 +226,10 @@ class StageLoss(nn.Module):
         self.loss.load_own_state_dict(state, source)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        return self.loss(td)
+        if self.device.type != "cpu":
+            td = td.pin_memory().to(self.device, non_blocking=True)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            return self.loss(td)
 
 
 def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:

@@ -17,6 +17,7 @@ from di2_trl import keys
 from di2_trl.config import ConfigError
 from di2_trl.data.windows import WindowReplayBuffer, make_window_buffer, split_episodes
 from di2_trl.modules.config import ModelConfig
+from di2_trl.train.config import resolve_device
 from di2_trl.train.distributed import DistInfo, barrier
 
 if TYPE_CHECKING:
@@ -68,7 +69,7 @@ def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
 
 
 def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,
-                  depth: bool = True) -> TensorDictBase:
+                  depth: bool = True, device: str = "cpu") -> TensorDictBase:
     """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use."""
     from di2_trl.data.cache import build_feature_cache, load_feature_cache
     from di2_trl.policies import build_vit_encoder
@@ -76,7 +77,7 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
     # pre-training reads RGB only; every later stage shares one RGB-D cache per dataset
     encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
     if dist.is_main:
-        build_feature_cache(ds, encoder, batch_size=batch_size)
+        build_feature_cache(ds, encoder, batch_size=batch_size, device=resolve_device(device))
     barrier(dist)
     return load_feature_cache(ds, encoder)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.objectives import ActionLoss
 from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
@@ -23,8 +24,6 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-
-from di2_trl.objectives import ActionLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
     StepMeter,
@@ -62,7 +61,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # trainable: text side, fusion, head (perceivers, DCM and codebook frozen)
         params = set_trainable(chains, STAGE)
         # loss: the action loss on RGB + quantised real depth tokens
-        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE)
+        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train)
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold

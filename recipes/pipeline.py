@@ -12,12 +12,11 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config, run_stage
-
 from di2_trl.config import Config
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import read_json
 from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
+from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config, run_stage
 from di2_trl.train import TrainConfig
 
 TrainOverrides = dict[str, Any]
@@ -138,9 +137,8 @@ def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,
 def cli(argv: list[str] | None = None) -> dict[str, Path]:
     import argparse
 
-    from di2_trl.recipes.common import CONFIG_DIR
-
     from di2_trl.config import load_yaml
+    from di2_trl.recipes.common import CONFIG_DIR
 
     ap = argparse.ArgumentParser(prog="recipes/pipeline.py", description="run the whole DI² sequence")
     ap.add_argument("--config", default=str(CONFIG_DIR / "pipeline.yaml"))

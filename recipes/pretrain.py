@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from di2_trl.objectives import ActionLoss
 from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
@@ -27,8 +28,6 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-
-from di2_trl.objectives import ActionLoss
 from di2_trl.train.distributed import average_gradients, init_distributed
 from di2_trl.train.loop import (
     StepMeter,
@@ -66,7 +65,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # trainable: RGB perceiver, text side, fusion, head (+ the ViT when model.vit.freeze=false)
         params = set_trainable(chains, STAGE)
         # loss: Huber on the pose + 0.01·BCE on the gripper (release); it owns and runs the training chain
-        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE)
+        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train)
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold

@@ -25,13 +25,12 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
         log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """Run (or continue) the quickstart in ``out``; returns what ``quickstart.json`` holds plus the
     Markdown table as ``"text"``. ``log`` receives one line per phase."""
-    from di2_trl.recipes import pipeline
-    from di2_trl.recipes.common import resolve_checkpoint
-
     from di2_trl.data.collect import CollectConfig, collect
     from di2_trl.evaluation.report import success_table
     from di2_trl.evaluation.runner import EvalConfig, evaluate
     from di2_trl.io import atomic_write_json, atomic_write_text
+    from di2_trl.recipes import pipeline
+    from di2_trl.recipes.common import resolve_checkpoint
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

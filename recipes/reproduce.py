@@ -229,12 +229,11 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
     K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
     and the report shows both."""
-    from di2_trl.recipes import pipeline
-    from di2_trl.recipes.common import resolve_checkpoint
-
     from di2_trl.config import save_yaml
     from di2_trl.evaluation.report import build_report
     from di2_trl.evaluation.study_report import claims, results_markdown
+    from di2_trl.recipes import pipeline
+    from di2_trl.recipes.common import resolve_checkpoint
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -285,10 +284,9 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
-    from di2_trl.recipes.common import resolve_checkpoint
-
     from di2_trl.evaluation.runner import EvalConfig, evaluate
     from di2_trl.evaluation.study_report import compare
+    from di2_trl.recipes.common import resolve_checkpoint
 
     if factor < 1:
         raise ValueError(f"the budget factor must be >= 1, got {factor}")

@@ -168,7 +168,6 @@ def test_shipped_checkpoint_still_verifies(tmp_path):
     import shutil
 
     from di2_trl.recipes.weights import SHIPPED_DIR
-
     from tests.helpers.untrusted import flip_byte
 
     header = read_header(SHIPPED_DIR)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from di2_trl.recipes.data import load_sampler_state, sampler_state
 from tensordict import TensorDict
 
 from di2_trl import keys
@@ -14,6 +13,7 @@ from di2_trl.data.storage import open_dataset
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.data.transforms import RandomShift, shift_images
 from di2_trl.data.windows import WindowConfig, make_window_buffer, make_window_buffers
+from di2_trl.recipes.data import load_sampler_state, sampler_state
 
 
 @pytest.fixture(scope="module")

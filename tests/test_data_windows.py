@@ -119,7 +119,6 @@ def test_rgb_only_windows_leave_depth_out(ds: Dataset) -> None:
 
 def test_image_fed_recipes_sample_uint8_and_only_the_depth_they_read(ds: Dataset, tmp_path) -> None:
     from di2_trl.recipes.data import make_data
-
     from di2_trl.train.distributed import DistInfo
     from tests.test_recipes import tiny_run
 

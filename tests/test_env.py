@@ -281,8 +281,9 @@ def test_parallel_env_and_collector():
 
 def test_sleepy_parallel_env_equals_serial_env():
     """The blocking wait must never hand back a step before both workers wrote it."""
-    from di2_trl.envs.parallel import SleepyParallelEnv
     from torchrl.envs import SerialEnv
+
+    from di2_trl.envs.parallel import SleepyParallelEnv
 
     def rollout(env):
         env.set_seed(3)

@@ -7,12 +7,12 @@ import functools
 
 import pytest
 import torch
-from di2_trl.envs.episodes import run_episodes
-from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv
 from tensordict import TensorDict
 
 from di2_trl import keys
 from di2_trl.data.collect import EpisodeNoiseExpert, _noise_gen
+from di2_trl.envs.episodes import run_episodes
+from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv
 
 ENV = {"height": 16, "width": 16, "max_steps": 3}
 

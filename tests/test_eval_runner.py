@@ -6,10 +6,10 @@ import json
 
 import pytest
 import torch
-from di2_trl.envs.queue import split_queue, split_slots
 
 from di2_trl import keys
 from di2_trl.checkpoint import HEADER, save_checkpoint
+from di2_trl.envs.queue import split_queue, split_slots
 from di2_trl.evaluation.loading import is_depth_key
 from di2_trl.evaluation.results import EvalRecordError, EvalResults
 from di2_trl.evaluation.rollout import TaskQueueEnv, make_task_env, traj_task

@@ -9,8 +9,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from di2_trl.recipes import common
-from di2_trl.recipes.common import RunConfig, load_run_config, run_stage
 from safetensors.torch import load_file
 
 from di2_trl.checkpoint import load_checkpoint, read_header
@@ -19,6 +17,8 @@ from di2_trl.data.storage import open_dataset
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.data.windows import split_episodes
 from di2_trl.modules.config import tiny_config
+from di2_trl.recipes import common
+from di2_trl.recipes.common import RunConfig, load_run_config, run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -412,9 +412,8 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
 
 def test_pipeline_stages_train_as_their_own_configs_say():
     """One source per hyperparameter: a pipeline stage is its stage YAML's ``train`` plus the overrides."""
-    from di2_trl.recipes.pipeline import PipelineConfig, stage_train
-
     from di2_trl.config import load_yaml
+    from di2_trl.recipes.pipeline import PipelineConfig, stage_train
 
     p = load_yaml(PipelineConfig, common.CONFIG_DIR / "pipeline.yaml")
     for stage in ("warmup", "align", "finetune"):

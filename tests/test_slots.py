@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from di2_trl.recipes.common import run_stage
 from safetensors.torch import load_file
 
 from di2_trl import keys
@@ -18,6 +17,7 @@ from di2_trl.modules import tiny_config
 from di2_trl.modules.contracts import SLOTS
 from di2_trl.objectives import make_loss, total_loss
 from di2_trl.policies import REGISTRY, UntrustedCodeError, build_policy, set_trainable
+from di2_trl.recipes.common import run_stage
 from tests._di2_batch import frame_batch, open_gates, window_batch
 from tests.test_recipes import tiny_run
 

@@ -7,9 +7,9 @@ import itertools
 import mujoco
 import numpy as np
 import pytest
-from di2_trl.envs.tasks.spec import EVAL_SEED_BASE, N_EVAL_SEEDS
 
 from di2_trl import envs
+from di2_trl.envs.tasks.spec import EVAL_SEED_BASE, N_EVAL_SEEDS
 
 TARGETS = ("spatial", "object", "goal", "long")
 

@@ -6,10 +6,10 @@ import functools
 
 import pytest
 import torch
-from di2_trl.envs import VectorEnv, make_vector_env
 from torchrl.envs.utils import check_env_specs
 
 from di2_trl import envs, keys
+from di2_trl.envs import VectorEnv, make_vector_env
 
 TASK = "goal/red_cube_on_plate"
 

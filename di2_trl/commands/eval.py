@@ -26,6 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step limit")
     p.add_argument("--seed", type=int, default=0, help="seeds the depth noise")
     p.add_argument("--label", default="", help="the method's name in reports")
+    p.add_argument("--device", default="auto", help="where the policy runs: auto (CUDA when available), cpu, cuda[:N]")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--trust-code", action="store_true",
                    help="import the components that the checkpoint's config names by import path (pkg.mod:Obj); "
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, backend=args.backend,
                      envs_per_worker=args.envs_per_worker, depth_noise=args.depth_noise,
-                     video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label,
+                     video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label, device=args.device,
                      progress=not args.no_progress, trust_code=args.trust_code)
     tasks = resolve_tasks(args.task, args.suite)
     res = evaluate(args.checkpoint, tasks, args.out, cfg)

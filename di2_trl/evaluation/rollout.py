@@ -41,9 +41,11 @@ class DeployedPolicy(TensorDictModuleBase):
     """Runs a deployment chain on a shallow copy and writes back only ``out_keys``, so the collected
     trajectories do not carry every intermediate feature (normalised images, ViT patches, ...)."""
 
-    def __init__(self, chain: TensorDictSequential, keep: Sequence[Any] = ()) -> None:
+    def __init__(self, chain: TensorDictSequential, keep: Sequence[Any] = (), device: str | torch.device = "cpu"
+                 ) -> None:
         super().__init__()
-        self.chain = chain
+        self.device = torch.device(device)
+        self.chain = chain.to(self.device)
         self.in_keys = [k for k in chain.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         self.out_keys = list(_KEEP) + list(keep)
 
@@ -51,10 +53,13 @@ class DeployedPolicy(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         # the chain's modules expect one batch dim; a ParallelEnv of VectorEnvs gives [workers, envs]
         shape = td.batch_size
-        out = self.chain(td.reshape(-1).copy() if len(shape) > 1 else td.copy())
+        inp = td.reshape(-1).copy() if len(shape) > 1 else td.copy()
+        on_device = self.device.type != "cpu"
+        out = self.chain(inp.to(self.device) if on_device else inp)  # the env's observations stay on the CPU
         for k in self.out_keys:
             v = out.get(k, None)
             if v is not None:
+                v = v.cpu() if on_device else v
                 td.set(k, v.reshape(*shape, *v.shape[1:]) if len(shape) > 1 else v)
         return td
 

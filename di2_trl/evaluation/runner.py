@@ -36,6 +36,7 @@ from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes, traj_ta
 from di2_trl.evaluation.summary import results_markdown
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
 from di2_trl.resources import exclusive_dir, remove_stale_temporaries
+from di2_trl.train.config import resolve_device
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "di2-eval-run/1"
@@ -67,6 +68,7 @@ class EvalConfig(Config):
     seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
     max_steps: int | None = None  # None: each task's own step limit
     label: str = ""  # the method's name in reports (default: the variant's paper name)
+    device: str = "auto"  # where the policy runs ("auto": CUDA when available); the envs stay on the CPU
     progress: bool = True
     # import the components the checkpoint's config names by import path (pkg.mod:Obj); refused otherwise
     trust_code: bool = False
@@ -200,6 +202,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     ckpt, out = Path(checkpoint), Path(out_dir)
     tasks = resolve_tasks(tasks)
     specs = {t: envs.get_task(t) for t in tasks}
+    device = resolve_device(cfg.device)  # CUDA that is not there: refused before anything is written
     loaded = load_for_eval(ckpt, cfg.modality, trust_code=cfg.trust_code)
     env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
                               source=str(ckpt))
@@ -214,7 +217,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
         done = _load_episodes(out, wanted)
         videos = _video_set(tasks, cfg.trials, cfg.video)
         token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
-        policy = DeployedPolicy(loaded.chain, keep=token_keys)
+        policy = DeployedPolicy(loaded.chain, keep=token_keys, device=device)
         primer = loaded.chains.make_tensordict_primer()
         items = [(t, specs[t].eval_seeds[i]) for t in tasks for i in range(cfg.trials)
                  if episode_name(t, i) not in done]

@@ -1,7 +1,10 @@
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
+
+import torch
 
 from di2_trl.config import Config
 
@@ -51,10 +54,30 @@ class TrainConfig(Config):
     num_threads: int = 0  # 0 leaves torch's default
     # same data, seed and thread count -> the same weights (torch.use_deterministic_algorithms, warn_only)
     deterministic: bool = True
+    device: str = "auto"  # "auto": CUDA when available, else the CPU; "cpu", "cuda", "cuda:1"
+    precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast of the forward passes
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
+            raise ValueError(f"train.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")
+
+
+def resolve_device(name: str) -> torch.device:
+    """The device ``train.device`` names; ``cuda`` where there is none is a clear error, not a crash later."""
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", name):
+        raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device = {name!r}, but this machine has no CUDA device "
+                             "(torch.cuda.is_available() is False); use cpu or auto")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device = {name!r}, but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return dev

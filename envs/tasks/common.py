@@ -6,6 +6,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
 from di2_trl.envs.tasks.spec import (
     REGION_HIGH,
     REGION_LOW,

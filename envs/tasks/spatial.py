@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from di2_trl.envs.tasks.common import bowl, can, cube, make_task, plate
 from di2_trl.envs.tasks.spec import REGION_HIGH, REGION_LOW, Layout, Place, PlacementError, TaskSpec, scatter
 

@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from di2_trl.envs.objects import CAB_HALF, CUBE_SIZES
 from di2_trl.envs.state import SceneState
 from di2_trl.envs.world import ObjSpec
