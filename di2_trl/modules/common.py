@@ -18,6 +18,22 @@ def check_last_dims(x: torch.Tensor, expected: Sequence[int | None], what: str) 
         raise ValueError(f"{what}: expected trailing shape [{want}], got {list(x.shape)}")
 
 
+class FreezableEncoder(nn.Module):
+    """An image encoder that can be frozen; a frozen one stays in eval mode, so its output equals the
+    features cached from it (the ``vit`` slot's built-in components share this)."""
+
+    def freeze(self) -> FreezableEncoder:
+        self.requires_grad_(False)
+        return self.eval()
+
+    @property
+    def frozen(self) -> bool:
+        return not any(p.requires_grad for p in self.parameters())
+
+    def train(self, mode: bool = True) -> FreezableEncoder:
+        return super().train(mode and not self.frozen)
+
+
 class FeedForward(nn.Module):
     """Pre-LN FFN (×ff_mult, GELU) as in the Perceiver Resampler of Flamingo."""
 

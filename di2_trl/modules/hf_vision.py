@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
-from di2_trl.modules.common import check_last_dims, flatten_batch
+from di2_trl.modules.common import FreezableEncoder, check_last_dims, flatten_batch
 
 # model_type -> (transformers class name, tokens before the patch tokens)
 SUPPORTED: dict[str, tuple[str, int | None]] = {
@@ -56,7 +55,7 @@ def read_backbone_config(path: str | Path) -> dict[str, Any]:
     return raw
 
 
-class HFVisionBackbone(nn.Module):
+class HFVisionBackbone(FreezableEncoder):
     """A frozen (or trainable) Hugging Face vision transformer with the ``vit`` slot's contract."""
 
     def __init__(self, path: str | Path, *, image_size: int, width: int, freeze: bool = True,
@@ -101,18 +100,6 @@ class HFVisionBackbone(nn.Module):
                                                          torch.tensor(ours, dtype=torch.float64), atol=1e-4):
                 raise BackboneError(f"{f}: {name} {theirs} differs from the model config's preprocess "
                                     f"{list(ours)}; set preprocess.{name.split('_')[1]} to the backbone's values")
-
-    def freeze(self) -> HFVisionBackbone:
-        self.requires_grad_(False)
-        return self.eval()
-
-    @property
-    def frozen(self) -> bool:
-        return not any(p.requires_grad for p in self.parameters())
-
-    def train(self, mode: bool = True) -> HFVisionBackbone:
-        # a frozen encoder stays in eval mode so its output equals the cached features
-        return super().train(mode and not self.frozen)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         s = self.image_size

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from di2_trl.modules.common import Attention, FeedForward, PerKey, check_last_dims, flatten_batch
+from di2_trl.modules.common import Attention, FeedForward, FreezableEncoder, PerKey, check_last_dims, flatten_batch
 from di2_trl.modules.config import ViTConfig
 
 
@@ -26,7 +26,7 @@ class _Block(nn.Module):
         return x + self.ff(x)
 
 
-class ViT(nn.Module):
+class ViT(FreezableEncoder):
     """Patch embedding + pre-LN transformer; returns the patch tokens (no CLS), [..., N, width]."""
 
     def __init__(self, cfg: ViTConfig) -> None:
@@ -43,14 +43,6 @@ class ViT(nn.Module):
         if cfg.freeze:
             self.freeze()
 
-    def freeze(self) -> ViT:
-        self.requires_grad_(False)
-        return self.eval()
-
-    @property
-    def frozen(self) -> bool:
-        return not any(p.requires_grad for p in self.parameters())
-
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         s = self.cfg.image_size
         check_last_dims(images, (3, s, s), "ViT input image")
@@ -61,10 +53,6 @@ class ViT(nn.Module):
             x = blk(x)
         x = self.norm(x)
         return x.reshape(*lead, self.num_patches, self.cfg.width)
-
-    def train(self, mode: bool = True) -> ViT:
-        # a frozen encoder stays in eval mode so its output equals the cached features
-        return super().train(mode and not self.frozen)
 
 
 def load_vit_weights(vit: ViT, path: str | Path) -> None:
