@@ -121,13 +121,20 @@ def save_checkpoint(path: str | Path, chains: PolicyChains, *, extra: dict[str, 
         # the chains always hold their ViT, so a checkpoint runs on images (the chains it is loaded into start
         # from cached features only when load_checkpoint is asked to); checkpoints written before could lack it
         "from_cache": False,
-        "config": chains.cfg.to_dict(),
+        "config": portable_config(chains.cfg).to_dict(),
+        **({"vit_weights_from": chains.cfg.vit.weights} if chains.cfg.vit.weights else {}),
         "tensors": {k: [list(v.shape), str(v.dtype).removeprefix("torch.")] for k, v in state.items()},
         "weights_sha256": sums["sha256"],
         "tensors_sha256": sums["tensors_sha256"],
         "extra": extra or {},
     })
     return path
+
+
+def portable_config(cfg: ModelConfig) -> ModelConfig:
+    """``cfg`` as a checkpoint records it: without ``vit.weights``, the file the ViT was initialised from —
+    the checkpoint holds the ViT's weights, and that file need not exist where it is loaded."""
+    return cfg.replace(vit=cfg.vit.replace(weights=None)) if cfg.vit.weights else cfg
 
 
 def read_header(path: str | Path) -> dict[str, Any]:
@@ -203,7 +210,7 @@ def _check_match(path: Path, header: dict[str, Any], saved: ModelConfig, variant
     if variant is not None and variant != header["variant"]:
         problems.append(f"variant: checkpoint '{header['variant']}' != requested '{variant}'")
     if cfg is not None:
-        problems += [f"config {line}  (checkpoint != requested)" for line in saved.diff(cfg)]
+        problems += [f"config {line}  (checkpoint != requested)" for line in saved.diff(portable_config(cfg))]
     if problems:
         raise CheckpointError(f"{path}: checkpoint does not match the model:\n  " + "\n  ".join(problems))
 

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "train a stage (pretrain, warmup, align, codebook, finetune), a baseline, or the whole pipeline"
+HELP = ("train the shared ViT (encoder), a stage (pretrain, warmup, align, codebook, finetune), a baseline, "
+        "or the whole pipeline")
 
 
 
 def choices() -> tuple[str, ...]:
-    """The stages, the baseline names (each = stage 'baseline' with that variant) and 'pipeline'."""
+    """'encoder' (the ViT's masked-autoencoder pre-training), the stages, the baseline names (each = stage
+    'baseline' with that variant) and 'pipeline'."""
     from di2_trl.policies import BASELINE_VARIANTS, STAGES
 
-    return (*STAGES, *BASELINE_VARIANTS, "pipeline")
+    return ("encoder", *STAGES, *BASELINE_VARIANTS, "pipeline")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -75,6 +77,18 @@ def run(args: argparse.Namespace) -> int:
         for name, path in pipeline.main(pcfg, resume=args.resume, overwrite=args.overwrite,
                                         trust_code=args.trust_code).items():
             print(f"{name}: {path}")
+        return 0
+
+    if args.stage == "encoder":
+        from di2_trl.recipes import encoder
+
+        ecfg = encoder.load_config(args.config, args.overrides)
+        if args.print_config:
+            print(yaml.safe_dump(ecfg.to_dict(), sort_keys=False), end="")
+            return 0
+        if args.trust_code:
+            raise ValueError("--trust-code: the encoder stage imports no component")
+        print(encoder.main(ecfg, resume=args.resume, overwrite=args.overwrite))
         return 0
 
     from di2_trl.policies import BASELINE_VARIANTS

@@ -55,15 +55,32 @@ class ViT(FreezableEncoder):
         return x.reshape(*lead, self.num_patches, self.cfg.width)
 
 
+ENCODER_RECORD = "encoder.json"  # written beside the weights by `di2 train encoder`: config + checksums
+ARCH_FIELDS = ("image_size", "patch", "width", "depth", "heads", "mlp_ratio")
+
+
 def load_vit_weights(vit: ViT, path: str | Path) -> None:
     """Load weights from a local safetensors file; the error lists missing/unexpected/misshapen keys.
-    (An external file: no checksum is recorded for it; a file that is not safetensors is a clear error.)"""
-    from di2_trl.checkpoint import parse_tensors  # not at the top: checkpoint imports the modules
+    A file with an ``encoder.json`` beside it (an encoder run's output) is verified against its checksums
+    and its ViT architecture; any other file is read as is (no checksum is recorded for it)."""
+    from di2_trl.checkpoint import parse_tensors, read_tensor_file  # not at the top: checkpoint imports modules
+    from di2_trl.io import read_json
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ViT weights not found: {path}")
-    state = parse_tensors(path.read_bytes(), path)
+    record = path.parent / ENCODER_RECORD
+    rec = read_json(record, "encoder record") if record.is_file() else None
+    if isinstance(rec, dict) and rec.get("file") == path.name:
+        arch = rec.get("vit") or {}
+        bad = [f"{k}: weights {arch.get(k)} != model {getattr(vit.cfg, k)}" for k in ARCH_FIELDS
+               if k in arch and arch[k] != getattr(vit.cfg, k)]
+        if bad:
+            raise ValueError(f"{path}: these ViT weights were trained with another architecture ({record}): "
+                             + "; ".join(bad))
+        state = read_tensor_file(path, rec, recorded_in=record, what="ViT weights")
+    else:
+        state = parse_tensors(path.read_bytes(), path)
     own = vit.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
