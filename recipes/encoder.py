@@ -19,6 +19,7 @@ from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDict
+from tqdm.auto import tqdm
 
 from di2_trl import keys
 from di2_trl.checkpoint import read_tensor_file, write_tensor_file
@@ -55,6 +56,7 @@ STAGE = "encoder"
 VIT_FILE = "vit.safetensors"  # what `model.vit.weights` points to
 RECORD = ENCODER_RECORD  # the ViT's config, checksums, data and result
 RECORD_FORMAT = "di2-encoder/1"
+LOAD_BLOCK = 4096  # dataset rows read at once by load_frames
 STEP_FILE, STEP_RECORD = "mae.safetensors", "mae.json"  # a step checkpoint's ViT + decoder, its checksums
 CONFIG = Path(__file__).parent / "configs" / "encoder.yaml"
 
@@ -119,11 +121,20 @@ def load_frames(cfg: EncoderConfig) -> Frames:
             raise ConfigError(f"cameras: {unknown} are not cameras of {root} (it has {ds.cameras})")
         starts, lengths = ds.episode_bounds()
         train_eps, val_eps = split_episodes(ds, cfg.val_fraction, cfg.split_seed)
-        for split, eps in (("train", train_eps), ("val", val_eps)):
+        # which rows go where (-1: skipped), then one pass in large blocks: each compressed chunk is decoded once
+        split = torch.full((ds.num_steps,), -1, dtype=torch.int8)
+        for code, eps in ((0, train_eps), (1, val_eps)):
             for e in eps:
-                rows = torch.arange(int(starts[e]), int(starts[e] + lengths[e]), cfg.frame_stride)
-                td = ds.rows(rows, [keys.rgb(c) for c in cams])
-                parts[split] += [td.get(keys.rgb(c)) for c in cams]
+                split[int(starts[e]): int(starts[e] + lengths[e]): cfg.frame_stride] = code
+        for lo in tqdm(range(0, ds.num_steps, LOAD_BLOCK), desc=f"frames {Path(root).name}", unit="block",
+                       leave=False):
+            block = split[lo: lo + LOAD_BLOCK]
+            if (block < 0).all():
+                continue
+            td = ds.rows(slice(lo, lo + len(block)), [keys.rgb(c) for c in cams])
+            for code, name in ((0, "train"), (1, "val")):
+                rows = (block == code).nonzero().flatten()
+                parts[name] += [td.get(keys.rgb(c))[rows] for c in cams]  # a copy (advanced indexing)
         record["datasets"].append({"path": str(root), "manifest_sha256": _manifest_sha(ds.root),
                                    "cameras": cams, "train_episodes": len(train_eps), "val_episodes": len(val_eps)})
     train = torch.cat(parts["train"])
