@@ -1,7 +1,7 @@
 stage: pretrain
 variant: rgb
 datasets:
-- runs/ship3/base20
+- /work/runs/base50
 window:
   window: 12
   stride: 6
@@ -18,6 +18,7 @@ window:
   rgb_float: true
   depth: true
   prefetch: 0
+  random_shift: {}
 model:
   cameras:
   - front
@@ -31,7 +32,7 @@ model:
     heads: 2
     mlp_ratio: 4.0
     freeze: true
-    weights: null
+    weights: /work/runs/mae/vit.safetensors
     init_seed: 0
   preprocess:
     mean:
@@ -56,7 +57,7 @@ model:
     dim_head: 32
     ff_mult: 4
   dcm:
-    kind: dcm
+    kind: null
     tokens: null
     layers: 1
     heads: 2
@@ -94,14 +95,17 @@ model_overrides: []
 train:
   steps: 6000
   batch_size: 16
-  ckpt_every: 500
+  ckpt_every: 1000
   keep_checkpoints: 2
-  val_every: 500
+  val_every: 1000
   val_batches: 4
   log_every: 10
   logger: csv
   seed: 0
   num_threads: 2
+  deterministic: true
+  device: auto
+  precision: fp32
   optim:
     name: adamw
     lr: 0.0003
@@ -122,4 +126,4 @@ init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: runs/ship3/pretrain
+out_dir: /work/runs/pre_mae
