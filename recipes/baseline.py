@@ -27,7 +27,7 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-from di2_trl.train.distributed import average_gradients, init_distributed
+from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     StepMeter,
     clip_gradients,
@@ -75,7 +75,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
                            temperature=cfg.loss.crd_temperature, **kw)
         else:
             core = ActionLoss(chains.train, **kw)
-        loss = StageLoss(core, chains, STAGE, cfg.train)
+        loss = StageLoss(core, chains, STAGE, cfg.train, dist)
         params += loss.own_parameters()
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
@@ -84,7 +84,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # --- the loop: sample, loss, backward, clip, step, log, validate, checkpoint -------------------------
         name, steps = run_name(cfg), cfg.train.steps
         with deterministic_algorithms(cfg.train.deterministic):  # same data, seed, threads -> same weights
-            start = step = start_state(run, params, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
+            start = step = start_state(run, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
             logger, meter, losses = stage_logger(cfg, dist), StepMeter(name, steps, start, dist), []
             loss.train()
             for step in range(start + 1, steps + 1):
@@ -92,8 +92,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
                 out = loss(batch)
                 total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
                 optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                average_gradients(params, dist)  # several processes: the mean gradient of all ranks
+                total.backward()  # several processes: DDP averages the gradients of all ranks here
                 clip_gradients(params, cfg.train.optim.grad_clip)
                 optimizer.step()
                 scheduler.step()

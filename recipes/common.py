@@ -62,7 +62,7 @@ from di2_trl.recipes.weights import (  # noqa: F401
 )
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import resolve_device
-from di2_trl.train.distributed import DistInfo, barrier, init_distributed  # noqa: F401 - re-exported
+from di2_trl.train.distributed import DistInfo, barrier, data_parallel, init_distributed  # noqa: F401 - re-exported
 from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import RunState
 from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
@@ -192,9 +192,16 @@ def action_loss_kw(cfg: RunConfig) -> dict[str, Any]:
 
 class StageLoss(nn.Module):
     """The stage's loss (which owns the training chain, :mod:`di2_trl.objectives`); ``train()``/``eval()``
-    keep the modules the stage freezes in eval mode (no dropout, no codebook updates)."""
+    keep the modules the stage freezes in eval mode (no dropout, no codebook updates).
 
-    def __init__(self, loss: nn.Module, chains: PolicyChains, stage: str, train: TrainConfig | None = None) -> None:
+    Several ranks (``dist``, under ``torchrun``): the loss module runs inside ``DistributedDataParallel``
+    (:func:`di2_trl.train.distributed.data_parallel`), which averages the gradients of the parameters the
+    stage trains in ``backward()``; build it after ``set_trainable``. Validation (eval mode or no grad) calls
+    the loss module directly. ``self.loss`` stays the unwrapped module: checkpoints and the loss's own state
+    keep their keys."""
+
+    def __init__(self, loss: nn.Module, chains: PolicyChains, stage: str, train: TrainConfig | None = None,
+                 dist: DistInfo | None = None) -> None:
         super().__init__()
         self.loss = loss
         self.trainable = stage_modules(chains, stage)
@@ -207,6 +214,8 @@ class StageLoss(nn.Module):
         self.loss.to(self.device)
         for mod in self._by_name.values():  # the frozen modules too (the ViT of an image-fed chain)
             mod.to(self.device)
+        # not a registered submodule: the state_dict keeps the loss's keys, with no "module." copy
+        self._parallel: list[nn.Module] = [data_parallel(self.loss, dist or DistInfo())]
 
     def train(self, mode: bool = True) -> StageLoss:
         super().train(mode)  # reaches the chain through the loss's network
@@ -228,8 +237,10 @@ class StageLoss(nn.Module):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if self.device.type != "cpu":
             td = td.pin_memory().to(self.device, non_blocking=True)
+        # a training step goes through DDP (its backward averages the gradients); validation does not
+        run = self._parallel[0] if self.training and torch.is_grad_enabled() else self.loss
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            return self.loss(td)
+            return run(td)
 
 
 def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:

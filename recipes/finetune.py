@@ -24,7 +24,7 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-from di2_trl.train.distributed import average_gradients, init_distributed
+from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     StepMeter,
     clip_gradients,
@@ -61,7 +61,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # trainable: text side, fusion, head (perceivers, DCM and codebook frozen)
         params = set_trainable(chains, STAGE)
         # loss: the action loss on RGB + quantised real depth tokens
-        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train)
+        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train, dist)
         optimizer = make_optimizer(params, cfg.train)
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
@@ -69,7 +69,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         # --- the loop: sample, loss, backward, clip, step, log, validate, checkpoint -------------------------
         name, steps = run_name(cfg), cfg.train.steps
         with deterministic_algorithms(cfg.train.deterministic):  # same data, seed, threads -> same weights
-            start = step = start_state(run, params, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
+            start = step = start_state(run, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
             logger, meter, losses = stage_logger(cfg, dist), StepMeter(name, steps, start, dist), []
             loss.train()
             for step in range(start + 1, steps + 1):
@@ -77,8 +77,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
                 out = loss(batch)
                 total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
                 optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                average_gradients(params, dist)  # several processes: the mean gradient of all ranks
+                total.backward()  # several processes: DDP averages the gradients of all ranks here
                 clip_gradients(params, cfg.train.optim.grad_clip)
                 optimizer.step()
                 scheduler.step()

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -189,15 +186,16 @@ def test_cli_train_reports_errors_and_runs(data, pretrained, tmp_path, capsys):
     assert (tmp_path / "o" / "model" / "checkpoint.json").is_file()
 
 
-def test_ddp_two_processes_on_a_recipe(data, tmp_path):
+def test_ddp_two_processes_on_a_recipe(data, pretrained, tmp_path):
+    from tests.test_ddp import torchrun
+
     cfg = tiny_run(data, tmp_path / "out", stage="pretrain", train={"steps": 2, "ckpt_every": 2})
     save_yaml(cfg, tmp_path / "c.yaml")
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29541",
-           "-m", "di2_trl.recipes.pretrain", "--config", str(tmp_path / "c.yaml")]
-    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300, cwd=ROOT)
+    torchrun(2, "-m", "di2_trl.recipes.pretrain", "--config", str(tmp_path / "c.yaml"), timeout=300)
     header = read_header(tmp_path / "out" / "model")
     assert header["extra"]["steps"] == 2
+    # trained inside DistributedDataParallel, saved with the keys of a one-process run (no "module.")
+    assert set(_state(tmp_path / "out" / "model")) == set(_state(pretrained))
     state = __import__("json").loads((tmp_path / "out" / "checkpoints" / "step_0000002" / "train_state.json")
                                      .read_text())
     assert state["extra"]["world_size"] == 2 and len(state["extra"]["sampler"]) == 2

@@ -1,6 +1,3 @@
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -49,11 +46,9 @@ def test_resume_refuses_corrupt_pointer(tmp_path):
 
 
 def test_ddp_two_processes_average_gradients(tmp_path):
-    script = Path(__file__).parent / "helpers" / "tiny_regression.py"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1]), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
-           str(script), str(tmp_path)]
-    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=240)
+    from tests.test_ddp import torchrun
+
+    torchrun(2, str(Path(__file__).parent / "helpers" / "tiny_regression.py"), str(tmp_path), timeout=240)
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     # each rank saw different data, yet after averaging the gradients they stay in lockstep
     assert torch.equal(r0["params"], r1["params"]) and torch.equal(r0["grads"], r1["grads"])

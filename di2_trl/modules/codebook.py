@@ -91,9 +91,16 @@ class DepthAwareCodebook(nn.Module):
     @torch.no_grad()
     def update(self, z: torch.Tensor, d: torch.Tensor, onehot_mean: torch.Tensor) -> None:
         lam, n = self.cfg.decay, self.cfg.num_codes
+        ranks = _world_size()
+        if ranks > 1:  # data-parallel training: the usage of every rank's tokens (DDP averages gradients only)
+            onehot_mean = onehot_mean.clone()
+            torch.distributed.all_reduce(onehot_mean)
+            onehot_mean /= ranks
         self.usage.mul_(lam).add_(onehot_mean, alpha=1 - lam)
         alpha = torch.exp(-self.usage * n * 10.0 / (1 - lam) - 1e-3).unsqueeze(1)
         anchor = self.anchors(z, d)
+        if ranks > 1:  # rank 0's anchors everywhere, so the codewords stay identical on every rank
+            torch.distributed.broadcast(anchor, src=0)
         self.embed.data.mul_(1 - alpha).add_(anchor * alpha)
 
     def anchors(self, z: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
@@ -181,3 +188,8 @@ class CodebookModule(TensorDictModuleBase):
 def codebook_module(core: nn.Module, in_keys: Sequence, out_keys: Sequence, index_keys: Sequence) -> CodebookModule:
     """Quantise the depth tokens of every camera with the one shared codebook."""
     return CodebookModule(core, in_keys, out_keys, index_keys)
+
+
+def _world_size() -> int:
+    dist = torch.distributed
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1

@@ -1,14 +1,22 @@
-"""Data-parallel training on CPU with ``torchrun`` (gloo): each rank samples its own batch, gradients are
-averaged with all-reduce, and only rank 0 writes files."""
+"""Data-parallel training with ``torchrun``: every rank samples its own batch, the loss module runs inside
+``torch.nn.parallel.DistributedDataParallel`` (gloo for CPU tensors, NCCL for CUDA ones), and only rank 0
+writes files.
+
+Global batch: each of the ``world_size`` ranks draws ``train.batch_size`` windows per step with its own
+sampler seed, and DDP averages the ranks' gradients, so one step follows the gradient of the mean loss over
+``world_size × train.batch_size`` windows (exactly, for a loss that is a mean over equal-sized per-rank
+batches). The learning rate and the step count are not scaled.
+"""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 
 @dataclass(frozen=True)
@@ -26,38 +34,36 @@ class DistInfo:
 
 
 def init_distributed() -> DistInfo:
-    """Join the process group that ``torchrun`` describes in the environment; single process otherwise."""
+    """Join the process group that ``torchrun`` describes in the environment; single process otherwise.
+
+    With CUDA, each rank takes the GPU ``LOCAL_RANK`` (so ``train.device=auto|cuda`` is the rank's own GPU) and
+    collectives of CUDA tensors go through NCCL, those of CPU tensors (objects, metrics) through gloo."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistInfo()
     if not dist.is_initialized():
-        dist.init_process_group(backend="gloo")
+        backend = "gloo"
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
+            backend = "cpu:gloo,cuda:nccl"
+        dist.init_process_group(backend=backend)
     return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size())
 
 
-def broadcast_parameters(params: Iterable[torch.Tensor], info: DistInfo) -> None:
-    """Start every rank from rank 0's weights."""
-    if not info.enabled:
-        return
-    for p in params:
-        dist.broadcast(p.data, src=0)
+def data_parallel(module: nn.Module, info: DistInfo) -> nn.Module:
+    """``module`` in ``DistributedDataParallel`` when several ranks train, ``module`` itself otherwise.
 
-
-def average_gradients(params: Iterable[torch.nn.Parameter], info: DistInfo) -> None:
+    Call it after freezing (``requires_grad_(False)``): DDP syncs and averages only the parameters that
+    require a gradient, so a frozen ViT or teacher costs no communication. Building it broadcasts rank 0's
+    parameters and buffers, so every rank starts from the same weights. ``static_graph``: DDP finds in the
+    first step which trainable parameters the loss does not reach (none in the recipes' stages, but a
+    component given by import path may have some) instead of failing or searching the graph every step.
+    Keep a reference to ``module`` for checkpoints: its ``state_dict`` keys have no ``module.`` prefix."""
     if not info.enabled:
-        return
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return
-    # one flat all-reduce instead of one per tensor: far fewer gloo round trips
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= info.world_size
-    offset = 0
-    for g in grads:
-        n = g.numel()
-        g.copy_(flat[offset : offset + n].view_as(g))
-        offset += n
+        return module
+    if not any(p.requires_grad for p in module.parameters()):
+        raise ValueError(f"data_parallel: {type(module).__name__} has no parameter that requires a gradient")
+    return DistributedDataParallel(module, static_graph=True)
 
 
 def all_reduce_mean(value: float, info: DistInfo) -> float:

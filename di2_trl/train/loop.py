@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.train.config import TrainConfig
-from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, broadcast_parameters, gather_objects
+from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, gather_objects
 from di2_trl.train.logging import truncate_csv_logs
 from di2_trl.train.state import load_train_state, rng_state, save_train_state
 
@@ -255,16 +255,15 @@ def resume_state(run: RunState) -> int | None:
     return step
 
 
-def start_state(run: RunState, params: list[torch.nn.Parameter], seed: int, resume: bool) -> int:
+def start_state(run: RunState, seed: int, resume: bool) -> int:
     """The step a loop starts after: the resumed one (``resume`` and a checkpoint), else 0 — a fresh start
-    clears old log rows, starts every rank from rank 0's weights and seeds each rank's RNG."""
+    clears old log rows and seeds each rank's RNG (every rank already holds rank 0's weights: wrapping the
+    loss in :func:`di2_trl.train.distributed.data_parallel` broadcast them)."""
     step = resume_state(run) if resume else None
     if step is not None:
         return step
     if run.dist.is_main:
         truncate_csv_logs(Path(run.out_dir) / "logs", -1)
-    torch.manual_seed(seed)
-    broadcast_parameters(params, run.dist)
     torch.manual_seed(seed + 1000 * run.dist.rank)
     return 0
 

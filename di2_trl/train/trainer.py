@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDictBase
 
 from di2_trl.train.config import TrainConfig
-from di2_trl.train.distributed import DistInfo, average_gradients
+from di2_trl.train.distributed import DistInfo, data_parallel
 from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import (  # noqa: F401 - re-exported
     CKPT_DIR,
@@ -50,6 +50,10 @@ class Trainer:
     (tensors of the loss's own parameters, e.g. CRD's projections, which are not the model's) — those as
     the ``loss/*`` tensors of its verified resume state, given back to ``load_loss_state(dir, tensors)``
     (``None`` when the state has none: a checkpoint written before).
+
+    Under ``torchrun`` (``dist_info`` with several ranks) the training forward runs ``loss_module`` inside
+    ``DistributedDataParallel`` (:func:`di2_trl.train.distributed.data_parallel`): freeze what is not
+    trained before building the trainer.
     """
 
     def __init__(
@@ -87,6 +91,7 @@ class Trainer:
         self.load_sampler_state = load_sampler_state
         self.loss_state = loss_state
         self.load_loss_state = load_loss_state
+        self.parallel = data_parallel(loss_module, self.dist)  # the module itself on one process
         self.optimizer = make_optimizer(params, cfg)
         self.scheduler = make_scheduler(self.optimizer, cfg)
         self.step = 0
@@ -130,17 +135,16 @@ class Trainer:
         cfg = self.cfg
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
-        self.step = start_state(self.run_state, self.params, cfg.seed, resume)
+        self.step = start_state(self.run_state, cfg.seed, resume)
         logger = make_logger(cfg.logger, self.out_dir / "logs", self.name) if self.dist.is_main else None
         self.loss_module.train()
         meter = StepMeter(self.name, cfg.steps, self.step, self.dist)
         while self.step < cfg.steps:
             batch = meter.sample(self.sample)
-            out = self.loss_module(batch)
+            out = self.parallel(batch)
             loss = finite_loss(out, self.name, self.step)
             self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            average_gradients(self.params, self.dist)
+            loss.backward()  # several ranks: DDP averages the gradients here
             clip_gradients(self.params, cfg.optim.grad_clip)
             self.optimizer.step()
             self.scheduler.step()
