@@ -108,30 +108,55 @@ def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig
                      teacher_from=teacher, use_cache=p.use_cache, out_dir=str(out))
 
 
+@dataclasses.dataclass(frozen=True)
+class StageRun:
+    """One training run of a pipeline: ``name`` (``<stage>`` or ``baselines/<variant>``, its directory under
+    ``out_dir``), its config, and the names of the runs whose ``model/`` it starts from."""
+
+    name: str
+    config: RunConfig
+    after: tuple[str, ...]
+
+    @property
+    def out(self) -> Path:
+        return Path(self.config.out_dir)
+
+    @property
+    def model(self) -> Path:
+        return self.out / MODEL_DIR
+
+
+def stage_runs(p: PipelineConfig) -> list[StageRun]:
+    """The pipeline's training runs in the order :func:`main` runs them: the variant's stages, each from the
+    previous one's model, then the baselines from ``init_from`` (cmkd / crd with the warm-up as teacher)."""
+    root = Path(p.out_dir)
+    runs: list[StageRun] = []
+    init, after = p.init_from, ()
+    for stage in stages_of(p.variant):
+        runs.append(StageRun(stage, stage_config(p, stage, p.variant, p.train_of(stage), init, root / stage), after))
+        init, after = str(root / stage / MODEL_DIR), (stage,)
+    budget = p.train_of("baseline")
+    for name in p.baselines:
+        teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
+        runs.append(StageRun(f"baselines/{name}", stage_config(p, "baseline", name, budget, p.init_from,
+                                                               root / "baselines" / name, teacher),
+                             ("warmup",) if teacher else ()))
+    return runs
+
+
+def run_one(run: StageRun, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
+    """Train ``run`` (with ``resume``: skipped when finished, continued when interrupted); its final checkpoint."""
+    if not (resume and _finished(run.out, run.config.train.steps)):
+        run_stage(run.config, resume=resume and run.out.exists(), overwrite=overwrite, trust_code=trust_code)
+    return run.model
+
+
 def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,
          trust_code: bool = False) -> dict[str, Path]:
     """Returns {stage or baseline name: final checkpoint dir}. ``trust_code``: import the components that
     ``init_from``'s config names by import path (see :func:`recipes.common.stage_model`)."""
-    root = Path(p.out_dir)
-    results: dict[str, Path] = {}
-    init = p.init_from
-    for stage in stages_of(p.variant):
-        out = root / stage
-        train = p.train_of(stage)
-        if not (resume and _finished(out, train.steps)):
-            run_stage(stage_config(p, stage, p.variant, train, init, out), resume=resume and out.exists(),
-                      overwrite=overwrite, trust_code=trust_code)
-        results[stage] = out / MODEL_DIR
-        init = str(out / MODEL_DIR)
-    budget = p.train_of("baseline")
-    for name in p.baselines:
-        out = root / "baselines" / name
-        teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
-        if not (resume and _finished(out, budget.steps)):
-            rc = stage_config(p, "baseline", name, budget, p.init_from, out, teacher)
-            run_stage(rc, resume=resume and out.exists(), overwrite=overwrite, trust_code=trust_code)
-        results[name] = out / MODEL_DIR
-    return results
+    return {run.name.removeprefix("baselines/"): run_one(run, resume, overwrite, trust_code=trust_code)
+            for run in stage_runs(p)}
 
 
 def cli(argv: list[str] | None = None) -> dict[str, Path]:

@@ -146,9 +146,9 @@ def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
     return combined
 
 
-def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
-              baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
-    """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
+def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
+                     baselines: tuple[str, ...] = BASELINES) -> list[Any]:
+    """The training pipeline of each variant (DI²'s carries the baselines), as :func:`train_all` runs them."""
     from di2_trl.recipes import pipeline
 
     _, window = pipeline.init_policy_shape(init)
@@ -159,22 +159,29 @@ def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str,
         return {**common, "steps": steps, "ckpt_every": every, "val_every": every, "seed": cfg.seed,
                 "optim": {"name": name, "lr": lr, "warmup_steps": warm}}
 
+    return [pipeline.PipelineConfig.from_dict({
+        "variant": variant,
+        "datasets": [str(data)],
+        "init_from": str(init),
+        "out_dir": str(Path(cfg.out_dir) / "train" / variant),
+        "window": pipeline.release_windows(window),
+        "warmup": stage(cfg.warmup_steps, cfg.lr),
+        "align": stage(cfg.align_steps, cfg.align_lr),
+        "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
+        "finetune": stage(cfg.finetune_steps, cfg.lr),
+        "baselines": list(baselines) if variant == "di2" else [],
+    }, source="reproduce") for variant in variants]
+
+
+def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
+              baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
+    """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
+    from di2_trl.recipes import pipeline
+
     ckpts: dict[str, Path] = {}
-    for variant in variants:
-        pcfg = pipeline.PipelineConfig.from_dict({
-            "variant": variant,
-            "datasets": [str(data)],
-            "init_from": str(init),
-            "out_dir": str(Path(cfg.out_dir) / "train" / variant),
-            "window": pipeline.release_windows(window),
-            "warmup": stage(cfg.warmup_steps, cfg.lr),
-            "align": stage(cfg.align_steps, cfg.align_lr),
-            "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
-            "finetune": stage(cfg.finetune_steps, cfg.lr),
-            "baselines": list(baselines) if variant == "di2" else [],
-        }, source="reproduce")
+    for pcfg in pipeline_configs(cfg, data, init, variants, baselines):
         got = pipeline.main(pcfg, resume=True)
-        ckpts[variant] = got["finetune"]
+        ckpts[pcfg.variant] = got["finetune"]
         for b in baselines:
             if b in got:
                 ckpts[b] = got[b]
@@ -189,39 +196,93 @@ def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
     return plan
 
 
-def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> list[Any]:
-    from di2_trl.evaluation.runner import EvalConfig, evaluate
+def eval_config(cfg: ReproduceConfig, progress: bool) -> Any:
+    from di2_trl.evaluation.runner import EvalConfig
 
-    base = EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
+    return EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
                       progress=progress)
-    results = []
-    for name, modality, ck, label in eval_plan(ckpts):
-        video = cfg.videos if name in ("rgb/di2", "rgb/rgb") else 0
-        results.append(evaluate(ck, cfg.tasks, Path(cfg.out_dir) / "eval" / name,
-                                base.replace(modality=modality, label=label, video=video)))
-    return results
+
+
+def evaluate_one(cfg: ReproduceConfig, name: str, modality: str, ck: Path, label: str, progress: bool) -> Any:
+    """One evaluation of :func:`eval_plan` into ``<out_dir>/eval/<name>`` (resumable)."""
+    from di2_trl.evaluation.runner import evaluate
+
+    video = cfg.videos if name in ("rgb/di2", "rgb/rgb") else 0
+    return evaluate(ck, cfg.tasks, Path(cfg.out_dir) / "eval" / name,
+                    eval_config(cfg, progress).replace(modality=modality, label=label, video=video))
+
+
+def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> list[Any]:
+    return [evaluate_one(cfg, name, modality, ck, label, progress) for name, modality, ck, label in eval_plan(ckpts)]
+
+
+ANALYSIS_ROOT = "analysis"
+
+
+def analysis_actions(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> Any:
+    """Action error from predicted vs real depth (Fig. 4) of DI² and its ablations (done once)."""
+    from di2_trl.evaluation.analysis_actions import action_error
+
+    root = Path(cfg.out_dir) / ANALYSIS_ROOT / "actions"
+    done = root / "action_error.json"
+    return read_json(done, "action error") if done.is_file() else action_error(
+        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], data, root, max_episodes=cfg.analysis_episodes,
+        progress=progress)
+
+
+def analysis_features(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> Any:
+    """Depth-token fidelity and codebook usage of DI² (done once)."""
+    from di2_trl.evaluation.analysis_features import feature_fidelity
+
+    root = Path(cfg.out_dir) / ANALYSIS_ROOT / "features"
+    done = root / "features.json"
+    return read_json(done, "features") if done.is_file() else feature_fidelity(
+        ckpts["di2"], data, root, max_episodes=cfg.analysis_episodes, progress=progress)
+
+
+def noise_specs(ckpts: dict[str, Path]) -> list[str]:
+    """The checkpoints of the depth-noise sweep: the depth-input methods and DI² on RGB-D and on RGB."""
+    return [str(ckpts[v]) for v in DEPTH_INPUT] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
+
+
+def analysis_noise(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
+    """The depth-noise robustness sweep (each of its evaluations resumable)."""
+    from di2_trl.evaluation.analysis_noise import noise_sweep
+
+    ecfg = eval_config(cfg, progress).replace(trials=cfg.noise_trials)
+    return noise_sweep(noise_specs(ckpts), cfg.tasks[: cfg.noise_tasks], cfg.noise_severities,
+                       Path(cfg.out_dir) / ANALYSIS_ROOT / "noise", ecfg)
 
 
 def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> dict[str, Any]:
-    from di2_trl.evaluation.analysis_actions import action_error
-    from di2_trl.evaluation.analysis_features import feature_fidelity
-    from di2_trl.evaluation.analysis_noise import noise_sweep
-    from di2_trl.evaluation.runner import EvalConfig
+    return {"actions": analysis_actions(cfg, ckpts, data, progress),
+            "features": analysis_features(cfg, ckpts, data, progress),
+            "noise": analysis_noise(cfg, ckpts, progress)}
 
-    root = Path(cfg.out_dir) / "analysis"
-    out: dict[str, Any] = {}
-    done = root / "actions" / "action_error.json"
-    out["actions"] = read_json(done, "action error") if done.is_file() else action_error(
-        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], data, root / "actions",
-        max_episodes=cfg.analysis_episodes, progress=progress)
-    done = root / "features" / "features.json"
-    out["features"] = read_json(done, "features") if done.is_file() else feature_fidelity(
-        ckpts["di2"], data, root / "features", max_episodes=cfg.analysis_episodes, progress=progress)
-    ecfg = EvalConfig(trials=cfg.noise_trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
-                      progress=progress)
-    specs = [str(ckpts[v]) for v in DEPTH_INPUT] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
-    out["noise"] = noise_sweep(specs, cfg.tasks[: cfg.noise_tasks], cfg.noise_severities, root / "noise", ecfg)
+
+def check_study_dir(cfg: ReproduceConfig) -> Path:
+    """``out_dir``, with the study's ``reproduce.yaml`` (written on the first run; another config is refused)."""
+    from di2_trl.config import load_yaml, save_yaml
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "reproduce.yaml"
+    if cfg_path.is_file():
+        prev = load_yaml(ReproduceConfig, cfg_path)
+        if prev != cfg:
+            raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
+                             "rerun with the same settings to resume, or choose another out_dir")
+    else:
+        save_yaml(cfg, cfg_path)
     return out
+
+
+def study_size(cfg: ReproduceConfig) -> int:
+    """The study's image size: ``cfg.size``, else the pre-trained policy's."""
+    from di2_trl.recipes import pipeline
+    from di2_trl.recipes.common import resolve_checkpoint
+
+    return cfg.size or pipeline.init_policy_shape(resolve_checkpoint(cfg.init_from))[0]
 
 
 def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], None] = lambda s: None,
@@ -229,27 +290,12 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
     K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
     and the report shows both."""
-    from di2_trl.config import save_yaml
-    from di2_trl.evaluation.report import build_report
-    from di2_trl.evaluation.study_report import claims, results_markdown
-    from di2_trl.recipes import pipeline
     from di2_trl.recipes.common import resolve_checkpoint
 
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "reproduce.yaml"
-    if cfg_path.is_file():
-        from di2_trl.config import load_yaml
-
-        prev = load_yaml(ReproduceConfig, cfg_path)
-        if prev != cfg:
-            raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
-                             "rerun with the same settings to resume, or choose another out_dir")
-    else:
-        save_yaml(cfg, cfg_path)
+    out = check_study_dir(cfg)
     clock = _Clock(out / "timing.json")
     init = resolve_checkpoint(cfg.init_from)
-    size = cfg.size or pipeline.init_policy_shape(init)[0]
+    size = study_size(cfg)
 
     log(f"[1/5] data: {cfg.demos} demos x {len(cfg.tasks)} tasks at {size}px")
     data = clock.run("data", lambda: collect_data(cfg, size, progress))
@@ -264,11 +310,23 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
         log(f"[4b] budget probe: DI² and RGB-RF with {probe_budget}x the steps")
         probes[probe_budget] = clock.run(f"probe_budget{probe_budget}x",
                                          lambda: budget_probe(cfg, probe_budget, progress=progress))
+    log("[5/5] report")
+    return write_report(cfg, results, ana, probes)
+
+
+def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
+                 probes: dict[int, Any] | None = None) -> Path:
+    """``report.md``, ``claims.json``, ``machine.json`` and ``RESULTS.md`` from the evaluations, the analyses
+    and the budget probes (those given and those found in ``out_dir``); returns the path of ``RESULTS.md``."""
+    from di2_trl.evaluation.report import build_report
+    from di2_trl.evaluation.study_report import claims, results_markdown
+
+    out = Path(cfg.out_dir)
+    probes = dict(probes or {})
     for p in sorted(out.glob("probe_budget*x/probe.json")):
         r = read_json(p, "budget probe")
         probes.setdefault(int(r["factor"]), r)
     ana["budget_probes"] = [probes[k] for k in sorted(probes)]
-    log("[5/5] report")
     build_report(results, out / "report.md")
     cl = claims(results, ana)
     atomic_write_json(out / "claims.json", cl)
@@ -284,7 +342,7 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
-    from di2_trl.evaluation.runner import EvalConfig, evaluate
+    from di2_trl.evaluation.runner import evaluate
     from di2_trl.evaluation.study_report import compare
     from di2_trl.recipes.common import resolve_checkpoint
 
@@ -297,9 +355,8 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     probe = cfg.replace(out_dir=str(root), warmup_steps=cfg.warmup_steps * factor, align_steps=cfg.align_steps * factor,
                         codebook_steps=cfg.codebook_steps * factor, finetune_steps=cfg.finetune_steps * factor)
     ckpts = train_all(probe, data, resolve_checkpoint(cfg.init_from), variants=("di2",), baselines=("rgb",))
-    ecfg = EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
-                      progress=progress)
-    res = {v: evaluate(ckpts[v], cfg.tasks, root / "eval" / "rgb" / v, ecfg) for v in ("rgb", "di2")}
+    res = {v: evaluate(ckpts[v], cfg.tasks, root / "eval" / "rgb" / v, eval_config(cfg, progress))
+           for v in ("rgb", "di2")}
 
     out = {"factor": factor, "steps": {"warmup": probe.warmup_steps, "align": probe.align_steps,
                                        "codebook": probe.codebook_steps, "finetune": probe.finetune_steps,

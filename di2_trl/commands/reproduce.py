@@ -17,6 +17,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--notes", default=None, metavar="NOTES.md", help="Markdown appended to the published file")
     p.add_argument("--probe-budget", type=int, default=0, metavar="K",
                    help="after the study: DI² and RGB-RF again with K times every step budget (probe.json)")
+    p.add_argument("--plan", action="store_true",
+                   help="print what the study costs (episodes, training steps, core-hours from the measured rates) "
+                        "and write plan.json / plan.md into out_dir; runs nothing")
+    p.add_argument("--rates", default=None, metavar="FILE",
+                   help="the measured rates for --plan (default: docs/rates.json)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: every phase here, in order; ray: the phases as Ray tasks over a shared out_dir "
+                        "(pip install 'di2-trl[ray]')")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="--backend ray: the cluster to join (e.g. 10.0.0.1:6379 or ray://host:10001); "
+                        "default: start a local Ray instance")
+    p.add_argument("--max-retries", type=int, default=2, metavar="N",
+                   help="--backend ray: retries of a failed phase before the run stops naming it")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. trials=30")
 
@@ -32,7 +45,26 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
-    path = run_study(cfg, progress=not args.no_progress, log=print, probe_budget=args.probe_budget)
+    if args.plan:
+        from di2_trl.recipes.reproduce_plan import RATES, load_rates, make_plan, plan_markdown, write_plan
+
+        plan = make_plan(cfg, load_rates(args.rates or RATES), args.probe_budget)
+        print(plan_markdown(plan))
+        print("wrote " + ", ".join(map(str, write_plan(plan, cfg.out_dir))))
+        return 0
+    if args.backend == "ray":
+        import sys
+
+        from di2_trl.recipes.reproduce_ray import PhaseFailedError, run_ray
+
+        try:
+            path = run_ray(cfg, address=args.address, probe_budget=args.probe_budget, max_retries=args.max_retries,
+                           log=print)
+        except (PhaseFailedError, ModuleNotFoundError) as err:
+            print(f"di2 reproduce: {err}", file=sys.stderr)
+            return 1
+    else:
+        path = run_study(cfg, progress=not args.no_progress, log=print, probe_budget=args.probe_budget)
     print(f"wrote {path}")
     if args.publish:
         print(f"published {publish(cfg.out_dir, args.publish, args.notes)}")

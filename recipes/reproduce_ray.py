@@ -1,0 +1,177 @@
+"""``di2 reproduce --backend ray [--address ADDR]``: the study's phases (:mod:`recipes.reproduce_phases`) as
+Ray tasks over one shared output directory.
+
+- A phase is submitted once the phases it needs are recorded as done; Ray places it where its CPUs are free
+  (``workers`` CPUs for collection, training and evaluation, 1 for combining and the report).
+- A finished phase writes ``<out_dir>/phases/<name>.json`` atomically (its seconds and attempts); a rerun of
+  the same command skips every recorded phase, and each phase itself resumes what an interrupted attempt left
+  (collection, training and evaluation continue from their files).
+- A failed phase is retried ``max_retries`` times by Ray; then the run cancels what is still running and
+  stops with :class:`PhaseFailedError`, naming the phase, its attempts and its last error.
+- Every node must see ``out_dir`` at the same path (a shared filesystem) and have the package installed
+  (``pip install 'di2-trl[ray]'``); a relative ``out_dir`` is taken relative to the driver's directory,
+  which must then exist on the nodes too.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from di2_trl.io import atomic_write_json, read_json
+from di2_trl.recipes import reproduce as study
+from di2_trl.recipes.reproduce_phases import COMBINE, REPORT, Phase, run_phase, study_phases
+
+RECORDS = "phases"
+RECORD_FORMAT = "di2-phase/1"
+
+
+class PhaseFailedError(RuntimeError):
+    pass
+
+
+def record_path(out_dir: str | Path, name: str) -> Path:
+    return Path(out_dir) / RECORDS / f"{name}.json"
+
+
+def attempts_path(out_dir: str | Path, name: str) -> Path:
+    return Path(out_dir) / RECORDS / f"{name}.attempts.json"
+
+
+def is_done(out_dir: str | Path, name: str) -> bool:
+    path = record_path(out_dir, name)
+    return path.is_file() and read_json(path, "phase record").get("format") == RECORD_FORMAT
+
+
+def _attempts(out_dir: str | Path, name: str) -> dict[str, Any]:
+    path = attempts_path(out_dir, name)
+    return read_json(path, "phase attempts") if path.is_file() else {"attempts": 0, "errors": []}
+
+
+def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str) -> float:
+    """One attempt at phase ``name`` (a Ray task); records it done and returns its seconds."""
+    cfg = study.ReproduceConfig.from_dict(cfg_dict, source=f"ray phase {name}")
+    if not Path(cfg.out_dir).is_absolute():
+        if not Path(cwd).is_dir():
+            raise FileNotFoundError(f"phase {name!r}: out_dir {cfg.out_dir!r} is relative and the driver's directory "
+                                    f"{cwd} does not exist on this node; give an absolute out_dir on a shared "
+                                    "filesystem")
+        os.chdir(cwd)
+    phase = {p.name: p for p in study_phases(cfg, probe_budget)}[name]
+    tries = _attempts(cfg.out_dir, name)
+    tries["attempts"] += 1
+    atomic_write_json(attempts_path(cfg.out_dir, name), tries)
+    t0 = time.perf_counter()
+    try:
+        run_phase(cfg, phase)
+    except BaseException as err:
+        tries["errors"].append(f"{type(err).__name__}: {err}"[:2000])
+        atomic_write_json(attempts_path(cfg.out_dir, name), tries)
+        raise
+    seconds = time.perf_counter() - t0
+    atomic_write_json(record_path(cfg.out_dir, name), {
+        "format": RECORD_FORMAT, "phase": name, "kind": phase.kind, "seconds": seconds,
+        "attempts": tries["attempts"], "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "node": os.uname().nodename})
+    return seconds
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as err:
+        raise ModuleNotFoundError("--backend ray needs Ray: pip install 'di2-trl[ray]' (ray==2.60.0)") from err
+    return ray
+
+
+def connect(ray: Any, address: str | None, **init_kw: Any) -> bool:
+    """Join the cluster at ``address`` (None: start a local instance); True when this call started Ray (the
+    caller shuts it down). A Ray already initialised in this process is used as it is."""
+    if ray.is_initialized():
+        return False
+    try:
+        ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, **init_kw)
+    except Exception as err:  # Ray raises ConnectionError, RuntimeError or its own errors here
+        where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+        raise ConnectionError(f"cannot start or join {where}: {type(err).__name__}: {err}") from err
+    return True
+
+
+def _cpus(cfg: study.ReproduceConfig, phase: Phase) -> int:
+    return 1 if phase.kind in (COMBINE, REPORT) else max(1, cfg.workers)
+
+
+def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float) -> None:
+    """``timing.json`` of a Ray study: the seconds of the phases' tasks summed per group (they overlap on a
+    cluster) and the driver's wall time summed over runs."""
+    path = Path(cfg.out_dir) / "timing.json"
+    old = read_json(path, "timing") if path.is_file() else {}
+    groups: dict[str, float] = {}
+    for p in phases:
+        if is_done(cfg.out_dir, p.name) and p.kind != REPORT:
+            group = p.name.split("/", 1)[0].replace("analysis", "analyses")
+            seconds = float(read_json(record_path(cfg.out_dir, p.name), "phase record")["seconds"])
+            groups[group] = groups.get(group, 0.0) + seconds
+    ray_old = old if old.get("backend") == "ray" else {}
+    atomic_write_json(path, {"backend": "ray", "phases": groups, "runs": int(ray_old.get("runs", 0)) + 1,
+                             "total_s": float(ray_old.get("total_s", 0.0)) + wall_s,
+                             "note": "phases: task seconds summed per group (parallel on a cluster); total_s: wall"})
+
+
+def run_ray(cfg: study.ReproduceConfig, *, address: str | None = None, probe_budget: int = 0, max_retries: int = 2,
+            log: Callable[[str], None] = lambda s: None, **init_kw: Any) -> Path:
+    """Run (or continue) the study with every phase a Ray task; returns the path of ``RESULTS.md``.
+    ``init_kw`` go to ``ray.init`` when this call starts Ray (e.g. ``num_cpus``)."""
+    if max_retries < 0:
+        raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+    ray = import_ray()
+    t0 = time.perf_counter()
+    out = study.check_study_dir(cfg)
+    phases = study_phases(cfg, probe_budget)
+    done = {p.name for p in phases if is_done(out, p.name)}
+    log(f"ray: {len(phases)} phases, {len(done)} already done (records in {out / RECORDS})")
+    started = connect(ray, address, **init_kw)
+    try:
+        _schedule(ray, cfg, phases, done, probe_budget, max_retries, t0, log)
+    finally:
+        if started:
+            ray.shutdown()
+    return out / "RESULTS.md"
+
+
+def _schedule(ray: Any, cfg: study.ReproduceConfig, phases: list[Phase], done: set[str], probe_budget: int,
+              max_retries: int, t0: float, log: Callable[[str], None]) -> None:
+    remote = ray.remote(execute)
+    cwd, cfg_dict = os.getcwd(), cfg.to_dict()
+    waiting = [p for p in phases if p.name not in done]
+    running: dict[Any, Phase] = {}
+    while waiting or running:
+        for p in [p for p in waiting if all(a in done for a in p.after)]:
+            if p.kind == REPORT:
+                write_timing(cfg, phases, time.perf_counter() - t0)
+            attempts_path(cfg.out_dir, p.name).unlink(missing_ok=True)  # count this run's attempts only
+            ref = remote.options(num_cpus=_cpus(cfg, p), max_retries=max_retries, retry_exceptions=True,
+                                 name=p.name).remote(cfg_dict, p.name, probe_budget, cwd)
+            running[ref] = p
+            waiting.remove(p)
+        if not running:
+            raise RuntimeError(f"phases {[p.name for p in waiting]} wait for phases that never run")
+        finished, _ = ray.wait(list(running), num_returns=1)
+        for ref in finished:
+            p = running.pop(ref)
+            try:
+                seconds = ray.get(ref)
+            except Exception as err:
+                for other in running:
+                    ray.cancel(other)
+                ray.wait(list(running), num_returns=len(running), timeout=60)
+                tries = _attempts(cfg.out_dir, p.name)
+                last = tries["errors"][-1] if tries["errors"] else f"{type(err).__name__}: {err}"
+                raise PhaseFailedError(
+                    f"{cfg.out_dir}: phase {p.name!r} failed after {tries['attempts']} attempt(s) "
+                    f"(max_retries={max_retries}): {last}\n{len(done)} phases are done and recorded in "
+                    f"{Path(cfg.out_dir) / RECORDS}; fix the cause and rerun the same command to continue") from err
+            done.add(p.name)
+            log(f"ray: done {p.name} ({seconds:.0f} s) [{len(done)}/{len(phases)}]")

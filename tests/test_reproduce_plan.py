@@ -1,0 +1,120 @@
+"""`di2 reproduce --plan`: the cost of a study from the measured rates, checked against the rates file by
+hand-written arithmetic (a changed rate changes the plan), and the rates file against docs/BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from di2_trl import envs
+from di2_trl.recipes.reproduce import ABLATIONS, BASELINES, load_config
+from di2_trl.recipes.reproduce_plan import RATES, RatesError, load_rates, make_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _core_hours_by_hand(cfg, r: dict) -> dict[str, float]:
+    """Core-hours per group, from the config and the rates, written out here independently of the planner."""
+    cores, expert = r["eval"]["cores"], r["expert_episode_steps"]["value"]
+    limit = sum(envs.get_task(t).max_steps for t in cfg.tasks)
+    one_eval = cfg.trials * limit / r["eval"]["value"] + r["eval_startup"]["value"]
+    noise_limit = sum(envs.get_task(t).max_steps for t in cfg.tasks[: cfg.noise_tasks])
+    noise_runs = 4 * len(cfg.noise_severities) + 1  # rgbd, data_aug, mm_prompt, DI² on RGB-D; DI² on RGB once
+    noise = noise_runs * (cfg.noise_trials * noise_limit / r["eval"]["value"] + r["eval_startup"]["value"])
+    tr = r["train"]["values"]
+    b = cfg.batch_size
+    di2 = (cfg.warmup_steps * b / tr["warmup"] + cfg.align_steps * b / tr["align"]
+           + cfg.codebook_steps * b / tr["codebook"] + cfg.finetune_steps * b / tr["finetune"])
+    no_dac = di2 - cfg.codebook_steps * b / tr["codebook"]
+    base = (cfg.warmup_steps + cfg.finetune_steps) * b
+    baselines = base * (1 / tr["baseline/rgb"] + 3 / tr["warmup"] + 2 / tr["baseline/cmkd"])
+    return {
+        "collect": len(cfg.tasks) * cfg.demos * expert / r["collect"]["value"] * r["collect"]["cores"] / 3600,
+        "cache": len(cfg.tasks) * cfg.demos * expert / r["feature_cache"]["value"] * 2 / 3600,
+        "train": (2 * di2 + no_dac + baselines) * r["train"]["cores"] / 3600,
+        "eval": 13 * one_eval * cores / 3600,
+        "noise": noise * cores / 3600,
+    }
+
+
+def test_paper_plan_arithmetic_follows_the_rates():
+    cfg = load_config("paper", [])
+    rates = load_rates()
+    plan = make_plan(cfg, rates)
+    t = plan["total"]
+    assert t["demonstrations"] == 40 * 50
+    assert t["eval_episodes"] == 13 * 40 * 50 + (4 * 5 + 1) * 40 * 20
+    assert t["train_steps"] == 2 * 65_000 + 60_000 + len(BASELINES) * 40_000
+    assert plan["train_steps"]["di2"] == {"warmup": 20_000, "align": 20_000, "codebook": 5_000, "finetune": 20_000}
+    assert plan["train_steps"]["crd"] == {"baseline": 40_000} and set(plan["train_steps"]) == {
+        "di2", *ABLATIONS, *BASELINES}
+    hand = _core_hours_by_hand(cfg, rates["rates"])
+    assert t["core_hours"] == pytest.approx(sum(hand.values()), rel=1e-9)
+    rows = {r["phase"]: r for r in plan["phases"]}
+    assert rows["analysis/noise"]["core_hours"] == pytest.approx(hand["noise"], rel=1e-9)
+    assert rows["data/cache"]["core_hours"] == pytest.approx(hand["cache"], rel=1e-9)
+    assert t["gpu_hours"] is None and "no GPU rate" in plan["gpu"]
+    # the longest chain: data, cache, DI²'s four stages, then its slowest evaluation or analysis
+    assert t["critical_path_h"] < t["seconds"] / 3600
+
+
+def test_a_changed_rate_changes_the_plan(tmp_path):
+    cfg = load_config("small", ["trials=10"])
+    data = json.loads(RATES.read_text())
+    before = make_plan(cfg, load_rates())
+    data["rates"]["eval"]["value"] *= 2
+    data["rates"]["train"]["values"]["align"] /= 4
+    data["rates"]["train"]["cores"] = 8
+    data["rates"]["eval"]["gpus"] = 1
+    path = tmp_path / "rates.json"
+    path.write_text(json.dumps(data))
+    after = make_plan(cfg, load_rates(path))
+    rows0 = {r["phase"]: r for r in before["phases"]}
+    rows1 = {r["phase"]: r for r in after["phases"]}
+    start = data["rates"]["eval_startup"]["value"]
+    ev0, ev1 = rows0["eval/rgb/di2"]["seconds"], rows1["eval/rgb/di2"]["seconds"]
+    assert ev1 - start == pytest.approx((ev0 - start) / 2)
+    assert rows1["eval/rgb/di2"]["gpu_hours"] == pytest.approx(ev1 / 3600)
+    assert rows1["train/di2/align"]["seconds"] == pytest.approx(4 * rows0["train/di2/align"]["seconds"])
+    assert rows1["train/di2/align"]["core_hours"] == pytest.approx(16 * rows0["train/di2/align"]["core_hours"])
+    assert after["total"]["gpu_hours"] > 0 and after["total"]["core_hours"] != before["total"]["core_hours"]
+
+
+def test_the_rates_are_the_figures_of_benchmarks_md():
+    text = (ROOT / "docs" / "BENCHMARKS.md").read_text()
+    rates = load_rates()["rates"]
+    for key, entry in rates.items():
+        values = entry.get("values") or {"value": entry["value"]}
+        for name, v in values.items():
+            assert f"{v:g}" in text, f"rates.{key}.{name} = {v} is not a figure of docs/BENCHMARKS.md"
+        assert entry["section"].split(" (")[0].split(",")[0] in text, key
+        assert "docs/rates.json" in text
+
+
+def test_bad_rates_files_are_refused_naming_file_and_key(tmp_path):
+    data = json.loads(RATES.read_text())
+    data["rates"]["train"]["values"]["finetune"] = 0
+    bad = tmp_path / "rates.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(RatesError, match=rf"{bad}: 'rates.train.finetune' must be a positive number"):
+        load_rates(bad)
+    del data["rates"]["collect"]
+    bad.write_text(json.dumps(data))
+    with pytest.raises(RatesError, match="missing rate 'rates.collect'"):
+        load_rates(bad)
+    with pytest.raises(FileNotFoundError, match="rates file not found"):
+        load_rates(tmp_path / "none.json")
+
+
+def test_cli_plan_prints_and_writes_without_running(tmp_path, capsys):
+    from di2_trl.cli import main
+
+    out = tmp_path / "study"
+    assert main(["reproduce", "--scale", "paper", "--plan", f"out_dir={out}"]) == 0
+    text = capsys.readouterr().out
+    assert "core-hours" in text and "| di2 | 20,000 | 20,000 | 5,000 | 20,000 |" in text
+    assert sorted(p.name for p in out.iterdir()) == ["plan.json", "plan.md"]  # nothing ran
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["scale"] == "paper" and plan["total"]["demonstrations"] == 2000
