@@ -24,7 +24,16 @@ TINY = ["demos=2", "size=32", "trials=1", "workers=1", "batch_size=2", "warmup_s
 
 @pytest.fixture
 def local_ray():
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    last: Exception | None = None
+    for _ in range(2):  # Ray gives its raylet 30 s to register: an overloaded machine can miss that once
+        try:
+            ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+            break
+        except Exception as err:
+            ray.shutdown()
+            last = err
+    else:
+        pytest.skip(f"a local Ray instance did not start on this machine: {last}")
     yield ray
     ray.shutdown()
 
