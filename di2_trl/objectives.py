@@ -20,6 +20,7 @@ are not part of the policy: the trainer keeps them in its resume state, not in t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -256,7 +257,10 @@ class CodebookLoss(_Base):
 
 
 class CMKDLoss(ActionLoss):
-    """Action loss + weight·(1/cams)·Σ MSE(rgb tokens, sg(depth tokens)) (frozen depth teacher).
+    """Action loss + weight·Σ_cams MSE(rgb tokens, sg(depth tokens)) (frozen depth teacher).
+
+    The release sums the two cameras' MSEs (``cmkd_loss_num + cmkd_loss_bin``, weight 1.0);
+    ``camera_reduction="mean"`` divides by the number of cameras (this project's earlier form).
 
     Keys: those of :class:`ActionLoss` + ``student`` / ``teacher`` (per-camera prefixes)."""
 
@@ -270,61 +274,246 @@ class CMKDLoss(ActionLoss):
     out_keys = ["loss_pose", "loss_gripper", "loss_kd"]
 
     def __init__(self, cameras: Sequence[str] = keys.CAMERAS, network: TensorDictModuleBase | None = None, *,
-                 weight: float = 1.0, **action_kw: Any) -> None:
+                 weight: float = 1.0, camera_reduction: Literal["sum", "mean"] = "sum", **action_kw: Any) -> None:
         super().__init__(network, **action_kw)
-        self.cameras, self.weight = list(cameras), weight
+        if camera_reduction not in ("sum", "mean"):
+            raise ValueError(f"CMKDLoss: camera_reduction = {camera_reduction!r} is not 'sum' or 'mean'")
+        self.cameras, self.weight, self.camera_reduction = list(cameras), weight, camera_reduction
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         td = self._run(td)
         out = self.action_terms(td)
         k = self.tensor_keys
-        mse = [_token_mse(td, _cam(k.student, c), _cam(k.teacher, c), "CMKDLoss", k.mask) for c in self.cameras]
-        out["loss_kd"] = self.weight * torch.stack(mse).mean()
+        mse = torch.stack([_token_mse(td, _cam(k.student, c), _cam(k.teacher, c), "CMKDLoss", k.mask)
+                           for c in self.cameras])
+        out["loss_kd"] = self.weight * (mse.sum() if self.camera_reduction == "sum" else mse.mean())
         return TensorDict(out, batch_size=[])
 
 
+CRD_EPS = 1e-7  # CRD's eps in its NCE critic
+
+
 class CRDLoss(ActionLoss):
-    """Action loss + weight·InfoNCE between projected, L2-normalised pooled RGB and depth tokens.
+    """Action loss + weight·CRD (Tian et al., ICLR 2020) between pooled RGB tokens (student) and the frozen
+    depth teacher's pooled tokens.
 
-    In-batch negatives over the valid frames (the original CRD uses a memory bank). The two
-    projections are this loss's own parameters (:meth:`own_parameters`): give them to the optimiser too;
-    the trainer keeps them in its resume state (:meth:`own_state_dict`).
+    Embedding heads (CRD's ``Embed``): a linear map of each side's pooled tokens (mean over tokens and
+    cameras) to ``dim`` followed by L2 normalisation — ``student_proj`` / ``teacher_proj``, this loss's own
+    parameters (:meth:`own_parameters`; give them to the optimiser too).
 
-    Keys: those of :class:`ActionLoss` + ``student`` / ``teacher`` (per-camera prefixes).
+    With ``episodes`` ({dataset episode: frames}, the training episodes) the loss keeps CRD's memory bank
+    (``ContrastMemory``): one slot per training frame for each side, ``memory_student`` / ``memory_teacher``
+    [n, dim], initialised uniform in ±1/√(dim/3) and updated after each training batch to
+    ``normalise(momentum·slot + (1 − momentum)·embedding)``. Each frame ``i`` of a window is an anchor twice:
+    its student embedding ``s_i`` against the teacher memory, and its teacher embedding ``t_i`` against the
+    student memory. The positive is the other side's memory at the frame's own slot; the ``negatives`` K
+    are slots drawn uniformly, with replacement, from the frames of *other episodes* (one draw per window,
+    shared by its frames: a window never leaves its episode), never the anchor's own episode.
+
+    ``objective="nce"`` (default) is CRD's (its eq. 18, as its ``ContrastLoss``): with ``P = exp(v·m/τ)/Z``,
+    ``Z`` CRD's normalisation constant (mean of ``exp(·/τ)`` over the first training batch's scores times
+    ``n``, then fixed) and the noise term ``K/n``,
+    ``L = −(1/A)·Σ_i [log P_i⁺/(P_i⁺ + K/n) + Σ_k log (K/n)/(P_ik⁻ + K/n)]`` per direction; the CRD term is
+    the sum of the two directions. ``objective="infonce"``: −log softmax of the positive among the K + 1
+    scores ``/τ`` (the softmax variant), mean over anchors, summed over the two directions.
+
+    The bank, ``Z`` and the layout are loss state (buffers in :meth:`own_state_dict`): the trainer keeps them
+    in its resume state. In eval mode nothing is updated; a frame of an episode outside the bank (held-out
+    validation) takes the other side's current embedding as its positive.
+
+    Without ``episodes``: the in-batch InfoNCE of this project's earlier CRD (every valid frame of the batch
+    is a negative for the others, neighbouring frames of one window included) — not CRD's estimator; for
+    tests and experiments without a dataset.
+
+    Keys: those of :class:`ActionLoss` + ``student`` / ``teacher`` (per-camera prefixes) + ``episode`` /
+    ``step`` (the frame's dataset episode and its step in it, as the window batches carry them).
     """
 
     @dataclass
     class _AcceptedKeys(ActionLoss._AcceptedKeys):
         student: NestedKey = (keys.TOKENS, "rgb")
         teacher: NestedKey = (keys.TOKENS, "depth")
+        episode: NestedKey = keys.EPISODE
+        step: NestedKey = keys.STEP
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     out_keys = ["loss_pose", "loss_gripper", "loss_crd"]
+    _LAYOUT = ("bank_episode", "bank_start", "bank_length")
 
     def __init__(self, width: int, cameras: Sequence[str] = keys.CAMERAS,
-                 network: TensorDictModuleBase | None = None, *, dim: int = 128, temperature: float = 0.07,
-                 weight: float = 1.0, **action_kw: Any) -> None:
+                 network: TensorDictModuleBase | None = None, *, episodes: Mapping[int, int] | None = None,
+                 dim: int = 128, temperature: float = 0.07, negatives: int = 4096, momentum: float = 0.5,
+                 objective: Literal["nce", "infonce"] = "nce", weight: float = 1.0, **action_kw: Any) -> None:
         super().__init__(network, **action_kw)
+        if objective not in ("nce", "infonce"):
+            raise ValueError(f"CRDLoss: objective = {objective!r} is not 'nce' or 'infonce'")
+        if temperature <= 0 or negatives < 1 or not 0 <= momentum < 1:
+            raise ValueError(f"CRDLoss: need temperature > 0, negatives >= 1, 0 <= momentum < 1; got "
+                             f"{temperature}, {negatives}, {momentum}")
         self.cameras, self.temperature, self.weight = list(cameras), temperature, weight
+        self.negatives, self.momentum, self.objective = negatives, momentum, objective
         self.student_proj = nn.Linear(width, dim)
         self.teacher_proj = nn.Linear(width, dim)
+        self.has_bank = episodes is not None
+        if episodes is not None:
+            eps = sorted((int(e), int(n)) for e, n in episodes.items())
+            if len(eps) < 2 or any(n < 1 for _, n in eps):
+                raise ValueError(f"CRDLoss: the memory bank needs >= 2 episodes of >= 1 frame (negatives come from "
+                                 f"other episodes), got {dict(eps)}")
+            length = torch.tensor([n for _, n in eps], dtype=torch.int64)
+            self.register_buffer("bank_episode", torch.tensor([e for e, _ in eps], dtype=torch.int64))
+            self.register_buffer("bank_start", torch.cumsum(length, 0) - length)
+            self.register_buffer("bank_length", length)
+            n, stdv = int(length.sum()), 1.0 / math.sqrt(dim / 3)
+            self.register_buffer("memory_student", torch.rand(n, dim).mul_(2 * stdv).sub_(stdv))
+            self.register_buffer("memory_teacher", torch.rand(n, dim).mul_(2 * stdv).sub_(stdv))
+            self.register_buffer("z_student", torch.tensor(-1.0))  # CRD's Z of the student-anchor scores
+            self.register_buffer("z_teacher", torch.tensor(-1.0))
 
-    def contrastive(self, td: TensorDictBase) -> torch.Tensor:
+    @property
+    def bank_size(self) -> int:
+        return int(self.memory_student.shape[0]) if self.has_bank else 0
+
+    # --- embeddings, slots, negatives ------------------------------------------------------------------
+    def embed(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(s, t, valid)``: L2-normalised embeddings ``[W, T, dim]`` of the student and the (stop-gradient)
+        teacher per frame, and the valid-frame mask ``[W, T]`` (windows ``W``: every batch dim but the last)."""
         k = self.tensor_keys
         s = torch.stack([_get(td, _cam(k.student, c), "CRDLoss") for c in self.cameras], -3).float()
         t = torch.stack([_get(td, _cam(k.teacher, c), "CRDLoss") for c in self.cameras], -3).float().detach()
-        w = _mask(td, s, 3, k.mask).reshape(-1) > 0
-        s = F.normalize(self.student_proj(s.mean((-2, -3))).reshape(-1, self.student_proj.out_features)[w], dim=-1)
-        t = F.normalize(self.teacher_proj(t.mean((-2, -3))).reshape(-1, self.teacher_proj.out_features)[w], dim=-1)
+        valid = _mask(td, s, 3, k.mask) > 0
+        s = F.normalize(self.student_proj(s.mean((-2, -3))), dim=-1)
+        t = F.normalize(self.teacher_proj(t.mean((-2, -3))), dim=-1)
+        T = s.shape[-2] if s.dim() >= 3 else 1
+        return s.reshape(-1, T, s.shape[-1]), t.reshape(-1, T, t.shape[-1]), valid.reshape(-1, T)
+
+    def slots(self, td: TensorDictBase, shape: torch.Size) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(slot, ordinal)`` ``[W, T]`` of every frame: its bank slot and its episode's position in the bank
+        (-1 for both when the episode is not in the bank)."""
+        k = self.tensor_keys
+        ep = _get(td, k.episode, "CRDLoss").reshape(shape).long()
+        step = _get(td, k.step, "CRDLoss").reshape(shape).long()
+        pos = torch.searchsorted(self.bank_episode, ep).clamp(max=len(self.bank_episode) - 1)
+        inside = self.bank_episode[pos] == ep
+        ordinal = torch.where(inside, pos, -1)
+        length = self.bank_length[pos]
+        bad = inside & ((step < 0) | (step >= length))
+        if bad.any():
+            i = int(bad.flatten().nonzero()[0, 0])
+            raise ValueError(f"CRDLoss: {k.step!r} = {int(step.flatten()[i])} of episode {int(ep.flatten()[i])} is "
+                             f"outside its {int(length.flatten()[i])} memory-bank slots")
+        slot = torch.where(inside, self.bank_start[pos] + step, -1)
+        return slot, ordinal
+
+    def sample_negatives(self, ordinal: torch.Tensor) -> torch.Tensor:
+        """``[W, K]`` slots drawn uniformly (with replacement) from the frames of the episodes other than each
+        window's ``ordinal`` (-1: any slot), from the global torch RNG (restored on resume)."""
+        n, o = self.bank_size, ordinal.cpu()
+        inside = o >= 0
+        start = torch.where(inside, self.bank_start.cpu()[o.clamp(min=0)], n).unsqueeze(-1)
+        length = torch.where(inside, self.bank_length.cpu()[o.clamp(min=0)], 0).unsqueeze(-1)
+        pool = n - length
+        # drawn on the CPU generator whatever the device: the one the resume state restores
+        u = (torch.rand(o.shape[0], self.negatives, dtype=torch.float64) * pool).long().minimum(pool - 1)
+        return (u + length * (u >= start)).to(ordinal.device)  # skip the window's own episode
+
+    # --- the objective -----------------------------------------------------------------------------------
+    def nce(self, pos: torch.Tensor, neg: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """CRD's NCE loss of ``A`` anchors: scores ``pos [A]`` and ``neg [A, K]`` (dot products of unit vectors),
+        normalisation constant ``z``."""
+        k, pn = neg.shape[-1], 1.0 / self.bank_size
+        p_pos = torch.exp(pos / self.temperature) / z
+        p_neg = torch.exp(neg / self.temperature) / z
+        log_d1 = torch.log(p_pos / (p_pos + k * pn + CRD_EPS))
+        log_d0 = torch.log((k * pn) / (p_neg + k * pn + CRD_EPS))
+        return -(log_d1.sum() + log_d0.sum()) / pos.shape[0]
+
+    def infonce(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+        logits = torch.cat([pos.unsqueeze(-1), neg], -1) / self.temperature
+        return F.cross_entropy(logits, torch.zeros(pos.shape[0], dtype=torch.long, device=pos.device))
+
+    def _z(self, name: str, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+        z = getattr(self, name)
+        if z > 0:
+            return z
+        est = torch.cat([pos.unsqueeze(-1), neg], -1).detach().div(self.temperature).exp().mean() * self.bank_size
+        if self.training:  # CRD fixes Z at its first training batch
+            z.copy_(est)
+        return est
+
+    def direction(self, anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, valid: torch.Tensor,
+                  z_name: str) -> torch.Tensor:
+        """One direction of CRD: the valid frames of ``anchor [W, T, d]`` against their ``positive [W, T, d]``
+        and their window's ``negative [W, K, d]``."""
+        pos = (anchor * positive).sum(-1)[valid]
+        neg = torch.einsum("wtd,wkd->wtk", anchor, negative)[valid]
+        if self.objective == "infonce":
+            return self.infonce(pos, neg)
+        return self.nce(pos, neg, self._z(z_name, pos, neg))
+
+    def contrastive(self, td: TensorDictBase, negatives: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """The CRD terms of ``td``: ``{"student": ..., "teacher": ...}`` (the two anchor directions, memory bank)
+        or ``{"in_batch": ...}`` (no bank). ``negatives`` [W, K]: the bank slots to contrast each window with
+        (CRD's ``contrast_idx``; default: :meth:`sample_negatives`)."""
+        s, t, valid = self.embed(td)
+        if not self.has_bank:
+            return {"in_batch": self._in_batch(s[valid], t[valid])}
+        slot, ordinal = self.slots(td, valid.shape)
+        in_bank = slot >= 0
+        if self.training and bool((valid & ~in_bank).any()):
+            ep = _get(td, self.tensor_keys.episode, "CRDLoss").reshape(valid.shape)[valid & ~in_bank]
+            raise KeyError(f"CRDLoss: training frames of episodes {sorted(set(ep.tolist()))} have no memory-bank "
+                           f"slot (the bank holds episodes {self.bank_episode.tolist()})")
+        window_ep = torch.where(valid, ordinal, -1).amax(-1)  # a window's episode (-1: outside the bank)
+        if negatives is None:
+            negatives = self.sample_negatives(window_ep)
+        if negatives.shape[0] != valid.shape[0]:
+            raise ValueError(f"CRDLoss: negatives {list(negatives.shape)} for {valid.shape[0]} windows")
+        if not bool(valid.any()):
+            zero = s.sum() * 0.0
+            return {"student": zero, "teacher": zero}
+        mem_s, mem_t = self.memory_student, self.memory_teacher
+        held, at = (slot < 0).unsqueeze(-1), slot.clamp(min=0)
+        pos_t = torch.where(held, t, mem_t[at])  # the teacher side's positive of each student anchor
+        pos_s = torch.where(held, s.detach(), mem_s[at])
+        terms = {"student": self.direction(s, pos_t, mem_t[negatives], valid, "z_student"),
+                 "teacher": self.direction(t, pos_s, mem_s[negatives], valid, "z_teacher")}
+        if self.training:
+            self._update(slot[valid], s[valid].detach(), t[valid].detach())
+        return terms
+
+    @torch.no_grad()
+    def _update(self, slot: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> None:
+        """CRD's momentum update of the frames' slots; a slot seen twice in the batch takes its first frame."""
+        keep = slot >= 0
+        slot, s, t = slot[keep], s[keep], t[keep]
+        uniq, inv = torch.unique(slot, return_inverse=True)
+        first = torch.full((uniq.numel(),), slot.numel(), dtype=torch.long, device=slot.device).scatter_reduce_(
+            0, inv, torch.arange(slot.numel(), device=slot.device), "amin")
+        for mem, v in ((self.memory_student, s), (self.memory_teacher, t)):
+            mem[uniq] = F.normalize(mem[uniq] * self.momentum + v[first] * (1 - self.momentum), dim=-1)
+
+    def _in_batch(self, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         logits = s @ t.t() / self.temperature
         return F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         td = self._run(td)
         out = self.action_terms(td)
-        out["loss_crd"] = self.weight * self.contrastive(td)
+        terms = self.contrastive(td)
+        out["loss_crd"] = self.weight * sum(terms.values())
+        for name, v in terms.items():
+            out[f"crd_{name}"] = v.detach()
         return TensorDict(out, batch_size=[])
+
+    def load_own_state_dict(self, state: Mapping[str, torch.Tensor], source: str = "loss state") -> None:
+        for name in self._LAYOUT if self.has_bank else ():
+            if name in state and not torch.equal(state[name], getattr(self, name)):
+                raise ValueError(f"{source}: CRD memory bank of another layout ({name} differs: the saved bank holds "
+                                 f"episodes {state.get('bank_episode', torch.empty(0)).tolist()}, this run's "
+                                 f"{self.bank_episode.tolist()}); resume on the same data and split")
+        super().load_own_state_dict(state, source)
 
 
 def make_loss(variant: str, stage: str, chains: Any, **kw: Any) -> LossModule:

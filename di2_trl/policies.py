@@ -85,6 +85,10 @@ VARIANTS: dict[str, VariantSpec] = {
                        deploy_depth="q_pred", rgbd_deploy_depth="q_real"),
     "di2_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
                               rgbd_deploy_depth="real"),
+    # Table III's first row: no DCM (the release's MLP in its place) and no DAC
+    "di2_mlp_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
+                                  rgbd_deploy_depth="real", components={"dcm": "mlp"}),
+    # not a row of the paper: the MLP in place of the DCM, with the codebook
     "di2_mlp": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
                            deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"}),
 }
@@ -92,7 +96,7 @@ VARIANTS: dict[str, VariantSpec] = {
 # the one list of the training stages and of the variants each trains (recipes, CLI and configs import these)
 STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 DI2_STAGES: tuple[str, ...] = ("warmup", "align", "codebook", "finetune")  # the stages of a DI² variant
-DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp", "di2_no_dac", "di2_gt")
+DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt")
 BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
 # the depth tokens a stage's training chain fuses when not the variant's own: warm-up trains the fusion on
 # RGB + *real, unquantised* depth tokens (METHOD.md stage 1), before the DCM and the codebook are trained
@@ -118,7 +122,9 @@ REGISTRY: dict[str, dict[str, Factory]] = {
     "proj_rgb": {"perceiver": lambda c: PerceiverResampler(c.perceiver, c.vit.width, c.width)},
     "proj_depth": {"perceiver": lambda c: PerceiverResampler(c.perceiver, c.vit.width, c.width)},
     "dcm": {"dcm": lambda c: DCM(c.dcm, _dcm_in(c), c.width, c.dcm.tokens or c.perceiver.latents),
-            "mlp": lambda c: MLPCompletion(c.dcm, _dcm_in(c), c.width, c.perceiver.latents)},
+            "mlp": lambda c: MLPCompletion(c.dcm, _dcm_in(c), c.width, c.perceiver.latents),
+            # the MLP of this project before the release's was adopted (LayerNorm, ×ff_mult GELU, LayerNorm)
+            "mlp_wide": lambda c: MLPCompletion(c.dcm, _dcm_in(c), c.width, c.perceiver.latents, shape="wide")},
     "codebook": {"dac": lambda c: DepthAwareCodebook(c.codebook, c.width)},
     "fusion": {"gated_xattn": lambda c: GatedFusion(c.fusion, c.width)},
     "head": {"lstm": lambda c: ActionHead(c.head, head_in_dim(c))},
@@ -291,7 +297,7 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
     cfg = cfg or ModelConfig()
     check_trusted(cfg, trust_code)
     spec = VARIANTS[variant]
-    if spec.completion and component_choice("dcm", cfg, spec)[0] == "mlp" and cfg.dcm.input == "vit":
+    if spec.completion and component_choice("dcm", cfg, spec)[0] in ("mlp", "mlp_wide") and cfg.dcm.input == "vit":
         raise ValueError("components.dcm = 'mlp' needs dcm.input='proj_rgb' (a token-wise MLP keeps the token count)")
     mods: dict[str, nn.Module] = {}
     # the ViT is always a module of the chains (and of every checkpoint); from_cache only decides that the
@@ -467,23 +473,59 @@ def stage_modules(chains: PolicyChains, stage: str) -> set[str]:
     return names & have
 
 
-def set_trainable(chains: PolicyChains, stage: str) -> list[nn.Parameter]:
-    """Freeze everything but the modules ``stage`` trains; return their parameters for the optimiser.
+# stages after pre-training: the fusion's LM-side parts stay frozen (release: MPT frozen, its gated
+# cross-attention, input embeddings and head trained) unless cfg.finetune_lm
+_LM_FROZEN_STAGES = ("warmup", "finetune", "baseline")
 
-    Frozen modules are also put in eval mode (no dropout, no codebook re-initialisation); call this
-    after ``chains.train.train()``.
+
+def stage_frozen_parts(chains: PolicyChains, stage: str) -> list[str]:
+    """Parameter-name prefixes (``"fusion.lm"``, ``"fusion.norm"``) frozen *inside* the modules ``stage`` trains:
+    the fusion's ``LM_PARTS`` (:class:`~di2_trl.modules.contracts.FusionSlot`) after pre-training, unless
+    ``cfg.finetune_lm``. Empty for a stage that does not train the fusion or a fusion without ``LM_PARTS``."""
+    if stage not in _LM_FROZEN_STAGES or chains.cfg.finetune_lm or "fusion" not in stage_modules(chains, stage):
+        return []
+    fusion = chains.modules["fusion"]
+    return [f"fusion.{part}" for part in getattr(fusion, "LM_PARTS", ()) if hasattr(fusion, part)]
+
+
+def stage_parameters(chains: PolicyChains, stage: str) -> list[str]:
+    """Names (in ``chains.modules``) of every parameter ``stage`` trains, in registration order: those of
+    :func:`stage_modules` less :func:`stage_frozen_parts`."""
+    names, frozen = stage_modules(chains, stage), stage_frozen_parts(chains, stage)
+    return [n for n, _ in chains.modules.named_parameters() if n.split(".", 1)[0] in names
+            and not any(n == f or n.startswith(f + ".") for f in frozen)]
+
+
+def set_trainable(chains: PolicyChains, stage: str) -> list[nn.Parameter]:
+    """Freeze everything but the parameters ``stage`` trains (:func:`stage_parameters`); return them for the
+    optimiser.
+
+    Modules the stage does not train are also put in eval mode (no dropout, no codebook re-initialisation);
+    call this after ``chains.train.train()``.
     """
-    names = stage_modules(chains, stage)
-    params: list[nn.Parameter] = []
+    names, trained = stage_modules(chains, stage), set(stage_parameters(chains, stage))
     for name, mod in chains.modules.items():
-        on = name in names
-        mod.requires_grad_(on)
-        if not on:
+        if name not in names:
             mod.eval()
-        params += [p for p in mod.parameters() if on]
+    params: list[nn.Parameter] = []
+    for name, p in chains.modules.named_parameters():
+        p.requires_grad_(name in trained)
+        if name in trained:
+            params.append(p)
     if not params:
         raise ValueError(f"stage '{stage}' of variant '{chains.variant}' has no trainable parameters")
     return params
+
+
+def decayed_parameters(chains: PolicyChains) -> list[nn.Parameter]:
+    """The parameters the release applies weight decay to: the linear weights of the gated cross-attention
+    (``fusion.XATTN``), not its tanh gates, norms or biases (its ``get_grouped_params``); none for a fusion
+    without ``XATTN``. :func:`di2_trl.train.loop.make_optimizer` gives every other parameter no decay."""
+    fusion = chains.modules["fusion"]
+    part = getattr(fusion, "XATTN", None)
+    if part is None or not hasattr(fusion, part):
+        return []
+    return [m.weight for m in getattr(fusion, part).modules() if isinstance(m, nn.Linear)]
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
@@ -494,5 +536,6 @@ __all__ = [
     "VARIANTS", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "STAGE_TRAIN_DEPTH", "REGISTRY",
     "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
-    "register_component", "set_trainable", "stage_modules", "count_parameters", "head_in_dim",
+    "register_component", "set_trainable", "stage_modules", "stage_parameters", "stage_frozen_parts",
+    "decayed_parameters", "count_parameters", "head_in_dim",
 ]

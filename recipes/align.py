@@ -15,6 +15,7 @@ from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
     cli,
+    decayed_parameters,
     run_name,
     save_final,
     set_trainable,
@@ -62,7 +63,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         params = set_trainable(chains, STAGE)
         # loss: MSE between the DCM's predicted depth tokens and the frozen depth branch's, per camera
         loss = StageLoss(AlignLoss(list(chains.cfg.cameras), chains.train), chains, STAGE, cfg.train)
-        optimizer = make_optimizer(params, cfg.train)
+        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(chains))  # release: x-attn weights only
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
 

@@ -18,6 +18,7 @@ from di2_trl.recipes.common import (
     StageLoss,
     action_loss_kw,
     cli,
+    decayed_parameters,
     run_name,
     save_final,
     set_trainable,
@@ -65,19 +66,21 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         data = stage_data(cfg, chains, dist)
         # trainable: RGB perceiver, text side, fusion, head (+ the depth perceiver unless it is a teacher)
         params = set_trainable(chains, STAGE)
-        # loss: the action loss; + MSE to the teacher's tokens (cmkd) or InfoNCE against them (crd), whose
-        # projections are the loss's own parameters: trained too, and kept in the step checkpoints
-        kw, cams = action_loss_kw(cfg), list(chains.cfg.cameras)
+        # loss: the action loss; + MSE to the teacher's tokens summed over cameras (cmkd) or CRD against them
+        # (crd: its embedding heads are the loss's own parameters, trained too; they and its memory bank of the
+        # training frames are kept in the step checkpoints)
+        kw, cams, lc = action_loss_kw(cfg), list(chains.cfg.cameras), cfg.loss
         if cfg.variant == "cmkd":
-            core = CMKDLoss(cams, chains.train, weight=cfg.loss.kd_weight, **kw)
+            core = CMKDLoss(cams, chains.train, weight=lc.kd_weight, camera_reduction=lc.kd_camera_reduction, **kw)
         elif cfg.variant == "crd":
-            core = CRDLoss(chains.cfg.width, cams, chains.train, weight=cfg.loss.crd_weight,
-                           temperature=cfg.loss.crd_temperature, **kw)
+            core = CRDLoss(chains.cfg.width, cams, chains.train, episodes=data.train_episode_lengths(),
+                           dim=lc.crd_dim, temperature=lc.crd_temperature, negatives=lc.crd_negatives,
+                           momentum=lc.crd_momentum, objective=lc.crd_objective, weight=lc.crd_weight, **kw)
         else:
             core = ActionLoss(chains.train, **kw)
         loss = StageLoss(core, chains, STAGE, cfg.train)
         params += loss.own_parameters()
-        optimizer = make_optimizer(params, cfg.train)
+        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(chains))  # release: x-attn weights only
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
 

@@ -16,6 +16,7 @@ from di2_trl.recipes.common import (
     RunConfig,
     StageLoss,
     cli,
+    decayed_parameters,
     run_name,
     save_final,
     set_trainable,
@@ -63,7 +64,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         params = set_trainable(chains, STAGE)
         # loss: the codebook's VQ loss β‖z − sg(z_q)‖² + ‖z_q − sg(z)‖² and its usage statistics
         loss = StageLoss(CodebookLoss(chains.train), chains, STAGE, cfg.train)
-        optimizer = make_optimizer(params, cfg.train)
+        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(chains))  # release: x-attn weights only
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
 

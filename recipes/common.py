@@ -14,7 +14,7 @@ import dataclasses
 import shutil
 import warnings
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -33,7 +33,9 @@ from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stag
     VARIANTS,
     PolicyChains,
     build_policy,
+    decayed_parameters,
     set_trainable,
+    stage_frozen_parts,
     stage_modules,
     stage_train_depth,
 )
@@ -79,11 +81,19 @@ LOSS_STATE_FORMAT = "di2-loss-state/1"
 
 @dataclasses.dataclass
 class LossConfig(Config):
+    BOUNDS: ClassVar[dict[str, str]] = {"crd_temperature": "(0, inf)", "crd_negatives": "[1, inf)",
+                                        "crd_momentum": "[0, 1)", "crd_dim": "[1, inf)"}
     pose_loss: Literal["huber", "mse"] = "huber"  # release: Huber; paper: MSE
     gripper_weight: float = 0.01
-    kd_weight: float = 1.0  # CMKD: weight of MSE(rgb tokens, depth tokens)
-    crd_weight: float = 1.0  # CRD: weight of the InfoNCE term
-    crd_temperature: float = 0.07
+    kd_weight: float = 1.0  # CMKD: weight of Σ_cams MSE(rgb tokens, depth tokens)
+    kd_camera_reduction: Literal["sum", "mean"] = "sum"  # release: the cameras' MSEs summed
+    crd_weight: float = 1.0  # CRD: weight of the contrastive term
+    crd_temperature: float = 0.07  # τ (CRD's nce_t)
+    # CRD (Tian et al.) with its memory bank of the training frames: its NCE objective or the softmax one
+    crd_objective: Literal["nce", "infonce"] = "nce"
+    crd_negatives: int = 4096  # K negatives per window, drawn from other episodes (CRD's nce_k: 16384)
+    crd_momentum: float = 0.5  # the bank's momentum (CRD's nce_m)
+    crd_dim: int = 128  # the embedding heads' output (CRD's feat_dim)
 
 
 @dataclasses.dataclass
@@ -277,6 +287,7 @@ def checkpoint_extra(cfg: RunConfig, model: StageModel, data: RunData) -> dict[s
         "init_from": str(model.init_from) if model.init_from is not None else "",
         "init_modules": model.init_modules,
         "trained_modules": sorted(stage_modules(model.chains, cfg.stage)),
+        "frozen_parts": stage_frozen_parts(model.chains, cfg.stage),  # frozen inside them (the LM side)
         "image_size": image_size(ds),
         "split": data.split,
         "run_config": cfg.to_dict(),
@@ -298,7 +309,7 @@ def stage_run_state(cfg: RunConfig, model: StageModel, data: RunData, loss: Stag
     def load_model(d: Path) -> None:
         chains.modules.load_state_dict(read_state(d))  # verified against the checkpoint's header
 
-    own = bool(loss.own_parameters())
+    own = bool(loss.own_state_dict())  # parameters (CRD's heads) or buffers (its memory bank)
     if dist.is_main:
         check_resume_config(cfg, out, resume)
         out.mkdir(parents=True, exist_ok=True)

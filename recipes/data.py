@@ -47,6 +47,12 @@ class RunData:
     env: dict[str, Any]
     # the held-out split, as checkpoints record it (extra["split"]; read by evaluation's analyses)
     split: dict[str, Any] = dataclasses.field(default_factory=dict)
+    train_episodes: list[int] = dataclasses.field(default_factory=list)  # the episodes ``train`` samples from
+
+    def train_episode_lengths(self) -> dict[int, int]:
+        """{episode: frames} of the training episodes (CRD's memory bank has a slot per training frame)."""
+        lengths = self.dataset.episode_bounds()[1]
+        return {int(e): int(lengths[e]) for e in self.train_episodes}
 
 
 def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
@@ -96,8 +102,8 @@ def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: Di
     tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)
     va = (make_window_buffer(ds, val_eps, wcfg, features=features, shuffle=False, extra_transforms=extra)
           if val_eps else None)
-    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}), split_record(ds, wcfg.val_fraction,
-                                                                             wcfg.split_seed, val_eps))
+    return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}),
+                   split_record(ds, wcfg.val_fraction, wcfg.split_seed, val_eps), list(train_eps))
 
 
 def split_record(ds: Any, val_fraction: float, split_seed: int, heldout: list[int]) -> dict[str, Any]:

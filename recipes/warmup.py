@@ -20,6 +20,7 @@ from di2_trl.recipes.common import (
     StageLoss,
     action_loss_kw,
     cli,
+    decayed_parameters,
     run_name,
     save_final,
     set_trainable,
@@ -68,7 +69,7 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         params = set_trainable(chains, STAGE)
         # loss: the action loss on RGB + real depth tokens (Huber pose + 0.01·BCE gripper)
         loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train)
-        optimizer = make_optimizer(params, cfg.train)
+        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(chains))  # release: x-attn weights only
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
 

@@ -78,7 +78,7 @@ def test_cmkd_loss_stop_gradient_on_teacher():
     td = _token_td()
     td.update(_pred_td(4, 2))
     out = CMKDLoss(CFG.cameras)(td)
-    expect = sum(F.mse_loss(td[keys.rgb_tokens(c)], td[keys.depth_tokens(c)]) for c in CFG.cameras) / 2
+    expect = sum(F.mse_loss(td[keys.rgb_tokens(c)], td[keys.depth_tokens(c)]) for c in CFG.cameras)  # release: summed
     torch.testing.assert_close(out["loss_kd"], expect)
     out["loss_kd"].backward()
     assert td[keys.rgb_tokens("front")].grad is not None and td[keys.depth_tokens("front")].grad is None

@@ -20,6 +20,7 @@ from di2_trl.policies import (
     register_component,
     set_trainable,
     stage_modules,
+    stage_parameters,
 )
 from tests._di2_batch import ToyEnv, frame_batch, open_gates, window_batch
 
@@ -104,15 +105,17 @@ def _grads_match_stage(ch, variant: str, stage: str) -> None:
     out = loss_mod(window_batch(CFG, 6, 4))  # 6 windows: modality dropout keeps both modalities somewhere
     total_loss(out).backward()
     trained = stage_modules(ch, stage)
+    trainable = set(stage_parameters(ch, stage))  # the trained modules less the frozen LM side
     ids = {id(p) for p in params}
+    for name, p in ch.modules.named_parameters():
+        if name in trainable:
+            assert p.requires_grad and id(p) in ids, f"{variant}/{stage}: {name} not trained"
+        else:
+            assert p.grad is None and id(p) not in ids, f"{variant}/{stage}: frozen {name} got a gradient"
     for name, mod in ch.modules.items():
         grads = [p.grad for p in mod.parameters()]
         if name in trained:
-            assert all(p.requires_grad for p in mod.parameters())
             assert any(g is not None and g.abs().sum() > 0 for g in grads), f"{variant}/{stage}: {name} got no grad"
-        else:
-            assert all(g is None for g in grads), f"{variant}/{stage}: frozen {name} got a gradient"
-            assert not any(id(p) in ids for p in mod.parameters())
 
 
 STAGE_CASES = [("rgb", "pretrain"), ("rgb", "baseline"), ("rgbd", "baseline"), ("data_aug", "baseline"),

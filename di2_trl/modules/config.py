@@ -190,6 +190,10 @@ class ModelConfig(Config):
     dropout_p_depth: float = 0.3
     # stage 1: the release trains the RGB perceiver too; the paper freezes the RGB model
     warmup_train_rgb_perceiver: bool = True
+    # after pre-training the release keeps the LM (MPT) frozen and trains its gated cross-attention, input
+    # embeddings and head; here the fusion's LM-side blocks (GatedFusion.LM_PARTS) stay frozen likewise.
+    # True: every later stage trains the whole fusion (the behaviour before)
+    finetune_lm: bool = False
     # depth the di2 fusion sees in training: the release fine-tunes on real depth through the codebook
     di2_train_depth: Literal["real", "pred"] = "real"
     # component per slot, overriding the variant's default (the one selection rule: docs/MODULES.md):

@@ -93,7 +93,13 @@ class CodebookSlot(Protocol):
 class FusionSlot(Protocol):
     """``forward(text [*B, L, D], text_mask bool [*B, L], visual [*B, M, D], visual_mask bool [*B, M])
     -> hidden [*B, L, D]``. A row may have no visible visual token (modality dropout); the hidden states
-    at masked text positions are ignored (max-pooled over ``text_mask``)."""
+    at masked text positions are ignored (max-pooled over ``text_mask``).
+
+    Optional (release fidelity, :func:`di2_trl.policies.stage_frozen_parameters` /
+    :func:`~di2_trl.policies.decayed_parameters`): ``LM_PARTS: tuple[str, ...]`` — the submodules that stand
+    for the frozen pre-trained language model (they stay frozen after pre-training); ``XATTN: str`` — the
+    submodule of the gated cross-attention, whose linear weights get weight decay. A fusion without them
+    trains whole and gets no weight decay."""
 
     def forward(self, text: torch.Tensor, text_mask: torch.Tensor, visual: torch.Tensor,
                 visual_mask: torch.Tensor) -> torch.Tensor: ...

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -47,16 +48,27 @@ class DCM(nn.Module):
 
 
 class MLPCompletion(nn.Module):
-    """Ablation (no DCM): a token-wise MLP from RGB tokens to depth tokens (needs k = N)."""
+    """Ablation (no DCM): a token-wise MLP from RGB tokens to depth tokens (needs k = N).
 
-    def __init__(self, cfg: DCMConfig, dim_in: int, width: int, tokens: int) -> None:
+    ``shape="release"`` is the release's (``pred_depth.py``, ``pred_type="linear"``): d → d/2, ReLU, → d, on
+    the Proj_rgb tokens, no norm. ``"wide"`` is this project's earlier one (LayerNorm, d → d·ff_mult, GELU,
+    → d, LayerNorm), kept as the ``mlp_wide`` component for checkpoints trained with it."""
+
+    def __init__(self, cfg: DCMConfig, dim_in: int, width: int, tokens: int,
+                 shape: Literal["release", "wide"] = "release") -> None:
         super().__init__()
         self.cfg = cfg
         self.dim_in = dim_in
-        self.net = nn.Sequential(
-            nn.LayerNorm(dim_in), nn.Linear(dim_in, width * cfg.ff_mult), nn.GELU(),
-            nn.Linear(width * cfg.ff_mult, width), nn.LayerNorm(width),
-        )
+        if shape == "release":
+            hidden = max(1, width // 2)
+            self.net = nn.Sequential(nn.Linear(dim_in, hidden), nn.ReLU(), nn.Linear(hidden, width))
+        elif shape == "wide":
+            self.net = nn.Sequential(
+                nn.LayerNorm(dim_in), nn.Linear(dim_in, width * cfg.ff_mult), nn.GELU(),
+                nn.Linear(width * cfg.ff_mult, width), nn.LayerNorm(width),
+            )
+        else:
+            raise ValueError(f"MLPCompletion: shape must be 'release' or 'wide', got {shape!r}")
 
     def forward(self, rgb_tokens: torch.Tensor) -> torch.Tensor:
         check_last_dims(rgb_tokens, (None, self.dim_in), "MLP completion input (RGB tokens)")

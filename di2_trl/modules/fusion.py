@@ -153,7 +153,14 @@ class LMBlock(nn.Module):
 
 
 class GatedFusion(nn.Module):
-    """(text [..., L, D], mask [..., L], visual [..., M, D], visual mask [..., M]) → hidden [..., L, D]."""
+    """(text [..., L, D], mask [..., L], visual [..., M, D], visual mask [..., M]) → hidden [..., L, D].
+
+    ``lm`` (the self-attention blocks) and ``norm`` (the final norm) stand for the pre-trained LM, frozen
+    after pre-training as the release keeps MPT (``LM_PARTS``); ``xattn`` is the gated cross-attention,
+    the only part the release applies weight decay to (``XATTN``)."""
+
+    LM_PARTS: tuple[str, ...] = ("lm", "norm")
+    XATTN: str = "xattn"
 
     def __init__(self, cfg: FusionConfig, width: int) -> None:
         super().__init__()

@@ -20,6 +20,10 @@ class OptimConfig(Config):
     name: Literal["adamw", "adam"] = "adamw"
     lr: float = 1e-4
     weight_decay: float = 0.1
+    # which parameters AdamW decays: "release" — those the recipe names (the release's rule: the linear weights
+    # of the gated cross-attention, di2_trl.policies.decayed_parameters), every other one gets none;
+    # "all" — every trainable parameter (the behaviour before)
+    decay: Literal["release", "all"] = "release"
     betas: tuple[float, float] = (0.9, 0.999)
     # the release uses a constant schedule with linear warm-up
     schedule: Literal["constant", "cosine"] = "constant"

@@ -37,13 +37,22 @@ SUMMARY = "summary.json"
 
 
 # --- optimisation ----------------------------------------------------------------------------------
-def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
+def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig,
+                   decay: Iterable[torch.nn.Parameter] | None = None) -> torch.optim.Optimizer:
+    """Adam / AdamW over ``params``. AdamW with ``optim.decay = "release"`` and ``decay`` given: two parameter
+    groups, the ``params`` among ``decay`` with ``optim.weight_decay`` and the others with none (the release's
+    grouping); ``optim.decay = "all"`` or no ``decay``: one group, every parameter decayed."""
     if not params:
         raise ValueError("no trainable parameters: check the stage's trainable set")
     o = cfg.optim
-    if o.name == "adamw":
+    if o.name != "adamw":
+        return torch.optim.Adam(params, lr=o.lr, weight_decay=0.0, betas=o.betas)
+    if o.decay == "all" or decay is None:
         return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay, betas=o.betas)
-    return torch.optim.Adam(params, lr=o.lr, weight_decay=0.0, betas=o.betas)
+    ids = {id(p) for p in decay}
+    groups = [{"params": [p for p in params if id(p) in ids], "weight_decay": o.weight_decay},
+              {"params": [p for p in params if id(p) not in ids], "weight_decay": 0.0}]
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas)
 
 
 def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:

@@ -70,6 +70,7 @@ class Trainer:
         load_sampler_state: Callable[[dict[str, Any]], None] | None = None,
         loss_state: LossState | None = None,
         load_loss_state: LoadLossState | None = None,
+        decay: list[torch.nn.Parameter] | None = None,
     ) -> None:
         self.loss_module = loss_module
         self.params = params
@@ -87,7 +88,8 @@ class Trainer:
         self.load_sampler_state = load_sampler_state
         self.loss_state = loss_state
         self.load_loss_state = load_loss_state
-        self.optimizer = make_optimizer(params, cfg)
+        # decay: the parameters AdamW decays under optim.decay="release" (None: all of them)
+        self.optimizer = make_optimizer(params, cfg, decay)
         self.scheduler = make_scheduler(self.optimizer, cfg)
         self.step = 0
         self.history: list[dict[str, float]] = []
