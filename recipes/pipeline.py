@@ -38,10 +38,15 @@ def stage_train(stage: str, overrides: TrainOverrides | None = None) -> TrainCon
 
 @dataclasses.dataclass
 class PipelineConfig(Config):
-    variant: str = "di2"  # di2, or an ablation: di2_mlp (MLP instead of DCM), di2_no_dac, di2_gt
+    # di2, or an ablation: di2_mlp_no_dac (the release's MLP instead of the DCM, no codebook), di2_no_dac (DCM,
+    # no codebook), di2_mlp (MLP + codebook, not in the paper), di2_gt
+    variant: str = "di2"
     datasets: list[str] = dataclasses.field(default_factory=list)
     window: WindowConfig = dataclasses.field(default_factory=WindowConfig)
     model_overrides: list[str] = dataclasses.field(default_factory=list)
+    # the codebook size of every stage (the paper's and the release's N = 512; the pre-trained RGB policy has no
+    # codebook, so its config's size means nothing); None: the init checkpoint's (+ model_overrides)
+    codebook_codes: int | None = 512
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
     init_from: str = SHIPPED
     use_cache: bool = True
@@ -103,8 +108,9 @@ def _finished(out: Path, steps: int) -> bool:
 
 def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig, init: str, out: Path,
                  teacher: str = "") -> RunConfig:
+    codes = [f"codebook.num_codes={p.codebook_codes}"] if p.codebook_codes is not None else []
     return RunConfig(stage=stage, variant=variant, datasets=list(p.datasets), window=p.window,  # type: ignore[arg-type]
-                     model_overrides=list(p.model_overrides), train=train, loss=p.loss, init_from=init,
+                     model_overrides=codes + list(p.model_overrides), train=train, loss=p.loss, init_from=init,
                      teacher_from=teacher, use_cache=p.use_cache, out_dir=str(out))
 
 

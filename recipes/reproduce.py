@@ -39,7 +39,8 @@ SMALL_TASKS = (
     "long/open_drawer_push_can",
 )
 BASELINES = BASELINE_VARIANTS  # the one list: di2_trl.policies
-ABLATIONS = ("di2_mlp", "di2_no_dac")
+# Table III's rows besides DI² (no DCM & no DAC, DCM only), then MLP + DAC (an extra row, not in the paper)
+ABLATIONS = ("di2_mlp_no_dac", "di2_no_dac", "di2_mlp")
 DEPTH_INPUT = ("rgbd", "data_aug", "mm_prompt")  # + DI² with real depth (Ours*)
 OURS_STAR = "Ours* (DI² with real depth)"
 
@@ -61,6 +62,7 @@ class ReproduceConfig(Config):
     finetune_steps: int = 600
     lr: float = 3e-4
     align_lr: float = 1e-3
+    codebook_codes: int = 512  # the DAC's N (paper and release); the pre-trained RGB policy has no codebook
     seed: int = 0
     max_steps: int | None = None  # evaluation step limit; None: each task's own
     videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
@@ -172,6 +174,7 @@ def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str,
             "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
             "finetune": stage(cfg.finetune_steps, cfg.lr),
             "baselines": list(baselines) if variant == "di2" else [],
+            "codebook_codes": cfg.codebook_codes,
         }, source="reproduce")
         got = pipeline.main(pcfg, resume=True)
         ckpts[variant] = got["finetune"]

@@ -47,15 +47,15 @@ def test_reproduce_tiny_end_to_end_and_resume(tmp_path, capsys):
     assert main(argv) == 0
     text = (out / "RESULTS.md").read_text()
     for needle in ("Table II", "Table I ", "Table III", "The paper's claims", "DI²", "RGB-D-RF", "CMKD",
-                   "CRD", "MM Prompt", "Data Aug", "Ours*", "63.15", "Action error", "Robustness",
-                   "training budget", "| 2× | 4/4/2/4 | 8 |"):
+                   "CRD", "MM Prompt", "Data Aug", "Ours*", "63.15", "36.95", "not in the paper", "Action error",
+                   "Robustness", "training budget", "| 2× | 4/4/2/4 | 8 |"):
         assert needle in text, needle
     claims = json.loads((out / "claims.json").read_text())
     assert set(claims) >= {"di2_beats_rgb_rf", "depth_removal", "codebook_lowers_action_error",
                            "di2_beats_distillation_and_dropout"}
     # every planned evaluation ran on both tasks, one trial each
     runs = sorted(p.parent.relative_to(out / "eval").as_posix() for p in (out / "eval").glob("*/*/results.json"))
-    assert len(runs) == 13 and "rgbd/di2" in runs and "rgb/di2_mlp" in runs
+    assert len(runs) == 14 and "rgbd/di2" in runs and "rgb/di2_mlp" in runs and "rgb/di2_mlp_no_dac" in runs
     for p in (out / "eval").glob("*/*/results.json"):
         assert len(json.loads(p.read_text())["episodes"]) == len(TASKS)
     pub = (tmp_path / "pub" / "RESULTS.md").read_text()
@@ -77,8 +77,8 @@ def test_reproduce_tiny_end_to_end_and_resume(tmp_path, capsys):
 
 def test_eval_plan_covers_every_method_and_input(tmp_path):
     ck = {v: tmp_path / v for v in ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd", "di2", "di2_mlp",
-                                   "di2_no_dac")}
+                                   "di2_no_dac", "di2_mlp_no_dac")}
     plan = eval_plan(ck)
     rgb = {n for n, m, _, _ in plan if m == "rgb"}
     rgbd = {n for n, m, _, _ in plan if m == "rgbd"}
-    assert len(rgb) == 9 and rgbd == {"rgbd/rgbd", "rgbd/data_aug", "rgbd/mm_prompt", "rgbd/di2"}
+    assert len(rgb) == 10 and rgbd == {"rgbd/rgbd", "rgbd/data_aug", "rgbd/mm_prompt", "rgbd/di2"}

@@ -38,7 +38,8 @@ def continuous_action(td: Any) -> torch.Tensor:
 def _label(variant: str, kind: str) -> str:
     if kind == "bypass":
         return f"{variant}: {'MLP' if variant == 'di2_mlp' else 'DCM'} alone (codebook bypassed)"
-    return {"di2": "di2: DCM + DAC", "di2_mlp": "di2_mlp: MLP + DAC", "di2_no_dac": "di2_no_dac: DCM alone"}.get(
+    return {"di2": "di2: DCM + DAC", "di2_mlp": "di2_mlp: MLP + DAC", "di2_no_dac": "di2_no_dac: DCM alone",
+            "di2_mlp_no_dac": "di2_mlp_no_dac: MLP alone"}.get(
         variant, variant)
 
 

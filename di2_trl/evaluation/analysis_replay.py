@@ -20,7 +20,7 @@ from di2_trl.evaluation.loading import check_checkpoint
 from di2_trl.io import sha256_file
 from di2_trl.policies import PolicyChains
 
-COMPLETION_VARIANTS = ("di2", "di2_no_dac", "di2_mlp")
+COMPLETION_VARIANTS = ("di2", "di2_no_dac", "di2_mlp_no_dac", "di2_mlp")
 BYPASS_VARIANT = "di2_no_dac"  # its deployment chain is "DCM alone": the DI² chain without the codebook
 _HISTORY = [keys.HISTORY_FEATURES, keys.HISTORY_LEN]
 

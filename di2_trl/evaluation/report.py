@@ -21,11 +21,12 @@ PAPER_NAMES: dict[str, str] = {
     "crd": "CRD",
     "di2_gt": "Ours* (real depth)",
     "di2": "DI²",
+    "di2_mlp_no_dac": "DI² w/o DCM, w/o DAC (MLP)",
     "di2_no_dac": "DI² w/o DAC (DCM only)",
-    "di2_mlp": "DI² w/o DCM (MLP + DAC)",
+    "di2_mlp": "DI² MLP + DAC (not in the paper)",
 }
 METHOD_ORDER = list(PAPER_NAMES)
-ABLATION = ("di2_mlp", "di2_no_dac", "di2")
+ABLATION = ("di2_mlp_no_dac", "di2_no_dac", "di2", "di2_mlp")  # Table III, then the extra row
 SUITE_ORDER = ("object", "spatial", "long", "goal")
 
 

@@ -24,9 +24,11 @@ PAPER_RGB = {"rgb": (57.95, {"object": 86.2, "spatial": 69.6, "long": 24.2, "goa
              "rgbd": (15.65, {}), "data_aug": (54.50, {}), "mm_prompt": (48.90, {}), "crd": (47.60, {}),
              "cmkd": (50.60, {}), "di2": (63.15, {"object": 78.6, "spatial": 71.2, "long": 36.4, "goal": 66.4})}
 PAPER_RGBD = {"rgbd": 61.25, "data_aug": 58.45, "mm_prompt": 58.75, "ours*": 63.95}
-# the paper's ablation rows: w/o DCM & w/o DAC, DCM only, DCM + DAC
-PAPER_ABLATION = {"di2_mlp": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"),
-                  "di2": (63.15, "DCM + DAC")}
+# Table III: w/o DCM & w/o DAC (the release's MLP in place of the DCM), DCM only, DCM + DAC; then MLP + DAC,
+# a row of ours that the paper does not have (None: no paper number)
+PAPER_ABLATION: dict[str, tuple[float | None, str]] = {
+    "di2_mlp_no_dac": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"), "di2": (63.15, "DCM + DAC"),
+    "di2_mlp": (None, "not in the paper (MLP + DAC)")}
 
 
 def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict[str, EvalResults]]:
@@ -190,14 +192,14 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
     L += ["", "## Table III — ablation (RGB-only input)", "",
           "| ours | " + " | ".join(suites) + " | all trials | paper row | paper avg |",
           "|---|" + "---|" * (len(suites) + 3)]
-    for v in ("di2_mlp", "di2_no_dac", "di2"):
+    for v, (pav, prow) in PAPER_ABLATION.items():
         if v in rgb:
             per = rgb[v].per_suite()
-            pav, prow = PAPER_ABLATION[v]
             L.append(f"| {PAPER_NAMES[v]} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
-                     + f" | {rate_cell(rgb[v].overall())} | {prow} | {pav:.2f} |")
-    L += ["", "The paper's first ablation row has neither DCM nor DAC; ours keeps the codebook and swaps the "
-          "DCM for an MLP (`di2_mlp`), so that row compares like with unlike.", "",
+                     + f" | {rate_cell(rgb[v].overall())} | {prow} | {'–' if pav is None else f'{pav:.2f}'} |")
+    L += ["", "The first three rows are the paper's Table III: the release's MLP (d → d/2, ReLU, → d) in place of "
+          "the DCM without the codebook (`di2_mlp_no_dac`), the DCM without the codebook (`di2_no_dac`), and both "
+          "(`di2`). The last row, the MLP with the codebook (`di2_mlp`), is not in the paper.", "",
           "Per-task tables, paired differences against DI² / Ours* and bar charts: [report.md](report.md).", "",
           "![RGB-only](report_rgb.png)", "", "![RGB-D](report_rgbd.png)", ""]
     an = out / "analysis"

@@ -2,7 +2,8 @@
 # (di2_trl/assets/pretrained_rgb), sized for a 2-core CPU.
 #   di2 collect --suite base --demos 3 --size 64 --out runs/data/base_64
 #   di2 train pretrain datasets=[runs/data/base_64] out_dir=runs/pretrain
-# The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint.
+# The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint
+# (the codebook: 512 codes, the paper's and the release's N).
 stage: pretrain
 variant: rgb
 datasets: []
@@ -15,7 +16,7 @@ model:
   vit: {image_size: 64, patch: 8, width: 64, depth: 2, heads: 2, freeze: true}
   perceiver: {layers: 1, latents: 8, heads: 2, dim_head: 32}
   dcm: {layers: 1, heads: 2, dim_head: 32}
-  codebook: {num_codes: 128}
+  codebook: {num_codes: 512}
   # trained from scratch: open tanh gates (Flamingo's closed ones starve the visual path, see
   # GatedCrossAttentionBlock); no proprioception, as in RoboFlamingo — with it the policy copied its
   # own motion and stalled next to the cube (0/10 against 2/10 without, docs/TRAINING.md)

@@ -6,6 +6,8 @@ datasets: []
 init_from: shipped
 use_cache: true
 out_dir: runs/di2/warmup
+# the codebook is born here (the pre-trained RGB policy has none): N = 512 codes, the paper's and the release's
+model_overrides: [codebook.num_codes=512]
 window: {window: 12, stride: 6, val_fraction: 0.1}
 train:
   steps: 1000
