@@ -10,8 +10,9 @@ Phases, each skipped when its files are complete (rerun the same command to cont
    codebook → fine-tune), its two ablations, and every baseline with DI²'s action-loss step budget;
 3. eval — every method with RGB-only input (Table II, ablation) and every depth-reading method with
    RGB-D input (Table I; Ours* = the DI² checkpoint with real depth through its codebook);
-4. analyses — action error from predicted vs real depth (Fig. 4), depth-token fidelity and codebook
-   usage, the depth-noise robustness sweep;
+4. analyses — action error from predicted vs real depth (Fig. 4) on held-out demonstrations and along the
+   policies' own RGB-only rollouts (closed loop), depth-token fidelity and codebook usage, the depth-noise
+   robustness sweep;
 5. report — ``report.md`` (tables + McNemar tests), ``claims.json``, ``RESULTS.md`` with the paper's
    numbers beside ours, ``timing.json`` (wall time per phase, summed over resumed runs).
 """
@@ -67,6 +68,7 @@ class ReproduceConfig(Config):
     max_steps: int | None = None  # evaluation step limit; None: each task's own
     videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
     analysis_episodes: int = 10  # held-out demonstrations replayed by the analyses
+    closed_loop_trials: int = 2  # per task: RGB-only rollouts of the closed-loop action error (first N states)
     noise_tasks: int = 2  # the first N tasks go into the depth-noise sweep
     noise_trials: int = 10
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
@@ -81,10 +83,10 @@ class ReproduceConfig(Config):
             if t.split("/", 1)[0] == "base":
                 raise ValueError(f"reproduce: {t} is a pre-training (base) task; choose target-suite tasks")
         for name in ("demos", "trials", "workers", "batch_size", "warmup_steps", "align_steps",
-                     "codebook_steps", "finetune_steps", "noise_trials"):
+                     "codebook_steps", "finetune_steps", "noise_trials", "closed_loop_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"reproduce: {name} must be >= 1, got {getattr(self, name)}")
-        if self.trials > 50 or self.noise_trials > 50:
+        if self.trials > 50 or self.noise_trials > 50 or self.closed_loop_trials > 50:
             raise ValueError("reproduce: trials must be <= 50 (the fixed evaluation initial states)")
 
 
@@ -207,6 +209,7 @@ def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -
 
 def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> dict[str, Any]:
     from di2_trl.evaluation.analysis_actions import action_error
+    from di2_trl.evaluation.analysis_closed_loop import closed_loop_action_error
     from di2_trl.evaluation.analysis_features import feature_fidelity
     from di2_trl.evaluation.analysis_noise import noise_sweep
     from di2_trl.evaluation.runner import EvalConfig
@@ -217,6 +220,10 @@ def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress:
     out["actions"] = read_json(done, "action error") if done.is_file() else action_error(
         [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], data, root / "actions",
         max_episodes=cfg.analysis_episodes, progress=progress)
+    done = root / "closed_loop" / "closed_loop.json"
+    out["closed_loop"] = read_json(done, "closed-loop action error") if done.is_file() else closed_loop_action_error(
+        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], cfg.tasks, root / "closed_loop",
+        trials=cfg.closed_loop_trials, workers=cfg.workers, max_steps=cfg.max_steps, progress=progress)
     done = root / "features" / "features.json"
     out["features"] = read_json(done, "features") if done.is_file() else feature_fidelity(
         ckpts["di2"], data, root / "features", max_episodes=cfg.analysis_episodes, progress=progress)
@@ -260,7 +267,7 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     ckpts = clock.run("train", lambda: train_all(cfg, data, init))
     log(f"[3/5] evaluating: {len(eval_plan(ckpts))} runs x {len(cfg.tasks)} tasks x {cfg.trials} trials")
     results = clock.run("eval", lambda: evaluate_all(cfg, ckpts, progress))
-    log("[4/5] analyses: action error, depth-token fidelity, depth-noise sweep")
+    log("[4/5] analyses: action error (open and closed loop), depth-token fidelity, depth-noise sweep")
     ana = clock.run("analyses", lambda: analyses(cfg, ckpts, data, progress))
     probes = {}
     if probe_budget:

@@ -79,7 +79,7 @@ def test_feature_fidelity_numbers_and_codebook(setup, tmp_path):
 
 
 def test_trivial_baselines_by_hand():
-    from di2_trl.evaluation.analysis_features import trivial_baselines
+    from di2_trl.evaluation.analysis_features import shuffled_frames, trivial_baselines
 
     real = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])  # 3 frames, 1 token, 2 dims
     b = trivial_baselines(real, seed=0)
@@ -87,7 +87,8 @@ def test_trivial_baselines_by_hand():
     assert b["baseline_mean_real_vs_real"]["mse"] == pytest.approx((5 + 5 + 2) / 9 / 6)
     cos = [2 / 3 / (2**0.5 * 2 / 3 * 1.0), 2 / 3 / (2**0.5 * 2 / 3), 4 / 3 / (2**0.5 * 2 / 3 * 2**0.5)]
     assert b["baseline_mean_real_vs_real"]["cosine"] == pytest.approx(sum(cos) / 3)
-    perm = torch.randperm(3, generator=torch.Generator().manual_seed(0))
+    perm = shuffled_frames(3, seed=0)
+    assert sorted(perm.tolist()) == [0, 1, 2] and all(perm[i] != i for i in range(3))  # another frame, always
     want = float(((real[perm] - real) ** 2).mean())
     assert b["baseline_shuffled_frame_vs_real"]["mse"] == pytest.approx(want)
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "analyses: action-prediction error (Fig. 4), depth-feature fidelity, robustness to depth noise"
+HELP = ("analyses: action-prediction error (Fig. 4) open and closed loop, depth-feature fidelity, robustness to "
+        "depth noise")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -14,6 +15,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a = sub.add_parser("actions", help="action error from predicted vs real depth on held-out demonstrations")
     a.add_argument("checkpoints", nargs="+", help="checkpoints with a depth-completion module (di2, ablations)")
     _data_args(a)
+
+    c = sub.add_parser("closed-loop", help="action error of the executed RGB-only path vs the real-depth path "
+                                           "along the policy's own rollouts")
+    c.add_argument("checkpoints", nargs="+", help="checkpoints with a depth-completion module (di2, ablations)")
+    c.add_argument("--suite", default=None)
+    c.add_argument("--task", action="append", default=[], help="suite/task (repeat); default: all of --suite")
+    c.add_argument("--trials", type=int, default=5, help="evaluation initial states per task (the first N)")
+    c.add_argument("--workers", type=int, default=1)
+    c.add_argument("--envs-per-worker", type=int, default=1)
+    c.add_argument("--max-steps", type=int, default=None)
+    c.add_argument("--out", required=True, help="output directory (closed_loop.png, .json, .md)")
+    c.add_argument("--no-progress", action="store_true")
+    _trust_arg(c)
 
     f = sub.add_parser("features", help="predicted vs real depth tokens (MSE, cosine) and codebook usage")
     f.add_argument("checkpoint", help="checkpoint with a depth-completion module")
@@ -62,6 +76,18 @@ def run(args: argparse.Namespace) -> int:
         for name, s in r["summary"].items():
             print(f"{name}: mean action error {s['mean']:.4f} over {s['steps']} steps")
         print(f"wrote {args.out}/action_error.{{png,json,md}}")
+    elif args.analysis == "closed-loop":
+        from di2_trl.evaluation.analysis_closed_loop import closed_loop_action_error
+        from di2_trl.evaluation.runner import resolve_tasks
+
+        r = closed_loop_action_error(args.checkpoints, resolve_tasks(args.task, args.suite), args.out,
+                                     trials=args.trials, workers=args.workers, envs_per_worker=args.envs_per_worker,
+                                     max_steps=args.max_steps, progress=not args.no_progress,
+                                     trust_code=args.trust_code)
+        for name, s in r["summary"].items():
+            print(f"{name}: closed-loop action error {s['mean']:.4f} over {s['steps']} steps "
+                  f"({s['successes']}/{s['episodes']} successes)")
+        print(f"wrote {args.out}/closed_loop.{{png,json,md}}")
     elif args.analysis == "features":
         from di2_trl.evaluation.analysis_features import feature_fidelity
 

@@ -35,7 +35,8 @@ def continuous_action(td: Any) -> torch.Tensor:
     return torch.cat([td.get(keys.POSE), 2 * torch.sigmoid(td.get(keys.GRIPPER_LOGIT)) - 1], -1).float()
 
 
-def _label(variant: str, kind: str) -> str:
+def error_label(variant: str, kind: str) -> str:
+    """The name of a model's error curve: ``kind`` "pred" (its RGB-only path) or "bypass" (codebook bypassed)."""
     if kind == "bypass":
         return f"{variant}: {'MLP' if variant == 'di2_mlp' else 'DCM'} alone (codebook bypassed)"
     return {"di2": "di2: DCM + DAC", "di2_mlp": "di2_mlp: MLP + DAC", "di2_no_dac": "di2_no_dac: DCM alone",
@@ -80,7 +81,7 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
             real = continuous_action(out["real"])
             for kind in [k for k in runs if k != "real"]:
                 err = (continuous_action(out[kind]) - real).norm(dim=-1)
-                curves.setdefault(_label(chains.variant, kind) + tag, []).append(err)
+                curves.setdefault(error_label(chains.variant, kind) + tag, []).append(err)
     summary = {
         name: {"mean": float(torch.cat(v).mean()), "median": float(torch.cat(v).median()),
                "final_step_mean": float(torch.stack([c[-1] for c in v]).mean()), "steps": int(sum(map(len, v)))}
@@ -96,7 +97,7 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
     }
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _plot(curves, out / "action_error.png")
+    plot_error_curves(curves, out / "action_error.png")
     atomic_write_json(out / "action_error.json", result)
     lines = ["# Action-prediction error: predicted depth vs real depth", "",
              f"Held-out demonstration episodes {idx} of `{dataset}`; lower is better.", "",
@@ -108,7 +109,10 @@ def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir
     return result
 
 
-def _plot(curves: dict[str, list[torch.Tensor]], path: Path) -> None:
+def plot_error_curves(curves: dict[str, list[torch.Tensor]], path: Path,
+                      title: str = "Action-prediction error on held-out demonstrations",
+                      xlabel: str = "step of the episode") -> None:
+    """Mean ± std of each model's per-step error over its episodes (episodes of unequal length: NaN-padded)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,9 +129,9 @@ def _plot(curves: dict[str, list[torch.Tensor]], path: Path) -> None:
         t = np.arange(length)
         ax.plot(t, mean, label=f"{name} (mean {np.nanmean(padded):.3g})")
         ax.fill_between(t, mean - std, mean + std, alpha=0.2)
-    ax.set_xlabel("step of the episode")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("‖a(pred. depth) − a(real depth)‖")
-    ax.set_title("Action-prediction error on held-out demonstrations")
+    ax.set_title(title)
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path)

@@ -40,11 +40,20 @@ def _pair(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     return {"mse": float(F.mse_loss(a, b)), "cosine": float(F.cosine_similarity(a, b, dim=-1).mean())}
 
 
+def shuffled_frames(n: int, seed: int = 0) -> torch.Tensor:
+    """A random permutation of ``n`` frames without fixed points (for ``n`` > 1): a random cyclic order,
+    each frame mapped to the next one in it."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    perm = torch.empty_like(order)
+    perm[order] = order.roll(-1)
+    return perm
+
+
 def trivial_baselines(real: torch.Tensor, seed: int = 0) -> dict[str, dict[str, float]]:
     """What a predictor that never looks at the frame scores against the real tokens ``[F, k, D]``: the
-    mean real token of each slot (over these frames) and the real tokens of another frame (a fixed
-    permutation). A DCM is only informative where it beats both."""
-    perm = torch.randperm(real.shape[0], generator=torch.Generator().manual_seed(seed))
+    mean real token of each slot (over these frames) and the real tokens of another frame (a fixed random
+    derangement: no frame is paired with itself). A DCM is only informative where it beats both."""
+    perm = shuffled_frames(real.shape[0], seed)
     mean = real.float().mean(0, keepdim=True).expand_as(real)
     return {"baseline_mean_real_vs_real": _pair(mean, real), "baseline_shuffled_frame_vs_real": _pair(real[perm], real)}
 

@@ -73,6 +73,9 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str
          "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
     }
     out["codebook_lowers_action_error"] = _action_claim(analyses.get("actions", {}))
+    out["codebook_lowers_closed_loop_action_error"] = _action_claim(
+        analyses.get("closed_loop", {}), "the codebook lowers the action error along the policy's own RGB-only "
+        "rollouts (executed path vs real-depth path, closed loop)", "initial states")
     against = {}
     for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
         c = compare(rgb["di2"], rgb[v])
@@ -86,12 +89,14 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str
     return out
 
 
-def _action_claim(actions: dict[str, Any]) -> dict[str, Any]:
-    """DI² (DCM + DAC) against its no-codebook ablation on the same held-out episodes: mean error and
-    a two-sided sign test over episodes."""
+def _action_claim(actions: dict[str, Any],
+                  claim: str = "the codebook lowers the action error (predicted vs real depth)",
+                  unit: str = "episodes") -> dict[str, Any]:
+    """DI² (DCM + DAC) against its no-codebook ablation, episode by episode (the same held-out demonstrations;
+    closed loop: rollouts from the same initial states): mean error and a two-sided sign test over them."""
     per = actions.get("per_step", {})
     with_cb, without = per.get("di2: DCM + DAC"), per.get("di2_no_dac: DCM alone")
-    res: dict[str, Any] = {"claim": "the codebook lowers the action error (predicted vs real depth)"}
+    res: dict[str, Any] = {"claim": claim, "unit": unit}
     if not with_cb or not without or len(with_cb) != len(without):
         return {**res, "verdict": "not measured"}
     ma = [sum(e) / len(e) for e in with_cb]
@@ -127,18 +132,22 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
 
     a = cl["di2_beats_rgb_rf"]
     r = cl["depth_removal"]
-    k = cl["codebook_lowers_action_error"]
     b = cl["di2_beats_distillation_and_dropout"]
     lines = ["| claim of the paper | measured here | verdict |", "|---|---|---|",
              f"| {a['claim']} | DI² − RGB-RF = {d(a)} | **{a['verdict']}** |",
              f"| {r['claim']} | Ours* − DI² (RGB) = {d(r['di2_drop'])}; RGB-D-RF with − without depth = "
              f"{d(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
-    if "with_codebook" in k:
-        lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs {k['without_codebook']:.4f} "
-                     f"without; lower on {k['episodes_lower']} of {k['episodes_lower'] + k['episodes_higher']} "
-                     f"episodes (sign test p = {k['p']:.3g}) | **{k['verdict']}** |")
-    else:
-        lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
+    for name in ("codebook_lowers_action_error", "codebook_lowers_closed_loop_action_error"):
+        k = cl.get(name)
+        if k is None:
+            continue
+        if "with_codebook" in k:
+            lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs "
+                         f"{k['without_codebook']:.4f} without; lower on {k['episodes_lower']} of "
+                         f"{k['episodes_lower'] + k['episodes_higher']} {k.get('unit', 'episodes')} (sign test "
+                         f"p = {k['p']:.3g}) | **{k['verdict']}** |")
+        else:
+            lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
     per = "; ".join(f"vs {PAPER_NAMES[v]} {d(c)}" for v, c in b["per_baseline"].items())
     lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
     return lines
@@ -206,6 +215,10 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
     L += _embed(an / "actions" / "action_error.md", out, "Action error from predicted vs real depth (paper Fig. 4)",
                 "Replaying held-out demonstrations: the distance between the action from DCM-predicted depth and "
                 "the action from real depth, per step.")
+    L += _embed(an / "closed_loop" / "closed_loop.md", out,
+                "Action error along the policies' own rollouts (closed loop)",
+                "RGB-only rollouts of each model; at every step the distance between the action it executes and the "
+                "action its real-depth path takes at the same state.")
     L += _embed(an / "features" / "features.md", out, "Depth-token fidelity and codebook usage")
     L += _embed(an / "noise" / "noise.md", out, "Robustness to depth-sensor noise",
                 f"Tasks {', '.join(f'`{t}`' for t in cfg.tasks[: cfg.noise_tasks])}, {cfg.noise_trials} trials each.")
