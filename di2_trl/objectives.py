@@ -293,6 +293,11 @@ class CMKDLoss(ActionLoss):
 CRD_EPS = 1e-7  # CRD's eps in its NCE critic
 
 
+def _rows(memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``memory[index]`` ([*index, d]) as one ``index_select`` of rows (no gradient reaches the bank)."""
+    return memory.index_select(0, index.reshape(-1)).reshape(*index.shape, memory.shape[-1])
+
+
 class CRDLoss(ActionLoss):
     """Action loss + weight·CRD (Tian et al., ICLR 2020) between pooled RGB tokens (student) and the frozen
     depth teacher's pooled tokens.
@@ -447,7 +452,7 @@ class CRDLoss(ActionLoss):
         """One direction of CRD: the valid frames of ``anchor [W, T, d]`` against their ``positive [W, T, d]``
         and their window's ``negative [W, K, d]``."""
         pos = (anchor * positive).sum(-1)[valid]
-        neg = torch.einsum("wtd,wkd->wtk", anchor, negative)[valid]
+        neg = torch.bmm(anchor, negative.transpose(1, 2))[valid]
         if self.objective == "infonce":
             return self.infonce(pos, neg)
         return self.nce(pos, neg, self._z(z_name, pos, neg))
@@ -475,10 +480,10 @@ class CRDLoss(ActionLoss):
             return {"student": zero, "teacher": zero}
         mem_s, mem_t = self.memory_student, self.memory_teacher
         held, at = (slot < 0).unsqueeze(-1), slot.clamp(min=0)
-        pos_t = torch.where(held, t, mem_t[at])  # the teacher side's positive of each student anchor
-        pos_s = torch.where(held, s.detach(), mem_s[at])
-        terms = {"student": self.direction(s, pos_t, mem_t[negatives], valid, "z_student"),
-                 "teacher": self.direction(t, pos_s, mem_s[negatives], valid, "z_teacher")}
+        pos_t = torch.where(held, t, _rows(mem_t, at))  # the teacher side's positive of each student anchor
+        pos_s = torch.where(held, s.detach(), _rows(mem_s, at))
+        terms = {"student": self.direction(s, pos_t, _rows(mem_t, negatives), valid, "z_student"),
+                 "teacher": self.direction(t, pos_s, _rows(mem_s, negatives), valid, "z_teacher")}
         if self.training:
             self._update(slot[valid], s[valid].detach(), t[valid].detach())
         return terms
