@@ -10,8 +10,9 @@ Phases, each skipped when its files are complete (rerun the same command to cont
    codebook → fine-tune), its two ablations, and every baseline with DI²'s action-loss step budget;
 3. eval — every method with RGB-only input (Table II, ablation) and every depth-reading method with
    RGB-D input (Table I; Ours* = the DI² checkpoint with real depth through its codebook);
-4. analyses — action error from predicted vs real depth (Fig. 4), depth-token fidelity and codebook
-   usage, the depth-noise robustness sweep;
+4. analyses — action error from predicted vs real depth (Fig. 4) on held-out demonstrations and along the
+   policies' own RGB-only rollouts (closed loop), depth-token fidelity and codebook usage, the depth-noise
+   robustness sweep;
 5. report — ``report.md`` (tables + McNemar tests), ``claims.json``, ``RESULTS.md`` with the paper's
    numbers beside ours, ``timing.json`` (wall time per phase, summed over resumed runs).
 """
@@ -39,7 +40,8 @@ SMALL_TASKS = (
     "long/open_drawer_push_can",
 )
 BASELINES = BASELINE_VARIANTS  # the one list: di2_trl.policies
-ABLATIONS = ("di2_mlp", "di2_no_dac")
+# Table III's rows besides DI² (no DCM & no DAC, DCM only), then MLP + DAC (an extra row, not in the paper)
+ABLATIONS = ("di2_mlp_no_dac", "di2_no_dac", "di2_mlp")
 DEPTH_INPUT = ("rgbd", "data_aug", "mm_prompt")  # + DI² with real depth (Ours*)
 OURS_STAR = "Ours* (DI² with real depth)"
 
@@ -61,10 +63,12 @@ class ReproduceConfig(Config):
     finetune_steps: int = 600
     lr: float = 3e-4
     align_lr: float = 1e-3
+    codebook_codes: int = 512  # the DAC's N (paper and release); the pre-trained RGB policy has no codebook
     seed: int = 0
     max_steps: int | None = None  # evaluation step limit; None: each task's own
     videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
     analysis_episodes: int = 10  # held-out demonstrations replayed by the analyses
+    closed_loop_trials: int = 2  # per task: RGB-only rollouts of the closed-loop action error (first N states)
     noise_tasks: int = 2  # the first N tasks go into the depth-noise sweep
     noise_trials: int = 10
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
@@ -79,10 +83,10 @@ class ReproduceConfig(Config):
             if t.split("/", 1)[0] == "base":
                 raise ValueError(f"reproduce: {t} is a pre-training (base) task; choose target-suite tasks")
         for name in ("demos", "trials", "workers", "batch_size", "warmup_steps", "align_steps",
-                     "codebook_steps", "finetune_steps", "noise_trials"):
+                     "codebook_steps", "finetune_steps", "noise_trials", "closed_loop_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"reproduce: {name} must be >= 1, got {getattr(self, name)}")
-        if self.trials > 50 or self.noise_trials > 50:
+        if self.trials > 50 or self.noise_trials > 50 or self.closed_loop_trials > 50:
             raise ValueError("reproduce: trials must be <= 50 (the fixed evaluation initial states)")
 
 
@@ -170,6 +174,7 @@ def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tup
         "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
         "finetune": stage(cfg.finetune_steps, cfg.lr),
         "baselines": list(baselines) if variant == "di2" else [],
+        "codebook_codes": cfg.codebook_codes,
     }, source="reproduce") for variant in variants]
 
 
@@ -230,6 +235,17 @@ def analysis_actions(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, p
         progress=progress)
 
 
+def analysis_closed_loop(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
+    """Closed-loop action error of DI² and its ablations along their own RGB-only rollouts (done once)."""
+    from di2_trl.evaluation.analysis_closed_loop import closed_loop_action_error
+
+    root = Path(cfg.out_dir) / ANALYSIS_ROOT / "closed_loop"
+    done = root / "closed_loop.json"
+    return read_json(done, "closed-loop action error") if done.is_file() else closed_loop_action_error(
+        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], cfg.tasks, root, trials=cfg.closed_loop_trials,
+        workers=cfg.workers, max_steps=cfg.max_steps, progress=progress)
+
+
 def analysis_features(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> Any:
     """Depth-token fidelity and codebook usage of DI² (done once)."""
     from di2_trl.evaluation.analysis_features import feature_fidelity
@@ -256,6 +272,7 @@ def analysis_noise(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool)
 
 def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> dict[str, Any]:
     return {"actions": analysis_actions(cfg, ckpts, data, progress),
+            "closed_loop": analysis_closed_loop(cfg, ckpts, progress),
             "features": analysis_features(cfg, ckpts, data, progress),
             "noise": analysis_noise(cfg, ckpts, progress)}
 
@@ -303,7 +320,7 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     ckpts = clock.run("train", lambda: train_all(cfg, data, init))
     log(f"[3/5] evaluating: {len(eval_plan(ckpts))} runs x {len(cfg.tasks)} tasks x {cfg.trials} trials")
     results = clock.run("eval", lambda: evaluate_all(cfg, ckpts, progress))
-    log("[4/5] analyses: action error, depth-token fidelity, depth-noise sweep")
+    log("[4/5] analyses: action error (open and closed loop), depth-token fidelity, depth-noise sweep")
     ana = clock.run("analyses", lambda: analyses(cfg, ckpts, data, progress))
     probes = {}
     if probe_budget:

@@ -97,6 +97,8 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
     phases.append(Phase("analysis/actions", OFFLINE, tuple(made_by[v] for v in ("di2", *study.ABLATIONS)),
                         (dataclasses.replace(replay, amount=replay.amount * (1 + len(study.ABLATIONS))),)))
     phases.append(Phase("analysis/features", OFFLINE, (made_by["di2"],), (replay,)))
+    phases.append(Phase("analysis/closed_loop", EVAL, tuple(made_by[v] for v in ("di2", *study.ABLATIONS)),
+                        (_eval_work(cfg, cfg.tasks, cfg.closed_loop_trials, 1 + len(study.ABLATIONS)),)))
     noise_tasks = cfg.tasks[: cfg.noise_tasks]
     noise_runs = len(cfg.noise_severities) * (len(study.DEPTH_INPUT) + 1) + 1  # + DI² on RGB, once
     phases.append(Phase("analysis/noise", EVAL, tuple(made_by[v] for v in (*study.DEPTH_INPUT, "di2")),
@@ -174,6 +176,8 @@ def run_phase(cfg: study.ReproduceConfig, phase: Phase, *, progress: bool = Fals
         pipeline.run_one(run, resume=True)
     elif kind == EVAL and phase.name == "analysis/noise":
         study.analysis_noise(cfg, checkpoints(cfg), progress)
+    elif kind == EVAL and phase.name == "analysis/closed_loop":
+        study.analysis_closed_loop(cfg, checkpoints(cfg), progress)
     elif kind == EVAL:
         a = phase.args
         study.evaluate_one(cfg, a["name"], a["modality"], checkpoints(cfg)[a["variant"]], a["label"], progress)

@@ -24,9 +24,11 @@ PAPER_RGB = {"rgb": (57.95, {"object": 86.2, "spatial": 69.6, "long": 24.2, "goa
              "rgbd": (15.65, {}), "data_aug": (54.50, {}), "mm_prompt": (48.90, {}), "crd": (47.60, {}),
              "cmkd": (50.60, {}), "di2": (63.15, {"object": 78.6, "spatial": 71.2, "long": 36.4, "goal": 66.4})}
 PAPER_RGBD = {"rgbd": 61.25, "data_aug": 58.45, "mm_prompt": 58.75, "ours*": 63.95}
-# the paper's ablation rows: w/o DCM & w/o DAC, DCM only, DCM + DAC
-PAPER_ABLATION = {"di2_mlp": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"),
-                  "di2": (63.15, "DCM + DAC")}
+# Table III: w/o DCM & w/o DAC (the release's MLP in place of the DCM), DCM only, DCM + DAC; then MLP + DAC,
+# a row of ours that the paper does not have (None: no paper number)
+PAPER_ABLATION: dict[str, tuple[float | None, str]] = {
+    "di2_mlp_no_dac": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"), "di2": (63.15, "DCM + DAC"),
+    "di2_mlp": (None, "not in the paper (MLP + DAC)")}
 
 
 def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict[str, EvalResults]]:
@@ -71,6 +73,9 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str
          "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
     }
     out["codebook_lowers_action_error"] = _action_claim(analyses.get("actions", {}))
+    out["codebook_lowers_closed_loop_action_error"] = _action_claim(
+        analyses.get("closed_loop", {}), "the codebook lowers the action error along the policy's own RGB-only "
+        "rollouts (executed path vs real-depth path, closed loop)", "initial states")
     against = {}
     for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
         c = compare(rgb["di2"], rgb[v])
@@ -84,12 +89,14 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str
     return out
 
 
-def _action_claim(actions: dict[str, Any]) -> dict[str, Any]:
-    """DI² (DCM + DAC) against its no-codebook ablation on the same held-out episodes: mean error and
-    a two-sided sign test over episodes."""
+def _action_claim(actions: dict[str, Any],
+                  claim: str = "the codebook lowers the action error (predicted vs real depth)",
+                  unit: str = "episodes") -> dict[str, Any]:
+    """DI² (DCM + DAC) against its no-codebook ablation, episode by episode (the same held-out demonstrations;
+    closed loop: rollouts from the same initial states): mean error and a two-sided sign test over them."""
     per = actions.get("per_step", {})
     with_cb, without = per.get("di2: DCM + DAC"), per.get("di2_no_dac: DCM alone")
-    res: dict[str, Any] = {"claim": "the codebook lowers the action error (predicted vs real depth)"}
+    res: dict[str, Any] = {"claim": claim, "unit": unit}
     if not with_cb or not without or len(with_cb) != len(without):
         return {**res, "verdict": "not measured"}
     ma = [sum(e) / len(e) for e in with_cb]
@@ -125,18 +132,22 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
 
     a = cl["di2_beats_rgb_rf"]
     r = cl["depth_removal"]
-    k = cl["codebook_lowers_action_error"]
     b = cl["di2_beats_distillation_and_dropout"]
     lines = ["| claim of the paper | measured here | verdict |", "|---|---|---|",
              f"| {a['claim']} | DI² − RGB-RF = {d(a)} | **{a['verdict']}** |",
              f"| {r['claim']} | Ours* − DI² (RGB) = {d(r['di2_drop'])}; RGB-D-RF with − without depth = "
              f"{d(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
-    if "with_codebook" in k:
-        lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs {k['without_codebook']:.4f} "
-                     f"without; lower on {k['episodes_lower']} of {k['episodes_lower'] + k['episodes_higher']} "
-                     f"episodes (sign test p = {k['p']:.3g}) | **{k['verdict']}** |")
-    else:
-        lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
+    for name in ("codebook_lowers_action_error", "codebook_lowers_closed_loop_action_error"):
+        k = cl.get(name)
+        if k is None:
+            continue
+        if "with_codebook" in k:
+            lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs "
+                         f"{k['without_codebook']:.4f} without; lower on {k['episodes_lower']} of "
+                         f"{k['episodes_lower'] + k['episodes_higher']} {k.get('unit', 'episodes')} (sign test "
+                         f"p = {k['p']:.3g}) | **{k['verdict']}** |")
+        else:
+            lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
     per = "; ".join(f"vs {PAPER_NAMES[v]} {d(c)}" for v, c in b["per_baseline"].items())
     lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
     return lines
@@ -190,20 +201,24 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
     L += ["", "## Table III — ablation (RGB-only input)", "",
           "| ours | " + " | ".join(suites) + " | all trials | paper row | paper avg |",
           "|---|" + "---|" * (len(suites) + 3)]
-    for v in ("di2_mlp", "di2_no_dac", "di2"):
+    for v, (pav, prow) in PAPER_ABLATION.items():
         if v in rgb:
             per = rgb[v].per_suite()
-            pav, prow = PAPER_ABLATION[v]
             L.append(f"| {PAPER_NAMES[v]} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
-                     + f" | {rate_cell(rgb[v].overall())} | {prow} | {pav:.2f} |")
-    L += ["", "The paper's first ablation row has neither DCM nor DAC; ours keeps the codebook and swaps the "
-          "DCM for an MLP (`di2_mlp`), so that row compares like with unlike.", "",
+                     + f" | {rate_cell(rgb[v].overall())} | {prow} | {'–' if pav is None else f'{pav:.2f}'} |")
+    L += ["", "The first three rows are the paper's Table III: the release's MLP (d → d/2, ReLU, → d) in place of "
+          "the DCM without the codebook (`di2_mlp_no_dac`), the DCM without the codebook (`di2_no_dac`), and both "
+          "(`di2`). The last row, the MLP with the codebook (`di2_mlp`), is not in the paper.", "",
           "Per-task tables, paired differences against DI² / Ours* and bar charts: [report.md](report.md).", "",
           "![RGB-only](report_rgb.png)", "", "![RGB-D](report_rgbd.png)", ""]
     an = out / "analysis"
     L += _embed(an / "actions" / "action_error.md", out, "Action error from predicted vs real depth (paper Fig. 4)",
                 "Replaying held-out demonstrations: the distance between the action from DCM-predicted depth and "
                 "the action from real depth, per step.")
+    L += _embed(an / "closed_loop" / "closed_loop.md", out,
+                "Action error along the policies' own rollouts (closed loop)",
+                "RGB-only rollouts of each model; at every step the distance between the action it executes and the "
+                "action its real-depth path takes at the same state.")
     L += _embed(an / "features" / "features.md", out, "Depth-token fidelity and codebook usage")
     L += _embed(an / "noise" / "noise.md", out, "Robustness to depth-sensor noise",
                 f"Tasks {', '.join(f'`{t}`' for t in cfg.tasks[: cfg.noise_tasks])}, {cfg.noise_trials} trials each.")
