@@ -33,9 +33,12 @@ def _core_hours_by_hand(cfg, r: dict) -> dict[str, float]:
     return {
         "collect": len(cfg.tasks) * cfg.demos * expert / r["collect"]["value"] * r["collect"]["cores"] / 3600,
         "cache": len(cfg.tasks) * cfg.demos * expert / r["feature_cache"]["value"] * 2 / 3600,
-        "train": (2 * di2 + no_dac + baselines) * r["train"]["cores"] / 3600,
-        "eval": 13 * one_eval * cores / 3600,
+        "train": (2 * di2 + 2 * no_dac + baselines) * r["train"]["cores"] / 3600,
+        "eval": 14 * one_eval * cores / 3600,
         "noise": noise * cores / 3600,
+        # DI² and its three ablations, RGB-only, the first closed_loop_trials states of every task
+        "closed_loop": 4 * (cfg.closed_loop_trials * limit / r["eval"]["value"] + r["eval_startup"]["value"])
+        * cores / 3600,
     }
 
 
@@ -45,8 +48,8 @@ def test_paper_plan_arithmetic_follows_the_rates():
     plan = make_plan(cfg, rates)
     t = plan["total"]
     assert t["demonstrations"] == 40 * 50
-    assert t["eval_episodes"] == 13 * 40 * 50 + (4 * 5 + 1) * 40 * 20
-    assert t["train_steps"] == 2 * 65_000 + 60_000 + len(BASELINES) * 40_000
+    assert t["eval_episodes"] == 14 * 40 * 50 + (4 * 5 + 1) * 40 * 20 + 4 * 40 * 2
+    assert t["train_steps"] == 2 * 65_000 + 2 * 60_000 + len(BASELINES) * 40_000
     assert plan["train_steps"]["di2"] == {"warmup": 20_000, "align": 20_000, "codebook": 5_000, "finetune": 20_000}
     assert plan["train_steps"]["crd"] == {"baseline": 40_000} and set(plan["train_steps"]) == {
         "di2", *ABLATIONS, *BASELINES}
@@ -54,6 +57,7 @@ def test_paper_plan_arithmetic_follows_the_rates():
     assert t["core_hours"] == pytest.approx(sum(hand.values()), rel=1e-9)
     rows = {r["phase"]: r for r in plan["phases"]}
     assert rows["analysis/noise"]["core_hours"] == pytest.approx(hand["noise"], rel=1e-9)
+    assert rows["analysis/closed_loop"]["core_hours"] == pytest.approx(hand["closed_loop"], rel=1e-9)
     assert rows["data/cache"]["core_hours"] == pytest.approx(hand["cache"], rel=1e-9)
     assert t["gpu_hours"] is None and "no GPU rate" in plan["gpu"]
     # the longest chain: data, cache, DI²'s four stages, then its slowest evaluation or analysis

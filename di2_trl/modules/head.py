@@ -61,16 +61,23 @@ class ActionHead(nn.Module):
             shift = (~mask.reshape(-1, x.shape[1])).long().cumprod(-1).sum(-1, keepdim=True)
             t = torch.arange(x.shape[1], device=x.device).unsqueeze(0)
             x = x.gather(1, (t + shift).clamp(max=x.shape[1] - 1).unsqueeze(-1).expand_as(x))
-        h, _ = self.lstm(x)
+        h = self._run_lstm(x)
         if mask is not None:
             h = h.gather(1, (t - shift).clamp(min=0).unsqueeze(-1).expand_as(h))
         pose, grip = self.pose(h), self.gripper(h)
         return pose.reshape(*lead, *pose.shape[1:]), grip.reshape(*lead, *grip.shape[1:])
 
+    def _run_lstm(self, x: torch.Tensor) -> torch.Tensor:
+        # in fp32 outside autocast: oneDNN has no bf16 LSTM on CPUs without bf16 instructions (AMD EPYC here
+        # failed with "could not create a primitive descriptor"), and the recurrence is where low precision hurts
+        with torch.autocast(x.device.type, enabled=False):
+            h, _ = self.lstm(x.float())
+        return h
+
     def last(self, window: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Outputs at frame ``n - 1`` of a window [B, T, D] whose ``n`` [B, 1] valid frames are at the front.
         The LSTM is causal: its output at n-1 depends only on those frames."""
-        h, _ = self.lstm(window)
+        h = self._run_lstm(window)
         last = h.gather(1, (n - 1).unsqueeze(-1).expand(window.shape[0], 1, h.shape[-1])).squeeze(1)
         return self.pose(last), self.gripper(last)
 
