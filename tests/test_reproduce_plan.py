@@ -118,3 +118,20 @@ def test_cli_plan_prints_and_writes_without_running(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["plan.json", "plan.md"]  # nothing ran
     plan = json.loads((out / "plan.json").read_text())
     assert plan["scale"] == "paper" and plan["total"]["demonstrations"] == 2000
+
+
+def test_the_phases_come_after_what_they_need():
+    from di2_trl.recipes.reproduce_phases import study_phases
+
+    phases = study_phases(load_config("small", []), probe_budget=2)
+    seen: set[str] = set()
+    for p in phases:  # in an order that runs: every phase after the phases it needs
+        assert set(p.after) <= seen, p.name
+        seen.add(p.name)
+    assert len(seen) == len(phases)
+    after = {p.name: set(p.after) for p in phases}
+    assert after["train/di2/baselines/crd"] == after["train/di2/baselines/cmkd"] == {"train/di2/warmup"}
+    assert after["train/di2/align"] == {"train/di2/warmup"} and after["train/di2/warmup"] == {"data/cache"}
+    assert after["eval/rgbd/di2"] == after["eval/rgb/di2"] == {"train/di2/finetune"}
+    assert after["data/combine"] == {f"data/{t}" for t in load_config("small", []).tasks}
+    assert after["report"] >= {"probe_budget2x", "analysis/noise", "eval/rgb/rgb"}
