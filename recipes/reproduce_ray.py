@@ -164,9 +164,10 @@ def _schedule(ray: Any, cfg: study.ReproduceConfig, phases: list[Phase], done: s
             try:
                 seconds = ray.get(ref)
             except Exception as err:
-                for other in running:
+                for other in running:  # interrupted, they resume on the rerun
                     ray.cancel(other)
-                ray.wait(list(running), num_returns=len(running), timeout=60)
+                if running:
+                    ray.wait(list(running), num_returns=len(running), timeout=60)
                 tries = _attempts(cfg.out_dir, p.name)
                 last = tries["errors"][-1] if tries["errors"] else f"{type(err).__name__}: {err}"
                 raise PhaseFailedError(
