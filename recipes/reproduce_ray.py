@@ -91,12 +91,29 @@ def connect(ray: Any, address: str | None, **init_kw: Any) -> bool:
     caller shuts it down). A Ray already initialised in this process is used as it is."""
     if ray.is_initialized():
         return False
+    if address:
+        check_reachable(address)
     try:
         ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, **init_kw)
     except Exception as err:  # Ray raises ConnectionError, RuntimeError or its own errors here
         where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
         raise ConnectionError(f"cannot start or join {where}: {type(err).__name__}: {err}") from err
     return True
+
+
+def check_reachable(address: str, timeout: float = 10.0) -> None:
+    """A ``host:port`` (or ``ray://host:port``) that accepts no TCP connection is refused at once, naming it
+    (Ray itself retries for minutes); ``auto`` and other forms are left to Ray."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConnectionError(f"cannot reach the Ray cluster at {address!r}: {err} (start it with "
+                              f"`ray start --head --port={port}`, or check the address)") from err
 
 
 def _cpus(cfg: study.ReproduceConfig, phase: Phase) -> int:

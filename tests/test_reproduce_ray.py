@@ -68,3 +68,16 @@ def test_ray_study_stops_naming_the_failed_phase_and_resumes(tmp_path, local_ray
     assert record["attempts"] == 1 and record["seconds"] > 0
     timing = json.loads((out / "timing.json").read_text())
     assert timing["backend"] == "ray" and timing["runs"] == 1 and set(timing["phases"]) >= {"data", "train", "eval"}
+
+
+def test_an_unreachable_address_is_refused_naming_it():
+    import socket
+
+    from di2_trl.recipes.reproduce_ray import connect
+
+    with socket.socket() as s:  # a port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConnectionError, match=rf"cannot reach the Ray cluster at '127.0.0.1:{port}'"):
+        connect(ray, f"127.0.0.1:{port}")
+    assert not ray.is_initialized()
