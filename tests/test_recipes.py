@@ -381,8 +381,11 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
     step = full / "checkpoints" / "step_0000003"
     assert not (step / common.LOSS_STATE).exists()  # no side file: the loss's own state is in the train state
     proj = {k: v for k, v in load_file(str(step / STATE_TENSORS)).items() if k.startswith("loss/")}
-    assert sorted(proj) == ["loss/student_proj.bias", "loss/student_proj.weight", "loss/teacher_proj.bias",
-                            "loss/teacher_proj.weight"]
+    # the embedding heads and CRD's memory bank (its slots, normalisation constants and layout)
+    assert sorted(proj) == ["loss/bank_episode", "loss/bank_length", "loss/bank_start", "loss/memory_student",
+                            "loss/memory_teacher", "loss/student_proj.bias", "loss/student_proj.weight",
+                            "loss/teacher_proj.bias", "loss/teacher_proj.weight", "loss/z_student", "loss/z_teacher"]
+    assert float(proj["loss/z_student"]) > 0  # fixed at the first training batch
     assert not any(k.startswith("student_proj") for k in _state(full / "model"))  # the checkpoint: policy only
 
     def losses(out):
