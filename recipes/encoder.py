@@ -239,7 +239,7 @@ def main(cfg: EncoderConfig, resume: bool = False, overwrite: bool = False) -> P
         # --- the loop: sample, mask, reconstruct, step ----------------------------------------------------
         steps, val_batches = cfg.train.steps, val.fixed(cfg.train.val_batches)
         with deterministic_algorithms(cfg.train.deterministic):
-            start = step = start_state(run, params, cfg.train.seed, resume)
+            start = step = start_state(run, cfg.train.seed, resume)
             logger = make_logger(cfg.train.logger, out / "logs", STAGE)
             meter, last = StepMeter(STAGE, steps, start, dist), float("nan")
             loss.train()
