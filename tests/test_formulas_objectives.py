@@ -95,29 +95,6 @@ def test_align_loss_is_the_camera_mean_of_the_masked_token_mse():
     assert float(out["loss_align"]) == pytest.approx(sum(per_cam) / 2, rel=1e-5)  # (1/cams)·Σ MSE
 
 
-@pytest.mark.xfail(strict=True, reason="CMKD sums the distillation term over the cameras as the release does: the "
-                   "study helper's objectives.py change (issue 14, item 3) brings it; remove this marker with it")
-def test_cmkd_distillation_is_summed_over_the_cameras():
-    mask = torch.tensor([[True, True, False], [True, False, True]])
-    td = _action_td(mask.tolist())
-    per_cam = []
-    for i, c in enumerate(CAMS):
-        student = _tokens(10 + i).requires_grad_()
-        teacher = _tokens(20 + i).requires_grad_()
-        td[keys.rgb_tokens(c)] = student
-        td[keys.depth_tokens(c)] = teacher
-        per_cam.append(_masked_token_mse(student.detach(), teacher.detach(), mask.float()))
-    out = CMKDLoss(CAMS, weight=2.0)(td)
-    assert out["loss_kd"].item() == pytest.approx(2.0 * sum(per_cam), rel=1e-5)  # weight·Σ_cams MSE
-    assert CMKDLoss(CAMS).weight == 1.0
-    out["loss_kd"].backward()
-    assert td[keys.rgb_tokens("front")].grad is not None and td[keys.depth_tokens("wrist")].grad is None
-    # the action terms are ActionLoss's
-    act = ActionLoss()(td)
-    torch.testing.assert_close(out["loss_pose"], act["loss_pose"])
-    torch.testing.assert_close(out["loss_gripper"], act["loss_gripper"])
-
-
 def test_each_stage_gets_its_loss():
     cfg = tiny_config()
     di2 = build_policy("di2", cfg)

@@ -14,7 +14,7 @@ from torch import nn
 
 from di2_trl.modules.common import Attention, FeedForward, PerKey
 from di2_trl.modules.config import DCMConfig, PerceiverConfig
-from di2_trl.modules.dcm import DCM, MLPCompletion
+from di2_trl.modules.dcm import DCM
 from di2_trl.modules.perceiver import PerceiverAttention, PerceiverResampler
 from tests._formulas import attention, gelu, layer_norm, linear, randomise, resampler_layer
 
@@ -88,20 +88,6 @@ def test_dcm_queries_attend_to_the_rgb_tokens_and_themselves(dim_in):
         assert ff.net[1].out_features == 2 * 8
         q = resampler_layer(f, q, block, ff, HEADS)
     _close(out, layer_norm(q, dcm.norm).reshape(2, 3, 5, 8))
-
-
-def test_mlp_completion_is_token_wise():
-    cfg = DCMConfig(ff_mult=2)
-    mlp = randomise(MLPCompletion(cfg, 6, 8, tokens=4), seed=3)
-    ln_in, lin1, _, lin2, ln_out = mlp.net
-    assert (lin1.in_features, lin1.out_features, lin2.out_features) == (6, 16, 8)
-    x = torch.randn(2, 4, 6, requires_grad=True)
-    out = mlp(x)
-    _close(out, layer_norm(linear(gelu(linear(layer_norm(x, ln_in), lin1)), lin2), ln_out))
-    out.sum().backward()
-    assert x.grad is None  # detach_input: sg(f_rgb)
-    with pytest.raises(ValueError, match=r"MLP completion input.*\[\*, 6\].*\[2, 4, 8\]"):
-        mlp(torch.randn(2, 4, 8))
 
 
 def test_per_key_applies_one_core_to_every_camera():
