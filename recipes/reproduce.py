@@ -64,6 +64,9 @@ class ReproduceConfig(Config):
     lr: float = 3e-4
     align_lr: float = 1e-3
     codebook_codes: int = 512  # the DAC's N (paper and release); the pre-trained RGB policy has no codebook
+    # the release's joint RGB + depth random shift for every method ({front: 3, wrist: 1} is its 10 / 4 px at
+    # 224² scaled to 64 px); the ViT then runs on images every step (use_cache=false: ~4x slower). {}: none
+    random_shift: dict[str, int] = dataclasses.field(default_factory=dict)
     seed: int = 0
     max_steps: int | None = None  # evaluation step limit; None: each task's own
     videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
@@ -170,7 +173,8 @@ def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str,
             "datasets": [str(data)],
             "init_from": str(init),
             "out_dir": str(Path(cfg.out_dir) / "train" / variant),
-            "window": pipeline.release_windows(window),
+            "window": {**pipeline.release_windows(window), "random_shift": dict(cfg.random_shift)},
+            "use_cache": not cfg.random_shift,  # the shift moves pixels: the ViT must see the shifted images
             "warmup": stage(cfg.warmup_steps, cfg.lr),
             "align": stage(cfg.align_steps, cfg.align_lr),
             "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
