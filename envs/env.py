@@ -262,7 +262,10 @@ class TabletopEnv(EnvBase):
         self._succeeded = (not self._diverged) and task_success(self.state, self.task)
         if self._expert is not None:
             self._expert.reset()
-        return self._observation()
+        obs = self._observation()
+        if self._renderer is not None:  # episodes may be stepped in another thread than the reset (Ray actors)
+            self._renderer.release()
+        return obs
 
     def _check_action(self, action: torch.Tensor) -> np.ndarray | None:
         """The clipped action, or None for a NaN/inf one with ``nonfinite_action="fail"``."""

@@ -97,6 +97,16 @@ class CameraRenderer:
             out[name] = (rgb, np.ascontiguousarray(depth))
         return out
 
+    def release(self) -> None:
+        """Release the GL context from the calling thread, so that another thread can render next.
+        An EGL context is current to one thread at a time: an env built and reset in one thread (a Ray
+        actor's constructor) and stepped in another (its methods) failed with EGL_BAD_ACCESS. Releasing
+        costs a few ms, so the env does it once per episode (at reset), not per frame."""
+        if self._gl is not None and _gl_context_class().__module__ == "mujoco.egl":
+            from mujoco.egl import EGL  # noqa: PLC0415
+
+            EGL.eglReleaseThread()
+
     def close(self) -> None:
         # mjr_freeContext deletes GL objects by name in whichever context is current, and every
         # context numbers its objects alike: freeing ours while another env's context is current

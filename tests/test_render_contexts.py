@@ -87,3 +87,34 @@ def test_evaluation_with_several_envs_per_worker_sees_the_same_frames(envs_per_w
     for ep, frames in ref.items():
         for k, v in frames.items():
             assert torch.equal(got[ep][k], v), f"{ep} {k} differs with {envs_per_worker} envs per worker"
+
+
+def test_an_env_reset_in_one_thread_renders_in_another() -> None:
+    """A Ray actor builds and resets its env in one thread and steps it in another; an EGL context is
+    current to one thread at a time, so the step's render failed (EGL_BAD_ACCESS) until the env
+    released its context at the end of each reset."""
+    import threading
+
+    cfg = envs.EnvConfig(height=SIZE, width=SIZE)
+    ref = envs.make_env(TASKS[0], cfg, init_seeds=[5])
+    ref.reset()
+    want = _frames(ref.step(ref.full_action_spec.zero().update({keys.ACTION: torch.zeros(7)}))["next"])
+    ref.close()
+    env = envs.make_env(TASKS[0], cfg, init_seeds=[5])
+    td = env.reset()  # this thread renders first
+    out: dict = {}
+
+    def step() -> None:  # the thread that steps also closes (as the actor's does)
+        try:
+            out["td"] = env.step(td.update({keys.ACTION: torch.zeros(7)}))
+            env.close()
+        except Exception as err:  # noqa: BLE001 - reported below
+            out["err"] = err
+
+    t = threading.Thread(target=step)
+    t.start()
+    t.join()
+    assert "err" not in out, f"rendering in another thread failed: {out.get('err')!r}"
+    got = _frames(out["td"]["next"])
+    for k, v in want.items():
+        assert torch.equal(got[k], v), k
