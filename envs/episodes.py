@@ -23,6 +23,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
+from di2_trl import keys
 from di2_trl.envs.parallel import SleepyParallelEnv
 from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv, TaskEnvFactory, split_slots
 from di2_trl.envs.vector import VectorEnv
@@ -82,15 +83,11 @@ def run_episodes(
     if backend == "process" and len(fns) > 1:
         if policy_factory is None:
             raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
-        switching = [w for w, share in enumerate(shares) if len({t for _, (t, _) in share}) > 1]
-        if switching:
-            # known bug: a process-backend worker hangs on the first episode after switching task envs
-            raise ValueError(
-                f"backend 'process' cannot yet run several tasks in one worker (workers {switching} would switch "
-                f"tasks and hang); use backend 'parallel_env' (the default) or at least as many workers as tasks"
-            )
+        # use_buffers=False: with buffers, a worker sends its first batch in shared memory and later ones
+        # by writing into it, which updates tensors but not the non-tensor leaves: the parent kept the
+        # first episode's task name and instruction, so the episodes after a task switch were mislabelled
         collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
-                              frames_per_batch=steps_per_batch, **common)
+                              frames_per_batch=steps_per_batch, use_buffers=False, **common)
     elif backend in ("process", "parallel_env"):
         if k > 1:
             fns = [functools.partial(VectorEnv, fns[j * k:(j + 1) * k]) for j in range(len(fns) // k)]
@@ -109,6 +106,7 @@ def run_episodes(
             index = int(traj.get(QUEUE_ITEM)[0])
             if index not in pending:
                 continue  # a repeat after a queue env's share ran out
+            _check_label(traj, index, indexed[index][1], strings)
             pending.discard(index)
             yield index, traj
             if not pending:
@@ -117,3 +115,25 @@ def run_episodes(
         collector.shutdown()
         if env is not None and not env.is_closed:
             env.close()
+
+
+def _check_label(traj: TensorDictBase, index: int, item: tuple[str, int], strings: bool) -> None:
+    """Never yield a trajectory under another item's label (the process backend once kept a stale task name)."""
+    task, seed = item
+    got_seed = int(traj.get(keys.INIT_SEED)[0])
+    got_task = traj_task(traj) if strings else None
+    if got_seed != seed or (got_task is not None and got_task != task):
+        raise RuntimeError(f"item {index} ({task}, init seed {seed}) came back labelled "
+                           f"({got_task or '?'}, init seed {got_seed}): the rollout backend mixed up its episodes")
+
+
+def traj_task(td: TensorDictBase) -> str:
+    """The task of a trajectory (or of one step): its first ``task_name``."""
+    names = td.get(keys.TASK_NAME)
+    while not isinstance(names, str):
+        names = names.tolist() if hasattr(names, "tolist") else names
+        if isinstance(names, list):
+            names = names[0]
+        elif not isinstance(names, str):
+            names = str(names)
+    return names

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 
 import pytest
 import torch
@@ -137,10 +139,30 @@ def test_parallel_env_workers_switch_tasks(ckpts, tmp_path):
     assert [e.task for e in res.episodes] == [e.task for e in serial.episodes] and res.episodes == serial.episodes
 
 
-def test_process_backend_refuses_task_switches(ckpts, tmp_path):
-    with pytest.raises(ValueError, match="cannot yet run several tasks in one worker"):
-        evaluate(ckpts["di2"], [TASK, "goal/open_drawer", "object/red_can_in_basket"], tmp_path / "p3",
-                 EvalConfig(trials=1, max_steps=3, workers=2, backend="process", progress=False))
+@contextlib.contextmanager
+def _deadline(seconds: float):
+    """Fail with TimeoutError instead of hanging (SIGALRM: the main thread, Linux)."""
+    def _raise(*_):
+        raise TimeoutError(f"did not finish within {seconds} s")
+    old = signal.signal(signal.SIGALRM, _raise)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def test_process_backend_workers_switch_tasks(ckpts, tmp_path):
+    """3 tasks over 2 process-backend workers: worker 0 switches task envs after its first episode. Its
+    later episodes used to come back with the first episode's task name (the collector's shared buffers
+    do not carry strings), so they were mislabelled, or never matched and the run hung."""
+    tasks = [TASK, "goal/open_drawer", "object/red_can_in_basket"]
+    serial = evaluate(ckpts["di2"], tasks, tmp_path / "w1", EvalConfig(trials=1, max_steps=3, progress=False))
+    with _deadline(600):
+        res = evaluate(ckpts["di2"], tasks, tmp_path / "p3",
+                       EvalConfig(trials=1, max_steps=3, workers=2, backend="process", progress=False))
+    assert res.episodes == serial.episodes
 
 
 def test_process_backend_gives_the_same_episodes(serial_run, ckpts, tmp_path):
@@ -214,6 +236,24 @@ def test_interrupted_eval_keeps_finished_episodes_and_resumes(ckpts, tmp_path, m
     full = evaluate(ckpts["di2"], [TASK], tmp_path / "r", cfg)
     assert [e.init_index for e in full.episodes] == [0, 1] and full.meta["complete"] is True
     assert full.episodes[0] == part.episodes[0]
+
+
+def test_an_evaluation_interrupted_before_its_first_episode_writes_valid_results(ckpts, tmp_path, monkeypatch):
+    from di2_trl.evaluation import runner
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_episode_from_traj", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(ckpts["di2"], [TASK], tmp_path / "r", EvalConfig(trials=1, max_steps=3, progress=False))
+
+    def no_nan(name):
+        raise AssertionError(f"results.json holds {name}: not valid JSON")
+
+    json.loads((tmp_path / "r" / "results.json").read_text(), parse_constant=no_nan)
+    part = EvalResults.load(tmp_path / "r")
+    assert part.episodes == [] and part.meta["complete"] is False and part.overall().trials == 0
 
 
 def test_checkpoint_whose_weights_are_of_another_variant_is_refused(ckpts, tmp_path):

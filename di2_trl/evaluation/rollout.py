@@ -28,7 +28,7 @@ from torchrl.envs import (
 )
 
 from di2_trl import keys
-from di2_trl.envs.episodes import run_episodes
+from di2_trl.envs.episodes import run_episodes, traj_task  # noqa: F401 - traj_task: re-exported
 from di2_trl.envs.queue import EpisodeQueueEnv
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
@@ -136,8 +136,8 @@ def collect_episodes(
     envs (a ``VectorEnv``), so the policy runs on batches of ``workers * envs_per_worker``."""
     primer_spec = chains_primer.primers.clone()
     # a fresh primer per env (a transform has one parent); over the env the policy runs on here, expanded
-    # to its batch (the process backend's workers put one on each of their envs)
-    expand = backend != "process" or min(workers, len(items)) <= 1
+    # to its batch (the process and ray backends' workers put one on each of their envs)
+    expand = backend == "parallel_env" or min(workers, len(items)) <= 1
     transform = functools.partial(_history_transform, primer_spec, expand)
     slots = functools.partial(_slot_factory, env_cfg, modality, depth_noise, noise_seed)
     episodes = run_episodes(items, slots, policy, workers=workers, envs_per_worker=envs_per_worker,
@@ -161,15 +161,3 @@ def _slot_factory(env_cfg: dict[str, Any], modality: str, depth_noise: float, no
                   slot: int) -> Callable[[str, Sequence[int]], EnvBase]:
     """The task envs of queue env ``slot``: its depth noise is seeded per slot."""
     return functools.partial(_task_env, env_cfg, modality, depth_noise, noise_seed + 7919 * slot)
-
-
-def traj_task(td: TensorDictBase) -> str:
-    """The task of a trajectory (or of one step): its first ``task_name``."""
-    names = td.get(keys.TASK_NAME)
-    while not isinstance(names, str):
-        names = names.tolist() if hasattr(names, "tolist") else names
-        if isinstance(names, list):
-            names = names[0]
-        elif not isinstance(names, str):
-            names = str(names)
-    return names

@@ -59,7 +59,7 @@ class EvalConfig(Config):
     workers: int = 1  # env processes; 1 = in-process
     # parallel_env: one collector over a (sleepy) ParallelEnv of `workers` envs, the policy batched in
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
-    # env and policy copy — refused when a worker would have to switch tasks (it hangs there)
+    # env and policy copy
     backend: Literal["process", "parallel_env"] = "parallel_env"
     # parallel_env only: envs per worker (a VectorEnv), so the policy runs on larger batches
     envs_per_worker: int = 1
