@@ -51,7 +51,7 @@ def run_episodes(
     transform: Callable[[], Transform] | None = None,
     steps_per_batch: int = STEPS_PER_BATCH,
     num_threads: int | None = None,
-    backend: Literal["parallel_env", "process"] = "parallel_env",
+    backend: Literal["parallel_env", "process", "ray"] = "parallel_env",
     policy_factory: Callable[[], Any] | None = None,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
 ) -> Iterator[tuple[int, TensorDictBase]]:
@@ -64,23 +64,38 @@ def run_episodes(
     ``"parallel_env"`` steps the envs in ``workers`` processes (one in-process env for a single
     worker) and runs ``policy`` batched here, on ``[workers, envs]``; ``"process"`` is TorchRL's process
     backend — one collector process per item share (``envs_per_worker`` is ignored), each with its own
-    env and its own policy from ``policy_factory``. ``num_threads``: torch threads of this process when
-    it drives worker processes (``ParallelEnv``'s default otherwise)."""
+    env and its own policy from ``policy_factory``; ``"ray"``: the same over ``workers`` Ray actors
+    (:mod:`di2_trl.distributed_ray`: the Ray connection this process holds, else a local instance; a
+    worker that dies has its unfinished episodes rerun; ``policy_factory`` defaults to copies of
+    ``policy``). ``num_threads``: torch threads of this process when it drives worker processes
+    (``ParallelEnv``'s default otherwise)."""
     if workers < 1 or envs_per_worker < 1:
         raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
+    if backend not in ("process", "parallel_env", "ray"):
+        raise ValueError(f"backend must be 'parallel_env', 'process' or 'ray', got {backend!r}")
     if not items:
         return
     indexed = list(enumerate((str(t), int(s)) for t, s in items))
-    k, shares = split_slots(indexed, workers, 1 if backend == "process" else envs_per_worker)
+    per_env_policy = backend != "parallel_env"  # each worker runs its own policy on its own env
+    k, shares = split_slots(indexed, workers, 1 if per_env_policy else envs_per_worker)
     threads = 1 if len(shares) > 1 else None  # several envs share the machine's cores
-    fns = [functools.partial(queue_env, [it for _, it in share], [i for i, _ in share], slot_factory(s),
-                             strings=strings, threads=threads,
-                             transform=transform if backend == "process" else None)
-           for s, share in enumerate(shares)]
+
+    def env_fn(s: int, share: Sequence[tuple[int, tuple[str, int]]]) -> Callable[[], EnvBase]:
+        return functools.partial(queue_env, [it for _, it in share], [i for i, _ in share], slot_factory(s),
+                                 strings=strings, threads=threads, transform=transform if per_env_policy else None)
+
+    fns = [env_fn(s, share) for s, share in enumerate(shares)]
     common: dict[str, Any] = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
                                   exploration_type=exploration_type)
     env: EnvBase | None = None
-    if backend == "process" and len(fns) > 1:
+    collector: Any = None
+    if backend == "ray":
+        from di2_trl.distributed_ray import ray_trajectories
+
+        factory = policy_factory or functools.partial(_same, policy)
+        trajs: Iterator[TensorDictBase] = ray_trajectories(shares, env_fn, factory, frames_per_batch=steps_per_batch,
+                                                           exploration_type=exploration_type)
+    elif backend == "process" and len(fns) > 1:
         if policy_factory is None:
             raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
         # use_buffers=False: with buffers, a worker sends its first batch in shared memory and later ones
@@ -88,7 +103,8 @@ def run_episodes(
         # first episode's task name and instruction, so the episodes after a task switch were mislabelled
         collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
                               frames_per_batch=steps_per_batch, use_buffers=False, **common)
-    elif backend in ("process", "parallel_env"):
+        trajs = iter(collector)
+    else:
         if k > 1:
             fns = [functools.partial(VectorEnv, fns[j * k:(j + 1) * k]) for j in range(len(fns) // k)]
         if len(fns) == 1:
@@ -98,11 +114,10 @@ def run_episodes(
             base = SleepyParallelEnv(len(fns), fns, mp_start_method="spawn", **kw)
         env = TransformedEnv(base, transform()) if transform is not None else base
         collector = Collector(env, policy, frames_per_batch=len(shares) * steps_per_batch, **common)
-    else:
-        raise ValueError(f"backend must be 'parallel_env' or 'process', got {backend!r}")
+        trajs = iter(collector)
     pending = set(range(len(indexed)))
     try:
-        for traj in collector:
+        for traj in trajs:
             index = int(traj.get(QUEUE_ITEM)[0])
             if index not in pending:
                 continue  # a repeat after a queue env's share ran out
@@ -112,9 +127,17 @@ def run_episodes(
             if not pending:
                 break
     finally:
-        collector.shutdown()
+        if collector is not None:
+            collector.shutdown()
+        else:
+            trajs.close()  # type: ignore[attr-defined]
         if env is not None and not env.is_closed:
             env.close()
+
+
+def _same(policy: Any) -> Any:
+    """``functools.partial(_same, policy)``: a factory of (pickled) copies of ``policy``."""
+    return policy
 
 
 def _check_label(traj: TensorDictBase, index: int, item: tuple[str, int], strings: bool) -> None:

@@ -14,7 +14,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demos", type=int, required=True, help="episodes kept per task")
     p.add_argument("--out", required=True, help="output dataset directory (new, or the same run to resume)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2, help="parallel env workers (results do not depend on it)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel env workers (default 2; results do not depend on it)")
+    p.add_argument("--backend", choices=["parallel_env", "ray"], default="parallel_env",
+                   help="ray: the episodes run on Ray actors (--ray-workers of them; pip install 'di2-trl[ray]')")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="ray: the cluster (host:port of its head, ray://host:port, auto); default: a local instance")
+    p.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="ray: actors, each stepping one env (default: one per CPU of the cluster)")
     p.add_argument("--envs-per-worker", type=int, default=None,
                    help="envs each worker steps in turn (default 4; results do not depend on it)")
     p.add_argument("--size", type=int, default=128, help="image height = width in pixels")
@@ -33,7 +40,14 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = CollectConfig(suite=args.suite, tasks=list(args.task), demos=args.demos, seed=args.seed, size=args.size,
                         keep_failed=args.keep_failed, expert_noise=args.expert_noise, layout=args.layout)
+    if args.backend == "ray" and (args.workers is not None or args.envs_per_worker is not None):
+        raise ValueError("with --backend ray the workers are Ray actors: use --ray-workers, not --workers / "
+                         "--envs-per-worker")
+    if args.backend != "ray" and (args.address is not None or args.ray_workers is not None):
+        raise ValueError("--address / --ray-workers need --backend ray")
     k = ENVS_PER_WORKER if args.envs_per_worker is None else args.envs_per_worker
-    out = collect(cfg, args.out, workers=args.workers, envs_per_worker=k, progress=not args.no_progress)
+    out = collect(cfg, args.out, workers=2 if args.workers is None else args.workers, envs_per_worker=k,
+                  progress=not args.no_progress, backend=args.backend, ray_address=args.address,
+                  ray_workers=args.ray_workers)
     print(describe(open_dataset(out, verify="size").manifest))
     return 0

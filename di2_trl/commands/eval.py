@@ -16,9 +16,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=50, help="initial states per task (the first N of the fixed 50)")
     p.add_argument("--out", required=True, help="run directory (new, or the same run to resume)")
     p.add_argument("--workers", type=int, default=1, help="env worker processes (results do not depend on it)")
-    p.add_argument("--backend", choices=["process", "parallel_env"], default="parallel_env",
+    p.add_argument("--backend", choices=["process", "parallel_env", "ray"], default="parallel_env",
                    help="with --workers > 1: process = a collector process (env + policy) per worker; "
-                        "parallel_env = one batched policy over a ParallelEnv")
+                        "parallel_env = one batched policy over a ParallelEnv; ray = a collector per Ray actor "
+                        "(--ray-workers of them; pip install 'di2-trl[ray]')")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="ray: the cluster (host:port of its head, ray://host:port, auto); default: a local instance")
+    p.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="ray: actors, each with its env and policy (default: one per CPU of the cluster)")
     p.add_argument("--envs-per-worker", type=int, default=1, metavar="K",
                    help="parallel_env: envs each worker steps in turn; the policy batch is workers x K")
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")
@@ -38,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.evaluation.summary import results_markdown
 
     cfg = EvalConfig(modality=args.modality, trials=args.trials, workers=args.workers, backend=args.backend,
+                     ray_address=args.address, ray_workers=args.ray_workers,
                      envs_per_worker=args.envs_per_worker, depth_noise=args.depth_noise,
                      video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label, device=args.device,
                      progress=not args.no_progress, trust_code=args.trust_code)

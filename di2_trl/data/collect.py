@@ -32,6 +32,7 @@ from di2_trl import keys
 from di2_trl.config import Config, save_yaml
 from di2_trl.data import manifest as mf
 from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, finalize, read_chunk_info, write_chunk
+from di2_trl.distributed_ray import ray_session
 from di2_trl.io import atomic_write_json, read_json
 from di2_trl.resources import check_disk, check_memory, exclusive_dir, remove_stale_temporaries
 
@@ -151,27 +152,41 @@ def collect(
     envs_per_worker: int = ENVS_PER_WORKER,
     progress: bool = True,
     env_fn: Callable[..., Any] | None = None,
+    backend: Literal["parallel_env", "ray"] = "parallel_env",
+    ray_address: str | None = None,
+    ray_workers: int | None = None,
 ) -> Path:
     """Run the collection (or resume it) and finalise the dataset at ``out``. Each of ``workers``
     processes steps up to ``envs_per_worker`` envs (an ``envs.VectorEnv``), so that one message to a
     worker carries several env steps; the stored data do not depend on either number.
+    ``backend="ray"``: ``ray_workers`` Ray actors (default: one per CPU of the cluster at ``ray_address``,
+    or of a local instance) instead of ``workers`` x ``envs_per_worker`` (see :mod:`di2_trl.distributed_ray`).
     ``env_fn(task, env_cfg, init_seeds=..., expert=True, strings=False)`` replaces ``envs.make_env``."""
     if workers < 1 or envs_per_worker < 1:
         raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
+    if backend not in ("parallel_env", "ray"):
+        raise ValueError(f"backend must be 'parallel_env' or 'ray', got {backend!r}")
+    if ray_workers is not None and ray_workers < 1:
+        raise ValueError(f"ray_workers must be >= 1, got {ray_workers}")
     out = Path(out)
-    if prepare_output(out, cfg):
-        shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
-        return out
-    with exclusive_dir(out, "`di2 collect`"):
-        if (out / mf.MANIFEST).is_file():  # finished by a concurrent run while we waited
+    # Ray missing or its cluster unreachable: refused before anything is written
+    session = ray_session(ray_address) if backend == "ray" else contextlib.nullcontext(workers)
+    with session as cpus:
+        if backend == "ray":
+            workers, envs_per_worker = ray_workers or cpus, 1
+        if prepare_output(out, cfg):
+            shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
             return out
-        return _collect(cfg, out, workers=workers, envs_per_worker=envs_per_worker, progress=progress,
-                        env_fn=env_fn)
+        with exclusive_dir(out, "`di2 collect`"):
+            if (out / mf.MANIFEST).is_file():  # finished by a concurrent run while we waited
+                return out
+            return _collect(cfg, out, workers=workers, envs_per_worker=envs_per_worker, progress=progress,
+                            env_fn=env_fn, backend=backend)
 
 
 def _collect(
     cfg: CollectConfig, out: Path, *, workers: int, envs_per_worker: int, progress: bool,
-    env_fn: Callable[..., Any] | None,
+    env_fn: Callable[..., Any] | None, backend: Literal["parallel_env", "ray"],
 ) -> Path:
     from di2_trl import envs  # the simulator is needed only here
 
@@ -216,7 +231,7 @@ def _collect(
             bar.refresh()
             if not plan:
                 break
-            _run_attempts(make, tasks, specs, env_cfg, cfg, plan, chunks, workers, envs_per_worker, bar)
+            _run_attempts(make, tasks, specs, env_cfg, cfg, plan, chunks, workers, envs_per_worker, bar, backend)
     # every task complete: assemble in task order, attempts ascending
     paths, table = [], []
     for ti, (task, spec) in enumerate(zip(tasks, specs, strict=True)):
@@ -292,6 +307,7 @@ def _run_attempts(
     workers: int,
     envs_per_worker: int,
     bar: Any,
+    backend: Literal["parallel_env", "ray"] = "parallel_env",
 ) -> None:
     """Roll out the ``(task index, attempt)`` episodes of ``plan`` through the shared rollout driver
     (:func:`envs.episodes.run_episodes`, which evaluation uses too): ``min(workers, len(plan))``
@@ -306,7 +322,7 @@ def _run_attempts(
     items = [(tasks[ti], seed) for (ti, _), seed in zip(plan, seeds, strict=True)]
     episodes = run_episodes(items, functools.partial(_expert_slot, make, env_cfg), EpisodeNoiseExpert(cfg.expert_noise),
                             workers=workers, envs_per_worker=envs_per_worker, strings=False, transform=InitTracker,
-                            num_threads=1)
+                            num_threads=1, backend=backend)
     with contextlib.closing(episodes):
         for i, traj in episodes:
             ti, a = plan[i]

@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from di2_trl.config import Config
+from di2_trl.distributed_ray import ray_session
 from di2_trl.evaluation.loading import load_for_eval, make_env_config
 from di2_trl.evaluation.results import (
     DIVERGED,
@@ -52,6 +53,7 @@ class EvalConfig(Config):
         "max_steps": "[1, 100000]",
         "workers": "[1, 512]",
         "envs_per_worker": "[1, 256]",
+        "ray_workers": "[1, 100000]",
         "video": "[0, 100000]",
     }
     modality: Literal["rgb", "rgbd"] = "rgb"
@@ -59,10 +61,13 @@ class EvalConfig(Config):
     workers: int = 1  # env processes; 1 = in-process
     # parallel_env: one collector over a (sleepy) ParallelEnv of `workers` envs, the policy batched in
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
-    # env and policy copy
-    backend: Literal["process", "parallel_env"] = "parallel_env"
+    # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.distributed_ray)
+    backend: Literal["process", "parallel_env", "ray"] = "parallel_env"
     # parallel_env only: envs per worker (a VectorEnv), so the policy runs on larger batches
     envs_per_worker: int = 1
+    # ray only: the cluster ("host:port" of its head, "ray://host:port", "auto"); None: a local instance
+    ray_address: str | None = None
+    ray_workers: int | None = None  # ray only: actors (None: one per CPU of the cluster)
     depth_noise: float = 0.0  # severity of di2_trl.data.noise.DepthNoise on the env's depth (rgbd only)
     video: int = 0  # episodes written as MP4
     seed: int = 0  # seeds the depth noise only: the policy and the env are deterministic
@@ -82,6 +87,11 @@ class EvalConfig(Config):
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.envs_per_worker < 1:
             raise ValueError(f"envs_per_worker must be >= 1, got {self.envs_per_worker}")
+        if self.backend == "ray" and (self.workers > 1 or self.envs_per_worker > 1):
+            raise ValueError("with backend 'ray' the workers are Ray actors: set ray_workers, not workers / "
+                             "envs_per_worker")
+        if self.backend != "ray" and (self.ray_address is not None or self.ray_workers is not None):
+            raise ValueError(f"ray_address / ray_workers need backend 'ray', got backend {self.backend!r}")
         if self.depth_noise < 0:
             raise ValueError(f"depth_noise must be >= 0, got {self.depth_noise}")
         if self.depth_noise > 0 and self.modality == "rgb":
@@ -208,8 +218,11 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
                               source=str(ckpt))
     env_dict = env_cfg.to_dict()
     fp = _fingerprint(loaded.header, ckpt, cfg, loaded.env)
+    # Ray missing or its cluster unreachable: refused before anything is written
+    session = ray_session(cfg.ray_address) if cfg.backend == "ray" else contextlib.nullcontext(cfg.workers)
     # only now is anything written; one evaluation per directory at a time (the OS drops the lock on kill -9)
-    with exclusive_dir(out, "`di2 eval`"):
+    with session as cpus, exclusive_dir(out, "`di2 eval`"):
+        workers = (cfg.ray_workers or cpus) if cfg.backend == "ray" else cfg.workers
         _prepare_run_dir(out, fp)
         remove_stale_temporaries(out / EPISODES_DIR)
 
@@ -225,7 +238,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
         bar = tqdm(total=len(wanted), initial=len(done), desc="eval", unit="ep", disable=not cfg.progress)
         episodes = collect_episodes(items, primer, policy, env_cfg=env_dict, max_steps=max_steps,
                                     modality=cfg.modality, depth_noise=cfg.depth_noise, noise_seed=cfg.seed * 1_000_003,
-                                    workers=cfg.workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
+                                    workers=workers, backend=cfg.backend, envs_per_worker=cfg.envs_per_worker,
                                     policy_factory=functools.partial(make_policy, str(ckpt), cfg.modality,
                                                                      tuple(token_keys), trust_code=cfg.trust_code))
         # closing() shuts the collector and its workers down at once on an interruption, not at GC
@@ -254,7 +267,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
 
 
 def make_policy(checkpoint: str, modality: str, keep: tuple, *, trust_code: bool = False) -> DeployedPolicy:
-    """Builds the policy inside a collector worker process (backend 'process'); ``trust_code`` is the
+    """Builds the policy inside a collector worker process (backends 'process', 'ray'); ``trust_code`` is the
     parent's opt-in (the worker rebuilds the policy from the checkpoint file)."""
     import warnings
 
