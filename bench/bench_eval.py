@@ -18,13 +18,15 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
 
-def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, backend: str,
+def run_once(ck: Path, task: str | Sequence[str], trials: int, max_steps: int, workers: int, backend: str,
              envs_per_worker: int = 1) -> dict[str, float]:
+    """One evaluation of the first ``trials`` initial states of each task (one task or several)."""
     from di2_trl import envs
     from di2_trl.evaluation.loading import load_for_eval, make_env_config
     from di2_trl.evaluation.rollout import DeployedPolicy, collect_episodes
@@ -34,7 +36,8 @@ def run_once(ck: Path, task: str, trials: int, max_steps: int, workers: int, bac
     loaded = load_for_eval(ck, "rgb")
     env_cfg = make_env_config(loaded.env, max_steps=max_steps, cameras=tuple(loaded.chains.cfg.cameras),
                               source=str(ck))
-    items = [(task, s) for s in envs.get_task(task).eval_seeds[:trials]]
+    tasks = [task] if isinstance(task, str) else list(task)
+    items = [(t, s) for t in tasks for s in envs.get_task(t).eval_seeds[:trials]]
     stamps, steps = [], 0
     for traj in collect_episodes(items, loaded.chains.make_tensordict_primer(), DeployedPolicy(loaded.chain),
                                  env_cfg=env_cfg.to_dict(), max_steps=max_steps, modality="rgb", depth_noise=0.0,
@@ -61,7 +64,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=8)
     ap.add_argument("--max-steps", type=int, default=50)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--backend", nargs="+", default=["parallel_env"], choices=["parallel_env", "process"])
+    ap.add_argument("--backend", nargs="+", default=["parallel_env"], choices=["parallel_env", "process", "ray"])
     ap.add_argument("--size", type=int, default=128, help="env image size (the model's ViT size is 128)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the policy process")
     ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1],
