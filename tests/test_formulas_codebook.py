@@ -13,6 +13,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict
 
 from di2_trl.modules import DepthAwareCodebook
 from di2_trl.modules.config import CodebookConfig
@@ -91,7 +92,7 @@ def test_straight_through_output_is_the_codeword_and_gives_the_codebook_no_gradi
 def test_usage_average_decay_and_update_with_closest_anchors():
     lam, n = 0.9, 2
     codes = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-    cb = _cb(codes, decay=lam, anchor="closest", dead_threshold=0.01).train()
+    cb = _cb(codes, decay=lam, anchor="closest", dead_threshold=0.3).train()
     p_old = torch.tensor([0.5, 0.002])
     cb.usage.copy_(p_old)
     # 63 tokens nearest to code 0 (the most similar is [3, 0]), one to code 1 ([0.2, 1])
@@ -108,7 +109,7 @@ def test_usage_average_decay_and_update_with_closest_anchors():
     new = codes * (1 - alpha[:, None]) + anchors * alpha[:, None]  # c_k ← c_k (1 − α_k) + z̄_k α_k
     torch.testing.assert_close(cb.embed.detach(), new)
     torch.testing.assert_close(loss, 1.25 * ((z - new[idx]) ** 2).mean())  # on the updated codewords
-    # dead: p_k < dead_threshold / N = 0.005 (code 1: p = 0.0034); perplexity of this batch's assignment
+    # dead: p_k < dead_threshold / N = 0.15 (code 1: p = 0.0034; code 0: p = 0.55); perplexity of this batch
     assert float(stats["dead_codes"]) == 1.0 and float(stats["used_codes"]) == 2.0
     h = -(counts * counts.log()).sum()
     assert float(stats["perplexity"]) == pytest.approx(math.exp(float(h)), rel=1e-5)
@@ -140,7 +141,7 @@ def test_random_anchor_draws_from_a_pool_of_past_features():
     cb = _cb(codes, anchor="random").train()
     z1 = torch.randn(3, 2)
     _, idx, _, _ = cb(z1)
-    assert int(cb.pool_filled) == 3  # filled in order with this batch's features
+    assert int(cb.pool_filled) == 3 and cb.pool_filled.dtype == torch.long  # filled in order with this batch
     assert sorted(cb.pool[:3].tolist()) == sorted(z1.tolist()) and (cb.pool[3:] == 0).all()
     # the unused codes (α ≈ 1) moved to a feature of the pool: recover the anchor from c ← c(1 − α) + z̄α
     unused = torch.ones(8, dtype=torch.bool)
@@ -160,6 +161,11 @@ def test_random_anchor_draws_from_a_pool_of_past_features():
     z3 = torch.randn(6, 2) - 10.0
     cb(z3)
     assert sum(torch.isclose(z3, torch.tensor(r)).all(1).any().item() for r in cb.pool.tolist()) == 4
+
+
+def test_repr_names_the_settings():
+    cb = DepthAwareCodebook(CodebookConfig(num_codes=8, distance="l2", anchor="closest"), dim=3)
+    assert "num_codes=8, dim=3, distance=l2, anchor=closest" in repr(cb)
 
 
 def test_no_update_without_reinit():
@@ -184,3 +190,32 @@ def test_cameras_are_quantised_together_and_returned_in_order():
     counts = torch.tensor([2 / 5, 2 / 5, 1 / 5])
     assert float(stats["perplexity"]) == pytest.approx(math.exp(float(-(counts * counts.log()).sum())), rel=1e-5)
     assert float(stats["used_codes"]) == 3.0
+    # any number of inputs: each gets its own slice back
+    c = torch.tensor([[[-2.0, -0.5]]])
+    outs = cb(a, b, c, a)
+    assert [o.tolist() for o in outs[4:8]] == [[[0, 1]], [[2, 0, 1]], [[2]], [[0, 1]]]
+    torch.testing.assert_close(outs[2], codes[torch.tensor([[2]])])
+    torch.testing.assert_close(outs[3], qa)
+
+
+def test_the_codebook_slot_checks_what_a_quantiser_returns():
+    from di2_trl.modules.codebook import codebook_module
+
+    class Bad(torch.nn.Module):
+        def __init__(self, out):
+            super().__init__()
+            self.out = out
+
+        def forward(self, *zs):
+            return self.out
+
+    td = TensorDict({"a": torch.zeros(2, 3, 2), "b": torch.zeros(2, 3, 2)}, batch_size=[2])
+    z, i = torch.zeros(2, 3, 2), torch.zeros(2, 3, dtype=torch.long)
+    loss = torch.tensor(0.0)
+    for out in ((z, z, i, i, loss), [z, z, i, i, loss, {}], (z, z, i, i, loss, 1)):  # short, a list, stats not a map
+        with pytest.raises(TypeError, match=r"codebook Bad: forward\(\*tokens\) must return .* 6 items for 2 cameras"):
+            codebook_module(Bad(out), ["a", "b"], ["qa", "qb"], ["ia", "ib"])(td.clone())
+    with pytest.raises(ValueError, match=r"codebook Bad: loss_vq must be a scalar, got shape \[2\]"):
+        codebook_module(Bad((z, z, i, i, torch.zeros(2), {})), ["a", "b"], ["qa", "qb"], ["ia", "ib"])(td.clone())
+    with pytest.raises(ValueError, match="one of each per camera"):
+        codebook_module(Bad(()), ["a", "b"], ["qa"], ["ia", "ib"])

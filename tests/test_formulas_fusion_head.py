@@ -19,6 +19,7 @@ from di2_trl.modules.fusion import (
     LMBlock,
     ModalityDropout,
     VisualTokens,
+    VisualTokensModule,
 )
 from di2_trl.modules.head import ActionHead, HeadInput, MaskedMaxPool, RecurrentActionHead
 from tests._formulas import attention, feed_forward, layer_norm, linear, randomise
@@ -52,6 +53,8 @@ def test_gated_cross_attention_block():
     closed = GatedCrossAttentionBlock(8, HEADS, 3, 2, gate_init=0.0)
     assert closed.attn_gate.item() == 0.0 and closed.ff_gate.item() == 0.0
     torch.testing.assert_close(closed(x, media, mask), x)
+    assert blk.ff.net[1].out_features == 16  # ff_mult = 2
+    assert GatedCrossAttentionBlock(8, HEADS, 3, 2).attn_gate.item() == 0.0  # the default is Flamingo's
     opened = GatedCrossAttentionBlock(8, HEADS, 3, 2, gate_init=0.7)
     assert opened.attn_gate.item() == opened.ff_gate.item() == pytest.approx(0.7)
 
@@ -61,6 +64,7 @@ def test_lm_block_is_pre_ln_self_attention_over_the_text():
     x = torch.randn(2, 4, 8)
     mask = torch.tensor([[True, True, True, False], [True, False, False, False]])
     _close(blk(x, mask), _lm(x, mask, blk))
+    assert blk.ff.net[1].out_features == 16  # ff_mult = 2
 
 
 def test_gated_fusion_alternates_cross_attention_and_lm_blocks():
@@ -97,6 +101,14 @@ def test_visual_tokens_slot_embeddings_prompts_and_masks():
     tok, mask = core(["rgb/wrist"], [g["rgb/wrist"]], None, RGB_ONLY)  # deployment: the default modality's prompt
     _close(tok, torch.cat([core.prompts[[RGB_ONLY, RGB_ONLY]], g["rgb/wrist"] + emb["rgb/wrist"]], 1))
     assert mask.all()
+    # a chain without the modality dropout ignores a modality key in the tensordict
+    vt = VisualTokensModule(core, {"rgb/front": keys.rgb_tokens("front"), "depth/front": keys.depth_tokens("front")},
+                            default_modality=RGBD)
+    td = TensorDict({keys.rgb_tokens("front"): g["rgb/front"], keys.depth_tokens("front"): g["depth/wrist"],
+                     keys.MODALITY: torch.tensor([RGB_ONLY, DEPTH_ONLY])}, batch_size=[2])
+    vt(td)
+    assert td[keys.VISUAL_MASK].all()
+    _close(td[keys.VISUAL_TOKENS][:, 0], core.prompts[[RGBD, RGBD], 0])
     plain = VisualTokens(["rgb/front"], 3)
     assert plain.prompts is None
     _close(plain(["rgb/front"], [g["rgb/front"]], None, RGBD)[0], g["rgb/front"] + plain.slot_embed[0])

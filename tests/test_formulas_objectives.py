@@ -169,3 +169,8 @@ def test_codebook_loss_logs_the_codebooks_statistics():
                     batch_size=[2])
     out = CodebookLoss()(td)
     assert {k: float(v) for k, v in out.items()} == {"loss_vq": 0.5, "perplexity": 3.0, "dead_codes": 7.0}
+
+
+def test_without_a_network_a_loss_lists_the_keys_it_reads():
+    assert AlignLoss(CAMS).in_keys == [(keys.TOKENS, "depth_pred"), (keys.TOKENS, "depth"), keys.MASK]
+    assert CodebookLoss().in_keys == [keys.CODEBOOK_LOSS, keys.CODEBOOK_STATS]

@@ -15,6 +15,7 @@ from torch import nn
 from di2_trl.modules.common import Attention, FeedForward, PerKey
 from di2_trl.modules.config import DCMConfig, PerceiverConfig
 from di2_trl.modules.dcm import DCM, MLPCompletion
+from di2_trl.modules.fusion import VisualTokens
 from di2_trl.modules.perceiver import PerceiverAttention, PerceiverResampler
 from tests._formulas import attention, gelu, layer_norm, linear, randomise, resampler_layer
 
@@ -78,6 +79,7 @@ def test_dcm_queries_attend_to_the_rgb_tokens_and_themselves(dim_in):
     cfg = DCMConfig(layers=2, heads=HEADS, dim_head=DIM_HEAD, ff_mult=2)
     dcm = randomise(DCM(cfg, dim_in, 8, tokens=5), seed=2)
     assert dcm.queries.shape == (5, 8) and len(dcm.layers) == 2  # P = Q_0: k = 5 learnable tokens
+    assert isinstance(dcm.in_proj, nn.Identity) == (dim_in == 8)
     f_rgb = torch.randn(2, 3, 4, dim_in)  # [B, T, N, D]: k (5) need not equal N (4)
     out = dcm(f_rgb)
     assert out.shape == (2, 3, 5, 8)
@@ -113,3 +115,12 @@ def test_per_key_applies_one_core_to_every_camera():
         for out, x in zip(outs, xs, strict=True):
             _close(out, linear(x, lin))
     _close(PerKey(lin)(a), linear(a, lin))  # one input: the tensor itself, not a tuple
+
+
+def test_learned_queries_start_small():
+    torch.manual_seed(0)
+    visual = VisualTokens([f"rgb/{i}" for i in range(64)], 128, prompts=True)
+    for q in (PerceiverResampler(PerceiverConfig(latents=64), 128, 128).latents,
+              DCM(DCMConfig(), 128, 128, tokens=64).queries, visual.slot_embed, visual.prompts):
+        q = q.detach()
+        assert q.shape[-1] == 128 and 0.016 < float(q.std()) < 0.024 and abs(float(q.mean())) < 0.004
