@@ -168,6 +168,14 @@ def test_repr_names_the_settings():
     assert "num_codes=8, dim=3, distance=l2, anchor=closest" in repr(cb)
 
 
+def test_a_zero_dead_threshold_counts_no_code_dead_and_inputs_are_checked():
+    cb = _cb(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), dead_threshold=0.0).train()
+    _, _, _, stats = cb(torch.tensor([[2.0, 0.1]]))  # code 1 unused: p_1 = 0, not < 0
+    assert float(cb.usage[1]) == 0.0 and float(stats["dead_codes"]) == 0.0
+    with pytest.raises(ValueError, match=r"^codebook input 1: expected trailing shape \[\*, 2\], got \[3, 5\]$"):
+        cb(torch.zeros(3, 2), torch.zeros(3, 5))
+
+
 def test_no_update_without_reinit():
     codes = torch.randn(4, 2)
     cb = _cb(codes, reinit=False).train()
@@ -212,10 +220,17 @@ def test_the_codebook_slot_checks_what_a_quantiser_returns():
     td = TensorDict({"a": torch.zeros(2, 3, 2), "b": torch.zeros(2, 3, 2)}, batch_size=[2])
     z, i = torch.zeros(2, 3, 2), torch.zeros(2, 3, dtype=torch.long)
     loss = torch.tensor(0.0)
-    for out in ((z, z, i, i, loss), [z, z, i, i, loss, {}], (z, z, i, i, loss, 1)):  # short, a list, stats not a map
-        with pytest.raises(TypeError, match=r"codebook Bad: forward\(\*tokens\) must return .* 6 items for 2 cameras"):
+    # too short, a list, stats not a mapping
+    for out, got in (((z, z, i, i, loss), "tuple of 5"), ([z, z, i, i, loss, {}], "list of 1"),
+                     ((z, z, i, i, loss, 1), "tuple of 6")):
+        msg = (r"^codebook Bad: forward\(\*tokens\) must return \(\*quantised, \*indices, loss_vq, stats\) — 6 items "
+               rf"for 2 cameras with stats a mapping of scalars — got {got} items \(see CodebookSlot in "
+               r"di2_trl/modules/contracts.py\)$")
+        with pytest.raises(TypeError, match=msg):
             codebook_module(Bad(out), ["a", "b"], ["qa", "qb"], ["ia", "ib"])(td.clone())
+    with pytest.raises(KeyError, match=r"^[\"']codebook: missing input key 'b'"):
+        codebook_module(Bad(()), ["a", "b"], ["qa", "qb"], ["ia", "ib"])(td.exclude("b"))
     with pytest.raises(ValueError, match=r"codebook Bad: loss_vq must be a scalar, got shape \[2\]"):
         codebook_module(Bad((z, z, i, i, torch.zeros(2), {})), ["a", "b"], ["qa", "qb"], ["ia", "ib"])(td.clone())
-    with pytest.raises(ValueError, match="one of each per camera"):
+    with pytest.raises(ValueError, match=r"^codebook: 2 in_keys, 1 out_keys, 2 index keys; one of each per camera$"):
         codebook_module(Bad(()), ["a", "b"], ["qa"], ["ia", "ib"])

@@ -177,3 +177,21 @@ def test_modality_dropout_defaults_and_thresholds():
     expect = torch.where(u < 0.2, RGB_ONLY, torch.where(u < 0.7, DEPTH_ONLY, RGBD))
     assert mod.dtype == torch.long and mod.tolist() == expect[:, None].expand(7, 2).tolist()
     assert len(set(expect.tolist())) == 3  # all three cases occur in this draw
+
+
+def test_fusion_config_reaches_its_blocks_and_inputs_are_checked():
+    f = GatedFusion(FusionConfig(layers=1, heads=HEADS, dim_head=3, gate_init=0.5), 8)
+    assert f.xattn[0].attn_gate.item() == f.xattn[0].ff_gate.item() == 0.5
+    text, tm = torch.randn(2, 4, 8), torch.ones(2, 4, dtype=torch.bool)
+    vis, vm = torch.randn(2, 5, 8), torch.ones(2, 5, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"^fusion text tokens: expected trailing shape \[\*, 8\], got \[2, 4, 6\]$"):
+        f(torch.randn(2, 4, 6), tm, vis, vm)
+    with pytest.raises(ValueError, match=r"^fusion visual tokens: expected trailing shape \[\*, 8\], got \[2, 5, 6\]$"):
+        f(text, tm, torch.randn(2, 5, 6), vm)
+    core = VisualTokens(["rgb/front"], 8)
+    src = {"rgb/front": keys.rgb_tokens("front")}
+    assert VisualTokensModule(core, src).in_keys == [keys.rgb_tokens("front")]
+    assert VisualTokensModule(core, src, use_modality=True).in_keys == [keys.rgb_tokens("front"), keys.MODALITY]
+    with pytest.raises(KeyError, match=r"^[\"']visual tokens: missing input key \('tokens', 'rgb', 'front'\) "
+                                       r"\(slot rgb/front\)"):
+        VisualTokensModule(core, src)(TensorDict({}, batch_size=[2]))

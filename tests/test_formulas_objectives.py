@@ -6,6 +6,7 @@ or many valid frames."""
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -174,3 +175,44 @@ def test_codebook_loss_logs_the_codebooks_statistics():
 def test_without_a_network_a_loss_lists_the_keys_it_reads():
     assert AlignLoss(CAMS).in_keys == [(keys.TOKENS, "depth_pred"), (keys.TOKENS, "depth"), keys.MASK]
     assert CodebookLoss().in_keys == [keys.CODEBOOK_LOSS, keys.CODEBOOK_STATS]
+
+
+def test_bad_input_errors_name_the_loss_the_key_and_the_shapes():
+    full = _action_td()
+    for key in (keys.POSE, keys.GRIPPER_LOGIT, keys.ACTION):
+        with pytest.raises(KeyError, match=rf"^[\"']ActionLoss: missing input key {re.escape(repr(key))} \(run"):
+            ActionLoss()(full.exclude(key))
+    with pytest.raises(ValueError, match=r"^ActionLoss: pose_loss = 'l1' is not 'huber' or 'mse'$"):
+        ActionLoss(pose_loss="l1")
+    td = TensorDict({keys.depth_pred_tokens("front"): _tokens(0), keys.depth_tokens("front"): _tokens(1)},
+                    batch_size=[2, 3])
+    for key in (keys.depth_pred_tokens("front"), keys.depth_tokens("front")):
+        with pytest.raises(KeyError, match=rf"^[\"']AlignLoss: missing input key {re.escape(repr(key))} \(run"):
+            AlignLoss(["front"])(td.exclude(key))
+    td[keys.depth_tokens("front")] = _tokens(1, (2, 3, 4, 6))
+    with pytest.raises(ValueError, match=r"^AlignLoss: \('tokens', 'depth_pred', 'front'\) \[2, 3, 4, 5\] vs "
+                                         r"\('tokens', 'depth', 'front'\) \[2, 3, 4, 6\]$"):
+        AlignLoss(["front"])(td)
+    with pytest.raises(KeyError, match=r"^[\"']CMKDLoss: missing input key \('tokens', 'rgb', 'front'\)"):
+        CMKDLoss(["front"])(full.update({keys.depth_tokens("front"): _tokens(1)}))
+    with pytest.raises(TypeError, match=r"^CodebookLoss\(network=\.\.\.\) takes the training chain, got int \(the "
+                                        r"codebook's loss and statistics are read from the TensorDict it writes\)$"):
+        CodebookLoss(network=5)
+    with pytest.raises(KeyError, match=r"^[\"']CodebookLoss: missing input key \('codebook', 'loss_vq'\)"):
+        CodebookLoss()(TensorDict({}, batch_size=[2]))
+    empty = TensorDict({keys.CODEBOOK_LOSS: torch.zeros(0)}, batch_size=[0])
+    with pytest.raises(ValueError, match=r"^CodebookLoss: \('codebook', 'loss_vq'\) is empty"):
+        CodebookLoss()(empty)
+    stats = TensorDict({"perplexity": torch.zeros(0)}, batch_size=[0])
+    with pytest.raises(ValueError, match=r"^CodebookLoss: \('codebook', 'stats', 'perplexity'\) is empty"):
+        CodebookLoss()(TensorDict({keys.CODEBOOK_LOSS: torch.tensor(1.0), keys.CODEBOOK_STATS: stats}, batch_size=[]))
+
+
+def test_losses_on_single_frames():
+    # a [B] batch (no time dim): the token MSE averages each frame's tokens and channels, then the valid frames
+    mask = torch.tensor([True, False, True])
+    pred, target = _tokens(0, (3, 4, 5)), _tokens(1, (3, 4, 5))
+    td = TensorDict({keys.depth_pred_tokens("front"): pred, keys.depth_tokens("front"): target, keys.MASK: mask},
+                    batch_size=[3])
+    expect = _masked_token_mse(pred, target, mask.float())
+    assert AlignLoss(["front"])(td)["loss_align"].item() == pytest.approx(expect, rel=1e-5)

@@ -12,11 +12,12 @@ import pytest
 import torch
 from torch import nn
 
-from di2_trl.modules.common import Attention, FeedForward, PerKey
-from di2_trl.modules.config import DCMConfig, PerceiverConfig
+from di2_trl.modules.common import Attention, FeedForward, PerKey, check_last_dims
+from di2_trl.modules.config import DCMConfig, PerceiverConfig, ViTConfig
 from di2_trl.modules.dcm import DCM, MLPCompletion
 from di2_trl.modules.fusion import VisualTokens
 from di2_trl.modules.perceiver import PerceiverAttention, PerceiverResampler
+from di2_trl.modules.vit import ViT
 from tests._formulas import attention, gelu, layer_norm, linear, randomise, resampler_layer
 
 HEADS, DIM_HEAD = 2, 3
@@ -124,3 +125,21 @@ def test_learned_queries_start_small():
               DCM(DCMConfig(), 128, 128, tokens=64).queries, visual.slot_embed, visual.prompts):
         q = q.detach()
         assert q.shape[-1] == 128 and 0.016 < float(q.std()) < 0.024 and abs(float(q.mean())) < 0.004
+
+
+def test_input_checks_name_the_module_and_the_shapes():
+    cases = [(PerceiverResampler(PerceiverConfig(), 6, 8), "perceiver input tokens"),
+             (DCM(DCMConfig(), 6, 8, tokens=3), r"DCM input \(RGB tokens\)"),
+             (MLPCompletion(DCMConfig(), 6, 8, tokens=3), r"MLP completion input \(RGB tokens\)")]
+    for module, what in cases:
+        with pytest.raises(ValueError, match=rf"^{what}: expected trailing shape \[\*, 6\], got \[2, 7, 8\]$"):
+            module(torch.randn(2, 7, 8))
+    with pytest.raises(ValueError, match=r"^x: expected trailing shape \[\*, 6\], got \[6\]$"):
+        check_last_dims(torch.zeros(6), (None, 6), "x")  # fewer dims than expected
+
+
+def test_feed_forward_default_width_and_freezable_encoders():
+    assert FeedForward(6).net[1].out_features == 24  # ×4, Flamingo's
+    vit = ViT(ViTConfig(image_size=16, patch=8, width=8, depth=1, heads=2, freeze=False))
+    assert vit.train().training and not vit.frozen  # a trainable encoder trains
+    assert not vit.freeze().train().training  # a frozen one stays in eval mode
