@@ -195,3 +195,19 @@ def test_fusion_config_reaches_its_blocks_and_inputs_are_checked():
     with pytest.raises(KeyError, match=r"^[\"']visual tokens: missing input key \('tokens', 'rgb', 'front'\) "
                                        r"\(slot rgb/front\)"):
         VisualTokensModule(core, src)(TensorDict({}, batch_size=[2]))
+
+
+def test_visual_tokens_and_modality_dropout_stay_on_the_inputs_device():
+    dev = torch.device("meta")  # an accelerator's stand-in on a CPU-only machine (see test_formulas_objectives.py)
+    core = VisualTokens(["rgb/front", "depth/front"], 4, prompts=True).to(dev)
+    assert core.prompts.shape == (3, 1, 4)  # one prompt per case: RGB, D, RGB-D
+    groups = [torch.zeros(2, 3, 4, device=dev)] * 2
+    for mod in (torch.tensor([RGB_ONLY, RGBD], device=dev), None):
+        tok, mask = core(["rgb/front", "depth/front"], groups, mod, RGBD)
+        assert tok.device == dev and mask.device == dev and mask.dtype == torch.bool
+    drop = ModalityDropout(like=keys.rgb_tokens("front"))
+    # a TensorDict without a device of its own: it would not move a CPU tensor to the inputs' device
+    td = TensorDict({keys.rgb_tokens("front"): torch.zeros(5, 2, 3, 4, device=dev)}, batch_size=[5, 2])
+    for training in (True, False):
+        mod = drop.train(training)(td)[keys.MODALITY]
+        assert mod.device == dev and mod.dtype == torch.long

@@ -216,3 +216,17 @@ def test_losses_on_single_frames():
                     batch_size=[3])
     expect = _masked_token_mse(pred, target, mask.float())
     assert AlignLoss(["front"])(td)["loss_align"].item() == pytest.approx(expect, rel=1e-5)
+
+
+def test_losses_stay_on_the_inputs_device():
+    # "meta" stands in for an accelerator on a CPU-only machine: a tensor made without device= lands on the
+    # CPU, and mixing it with the inputs fails
+    dev = torch.device("meta")
+    td = TensorDict({keys.POSE: torch.zeros(2, 3, 6), keys.GRIPPER_LOGIT: torch.zeros(2, 3, 1),
+                     keys.ACTION: torch.zeros(2, 3, 7)}, batch_size=[2, 3]).to(dev)
+    assert ActionLoss()(td)["loss_pose"].device == dev  # no mask: all-ones weights
+    td[keys.MASK] = torch.ones(2, 3, dtype=torch.bool, device=dev)
+    assert ActionLoss()(td)["loss_gripper"].device == dev
+    td[keys.depth_pred_tokens("front")] = torch.zeros(2, 3, 4, 5, device=dev)
+    td[keys.depth_tokens("front")] = torch.zeros(2, 3, 4, 5, device=dev)
+    assert AlignLoss(["front"])(td)["loss_align"].device == dev
