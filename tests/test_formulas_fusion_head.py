@@ -19,6 +19,7 @@ from di2_trl.modules.fusion import (
     LMBlock,
     ModalityDropout,
     VisualTokens,
+    VisualTokensModule,
 )
 from di2_trl.modules.head import ActionHead, HeadInput, MaskedMaxPool, RecurrentActionHead
 from tests._formulas import attention, feed_forward, layer_norm, linear, randomise
@@ -52,6 +53,8 @@ def test_gated_cross_attention_block():
     closed = GatedCrossAttentionBlock(8, HEADS, 3, 2, gate_init=0.0)
     assert closed.attn_gate.item() == 0.0 and closed.ff_gate.item() == 0.0
     torch.testing.assert_close(closed(x, media, mask), x)
+    assert blk.ff.net[1].out_features == 16  # ff_mult = 2
+    assert GatedCrossAttentionBlock(8, HEADS, 3, 2).attn_gate.item() == 0.0  # the default is Flamingo's
     opened = GatedCrossAttentionBlock(8, HEADS, 3, 2, gate_init=0.7)
     assert opened.attn_gate.item() == opened.ff_gate.item() == pytest.approx(0.7)
 
@@ -61,6 +64,7 @@ def test_lm_block_is_pre_ln_self_attention_over_the_text():
     x = torch.randn(2, 4, 8)
     mask = torch.tensor([[True, True, True, False], [True, False, False, False]])
     _close(blk(x, mask), _lm(x, mask, blk))
+    assert blk.ff.net[1].out_features == 16  # ff_mult = 2
 
 
 def test_gated_fusion_alternates_cross_attention_and_lm_blocks():
@@ -97,6 +101,14 @@ def test_visual_tokens_slot_embeddings_prompts_and_masks():
     tok, mask = core(["rgb/wrist"], [g["rgb/wrist"]], None, RGB_ONLY)  # deployment: the default modality's prompt
     _close(tok, torch.cat([core.prompts[[RGB_ONLY, RGB_ONLY]], g["rgb/wrist"] + emb["rgb/wrist"]], 1))
     assert mask.all()
+    # a chain without the modality dropout ignores a modality key in the tensordict
+    vt = VisualTokensModule(core, {"rgb/front": keys.rgb_tokens("front"), "depth/front": keys.depth_tokens("front")},
+                            default_modality=RGBD)
+    td = TensorDict({keys.rgb_tokens("front"): g["rgb/front"], keys.depth_tokens("front"): g["depth/wrist"],
+                     keys.MODALITY: torch.tensor([RGB_ONLY, DEPTH_ONLY])}, batch_size=[2])
+    vt(td)
+    assert td[keys.VISUAL_MASK].all()
+    _close(td[keys.VISUAL_TOKENS][:, 0], core.prompts[[RGBD, RGBD], 0])
     plain = VisualTokens(["rgb/front"], 3)
     assert plain.prompts is None
     _close(plain(["rgb/front"], [g["rgb/front"]], None, RGBD)[0], g["rgb/front"] + plain.slot_embed[0])
@@ -165,3 +177,37 @@ def test_modality_dropout_defaults_and_thresholds():
     expect = torch.where(u < 0.2, RGB_ONLY, torch.where(u < 0.7, DEPTH_ONLY, RGBD))
     assert mod.dtype == torch.long and mod.tolist() == expect[:, None].expand(7, 2).tolist()
     assert len(set(expect.tolist())) == 3  # all three cases occur in this draw
+
+
+def test_fusion_config_reaches_its_blocks_and_inputs_are_checked():
+    f = GatedFusion(FusionConfig(layers=1, heads=HEADS, dim_head=3, gate_init=0.5), 8)
+    assert f.xattn[0].attn_gate.item() == f.xattn[0].ff_gate.item() == 0.5
+    text, tm = torch.randn(2, 4, 8), torch.ones(2, 4, dtype=torch.bool)
+    vis, vm = torch.randn(2, 5, 8), torch.ones(2, 5, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"^fusion text tokens: expected trailing shape \[\*, 8\], got \[2, 4, 6\]$"):
+        f(torch.randn(2, 4, 6), tm, vis, vm)
+    with pytest.raises(ValueError, match=r"^fusion visual tokens: expected trailing shape \[\*, 8\], got \[2, 5, 6\]$"):
+        f(text, tm, torch.randn(2, 5, 6), vm)
+    core = VisualTokens(["rgb/front"], 8)
+    src = {"rgb/front": keys.rgb_tokens("front")}
+    assert VisualTokensModule(core, src).in_keys == [keys.rgb_tokens("front")]
+    assert VisualTokensModule(core, src, use_modality=True).in_keys == [keys.rgb_tokens("front"), keys.MODALITY]
+    with pytest.raises(KeyError, match=r"^[\"']visual tokens: missing input key \('tokens', 'rgb', 'front'\) "
+                                       r"\(slot rgb/front\)"):
+        VisualTokensModule(core, src)(TensorDict({}, batch_size=[2]))
+
+
+def test_visual_tokens_and_modality_dropout_stay_on_the_inputs_device():
+    dev = torch.device("meta")  # an accelerator's stand-in on a CPU-only machine (see test_formulas_objectives.py)
+    core = VisualTokens(["rgb/front", "depth/front"], 4, prompts=True).to(dev)
+    assert core.prompts.shape == (3, 1, 4)  # one prompt per case: RGB, D, RGB-D
+    groups = [torch.zeros(2, 3, 4, device=dev)] * 2
+    for mod in (torch.tensor([RGB_ONLY, RGBD], device=dev), None):
+        tok, mask = core(["rgb/front", "depth/front"], groups, mod, RGBD)
+        assert tok.device == dev and mask.device == dev and mask.dtype == torch.bool
+    drop = ModalityDropout(like=keys.rgb_tokens("front"))
+    # a TensorDict without a device of its own: it would not move a CPU tensor to the inputs' device
+    td = TensorDict({keys.rgb_tokens("front"): torch.zeros(5, 2, 3, 4, device=dev)}, batch_size=[5, 2])
+    for training in (True, False):
+        mod = drop.train(training)(td)[keys.MODALITY]
+        assert mod.device == dev and mod.dtype == torch.long

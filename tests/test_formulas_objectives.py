@@ -6,6 +6,7 @@ or many valid frames."""
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -146,3 +147,63 @@ def test_codebook_loss_logs_the_codebooks_statistics():
                     batch_size=[2])
     out = CodebookLoss()(td)
     assert {k: float(v) for k, v in out.items()} == {"loss_vq": 0.5, "perplexity": 3.0, "dead_codes": 7.0}
+
+
+def test_without_a_network_a_loss_lists_the_keys_it_reads():
+    assert AlignLoss(CAMS).in_keys == [(keys.TOKENS, "depth_pred"), (keys.TOKENS, "depth"), keys.MASK]
+    assert CodebookLoss().in_keys == [keys.CODEBOOK_LOSS, keys.CODEBOOK_STATS]
+
+
+def test_bad_input_errors_name_the_loss_the_key_and_the_shapes():
+    full = _action_td()
+    for key in (keys.POSE, keys.GRIPPER_LOGIT, keys.ACTION):
+        with pytest.raises(KeyError, match=rf"^[\"']ActionLoss: missing input key {re.escape(repr(key))} \(run"):
+            ActionLoss()(full.exclude(key))
+    with pytest.raises(ValueError, match=r"^ActionLoss: pose_loss = 'l1' is not 'huber' or 'mse'$"):
+        ActionLoss(pose_loss="l1")
+    td = TensorDict({keys.depth_pred_tokens("front"): _tokens(0), keys.depth_tokens("front"): _tokens(1)},
+                    batch_size=[2, 3])
+    for key in (keys.depth_pred_tokens("front"), keys.depth_tokens("front")):
+        with pytest.raises(KeyError, match=rf"^[\"']AlignLoss: missing input key {re.escape(repr(key))} \(run"):
+            AlignLoss(["front"])(td.exclude(key))
+    td[keys.depth_tokens("front")] = _tokens(1, (2, 3, 4, 6))
+    with pytest.raises(ValueError, match=r"^AlignLoss: \('tokens', 'depth_pred', 'front'\) \[2, 3, 4, 5\] vs "
+                                         r"\('tokens', 'depth', 'front'\) \[2, 3, 4, 6\]$"):
+        AlignLoss(["front"])(td)
+    with pytest.raises(KeyError, match=r"^[\"']CMKDLoss: missing input key \('tokens', 'rgb', 'front'\)"):
+        CMKDLoss(["front"])(full.update({keys.depth_tokens("front"): _tokens(1)}))
+    with pytest.raises(TypeError, match=r"^CodebookLoss\(network=\.\.\.\) takes the training chain, got int \(the "
+                                        r"codebook's loss and statistics are read from the TensorDict it writes\)$"):
+        CodebookLoss(network=5)
+    with pytest.raises(KeyError, match=r"^[\"']CodebookLoss: missing input key \('codebook', 'loss_vq'\)"):
+        CodebookLoss()(TensorDict({}, batch_size=[2]))
+    empty = TensorDict({keys.CODEBOOK_LOSS: torch.zeros(0)}, batch_size=[0])
+    with pytest.raises(ValueError, match=r"^CodebookLoss: \('codebook', 'loss_vq'\) is empty"):
+        CodebookLoss()(empty)
+    stats = TensorDict({"perplexity": torch.zeros(0)}, batch_size=[0])
+    with pytest.raises(ValueError, match=r"^CodebookLoss: \('codebook', 'stats', 'perplexity'\) is empty"):
+        CodebookLoss()(TensorDict({keys.CODEBOOK_LOSS: torch.tensor(1.0), keys.CODEBOOK_STATS: stats}, batch_size=[]))
+
+
+def test_losses_on_single_frames():
+    # a [B] batch (no time dim): the token MSE averages each frame's tokens and channels, then the valid frames
+    mask = torch.tensor([True, False, True])
+    pred, target = _tokens(0, (3, 4, 5)), _tokens(1, (3, 4, 5))
+    td = TensorDict({keys.depth_pred_tokens("front"): pred, keys.depth_tokens("front"): target, keys.MASK: mask},
+                    batch_size=[3])
+    expect = _masked_token_mse(pred, target, mask.float())
+    assert AlignLoss(["front"])(td)["loss_align"].item() == pytest.approx(expect, rel=1e-5)
+
+
+def test_losses_stay_on_the_inputs_device():
+    # "meta" stands in for an accelerator on a CPU-only machine: a tensor made without device= lands on the
+    # CPU, and mixing it with the inputs fails
+    dev = torch.device("meta")
+    td = TensorDict({keys.POSE: torch.zeros(2, 3, 6), keys.GRIPPER_LOGIT: torch.zeros(2, 3, 1),
+                     keys.ACTION: torch.zeros(2, 3, 7)}, batch_size=[2, 3]).to(dev)
+    assert ActionLoss()(td)["loss_pose"].device == dev  # no mask: all-ones weights
+    td[keys.MASK] = torch.ones(2, 3, dtype=torch.bool, device=dev)
+    assert ActionLoss()(td)["loss_gripper"].device == dev
+    td[keys.depth_pred_tokens("front")] = torch.zeros(2, 3, 4, 5, device=dev)
+    td[keys.depth_tokens("front")] = torch.zeros(2, 3, 4, 5, device=dev)
+    assert AlignLoss(["front"])(td)["loss_align"].device == dev

@@ -12,10 +12,12 @@ import pytest
 import torch
 from torch import nn
 
-from di2_trl.modules.common import Attention, FeedForward, PerKey
-from di2_trl.modules.config import DCMConfig, PerceiverConfig
-from di2_trl.modules.dcm import DCM
+from di2_trl.modules.common import Attention, FeedForward, PerKey, check_last_dims
+from di2_trl.modules.config import DCMConfig, PerceiverConfig, ViTConfig
+from di2_trl.modules.dcm import DCM, MLPCompletion
+from di2_trl.modules.fusion import VisualTokens
 from di2_trl.modules.perceiver import PerceiverAttention, PerceiverResampler
+from di2_trl.modules.vit import ViT
 from tests._formulas import attention, gelu, layer_norm, linear, randomise, resampler_layer
 
 HEADS, DIM_HEAD = 2, 3
@@ -78,6 +80,7 @@ def test_dcm_queries_attend_to_the_rgb_tokens_and_themselves(dim_in):
     cfg = DCMConfig(layers=2, heads=HEADS, dim_head=DIM_HEAD, ff_mult=2)
     dcm = randomise(DCM(cfg, dim_in, 8, tokens=5), seed=2)
     assert dcm.queries.shape == (5, 8) and len(dcm.layers) == 2  # P = Q_0: k = 5 learnable tokens
+    assert isinstance(dcm.in_proj, nn.Identity) == (dim_in == 8)
     f_rgb = torch.randn(2, 3, 4, dim_in)  # [B, T, N, D]: k (5) need not equal N (4)
     out = dcm(f_rgb)
     assert out.shape == (2, 3, 5, 8)
@@ -99,3 +102,30 @@ def test_per_key_applies_one_core_to_every_camera():
         for out, x in zip(outs, xs, strict=True):
             _close(out, linear(x, lin))
     _close(PerKey(lin)(a), linear(a, lin))  # one input: the tensor itself, not a tuple
+
+
+def test_learned_queries_start_small():
+    torch.manual_seed(0)
+    visual = VisualTokens([f"rgb/{i}" for i in range(64)], 128, prompts=True)
+    for q in (PerceiverResampler(PerceiverConfig(latents=64), 128, 128).latents,
+              DCM(DCMConfig(), 128, 128, tokens=64).queries, visual.slot_embed, visual.prompts):
+        q = q.detach()
+        assert q.shape[-1] == 128 and 0.016 < float(q.std()) < 0.024 and abs(float(q.mean())) < 0.004
+
+
+def test_input_checks_name_the_module_and_the_shapes():
+    cases = [(PerceiverResampler(PerceiverConfig(), 6, 8), "perceiver input tokens"),
+             (DCM(DCMConfig(), 6, 8, tokens=3), r"DCM input \(RGB tokens\)"),
+             (MLPCompletion(DCMConfig(), 6, 8, tokens=3), r"MLP completion input \(RGB tokens\)")]
+    for module, what in cases:
+        with pytest.raises(ValueError, match=rf"^{what}: expected trailing shape \[\*, 6\], got \[2, 7, 8\]$"):
+            module(torch.randn(2, 7, 8))
+    with pytest.raises(ValueError, match=r"^x: expected trailing shape \[\*, 6\], got \[6\]$"):
+        check_last_dims(torch.zeros(6), (None, 6), "x")  # fewer dims than expected
+
+
+def test_feed_forward_default_width_and_freezable_encoders():
+    assert FeedForward(6).net[1].out_features == 24  # ×4, Flamingo's
+    vit = ViT(ViTConfig(image_size=16, patch=8, width=8, depth=1, heads=2, freeze=False))
+    assert vit.train().training and not vit.frozen  # a trainable encoder trains
+    assert not vit.freeze().train().training  # a frozen one stays in eval mode
