@@ -96,6 +96,26 @@ def test_align_loss_is_the_camera_mean_of_the_masked_token_mse():
     assert float(out["loss_align"]) == pytest.approx(sum(per_cam) / 2, rel=1e-5)  # (1/cams)·Σ MSE
 
 
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_cmkd_distillation_over_the_cameras(reduction):
+    mask = torch.tensor([[True, True, False], [True, False, True]])
+    td = _action_td(mask.tolist())
+    per_cam = []
+    for i, c in enumerate(CAMS):
+        student = _tokens(10 + i).requires_grad_()
+        teacher = _tokens(20 + i).requires_grad_()
+        td[keys.rgb_tokens(c)] = student
+        td[keys.depth_tokens(c)] = teacher
+        per_cam.append(_masked_token_mse(student.detach(), teacher.detach(), mask.float()))
+    out = CMKDLoss(CAMS, weight=2.0, camera_reduction=reduction)(td)
+    # the release: weight·Σ_cams MSE (cmkd_loss_num + cmkd_loss_bin); "mean" divides by the cameras
+    want = sum(per_cam) if reduction == "sum" else sum(per_cam) / len(CAMS)
+    assert out["loss_kd"].item() == pytest.approx(2.0 * want, rel=1e-5)
+    assert CMKDLoss(CAMS).weight == 1.0 and CMKDLoss(CAMS).camera_reduction == "sum"
+    out["loss_kd"].backward()
+    assert td[keys.rgb_tokens("front")].grad is not None and td[keys.depth_tokens("wrist")].grad is None
+
+
 def test_each_stage_gets_its_loss():
     cfg = tiny_config()
     di2 = build_policy("di2", cfg)

@@ -93,6 +93,25 @@ def test_dcm_queries_attend_to_the_rgb_tokens_and_themselves(dim_in):
     _close(out, layer_norm(q, dcm.norm).reshape(2, 3, 5, 8))
 
 
+def test_mlp_completion_is_token_wise():
+    # the release's (pred_depth.py, pred_type="linear"): d → d/2, ReLU, → d on each token, no norm
+    mlp = randomise(MLPCompletion(DCMConfig(), 6, 8, tokens=4), seed=3)
+    lin1, _, lin2 = mlp.net
+    assert (lin1.in_features, lin1.out_features, lin2.out_features) == (6, 4, 8)
+    x = torch.randn(2, 4, 6, requires_grad=True)
+    out = mlp(x)
+    _close(out, linear(torch.relu(linear(x, lin1)), lin2))
+    out.sum().backward()
+    assert x.grad is None  # detach_input: sg(f_rgb)
+    with pytest.raises(ValueError, match=r"MLP completion input.*\[\*, 6\].*\[2, 4, 8\]"):
+        mlp(torch.randn(2, 4, 8))
+    # the project's earlier, wider one: LayerNorm, d → d·ff_mult, GELU, → d, LayerNorm
+    wide = randomise(MLPCompletion(DCMConfig(ff_mult=2), 6, 8, tokens=4, shape="wide"), seed=4)
+    ln_in, lin1, _, lin2, ln_out = wide.net
+    assert (lin1.in_features, lin1.out_features, lin2.out_features) == (6, 16, 8)
+    _close(wide(x), layer_norm(linear(gelu(linear(layer_norm(x, ln_in), lin1)), lin2), ln_out))
+
+
 def test_per_key_applies_one_core_to_every_camera():
     lin = randomise(nn.Linear(3, 2))
     a, b, c = torch.randn(4, 3), torch.randn(4, 3), torch.randn(5, 3)
