@@ -15,6 +15,11 @@ Phases, each skipped when its files are complete (rerun the same command to cont
    robustness sweep;
 5. report — ``report.md`` (tables + McNemar tests), ``claims.json``, ``RESULTS.md`` with the paper's
    numbers beside ours, ``timing.json`` (wall time per phase, summed over resumed runs).
+
+``seeds=N`` (``di2 reproduce --seeds N``) runs phases 2–5 at the fine-tuning seeds ``seed … seed+N-1``, each in
+``seed<k>/`` over the one dataset, from the same pre-trained policy; then ``RESULTS.md`` / ``claims.json`` at the
+top pool them (:mod:`di2_trl.evaluation.seeds_report`). ``methods=[rgb, di2, ...]`` restricts the study to
+some methods (DI² always among them); a claim whose methods were not run says "not measured".
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ class ReproduceConfig(Config):
     size: int = 0  # image size; 0 = the pre-trained policy's
     init_from: str = "shipped"
     workers: int = 2
+    envs_per_worker: int = 4  # evaluation: environments stepped together in each worker (a batched policy call)
     batch_size: int = 16
     warmup_steps: int = 600
     align_steps: int = 600
@@ -75,6 +81,8 @@ class ReproduceConfig(Config):
     noise_tasks: int = 2  # the first N tasks go into the depth-noise sweep
     noise_trials: int = 10
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
+    seeds: int = 1  # fine-tuning seeds: seed, seed+1, ... (> 1: one seed<k>/ study each, pooled at the top)
+    methods: list[str] = dataclasses.field(default_factory=list)  # the methods trained and evaluated; [] = all
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -85,12 +93,24 @@ class ReproduceConfig(Config):
             envs.get_task(t)  # an unknown name lists the valid ones
             if t.split("/", 1)[0] == "base":
                 raise ValueError(f"reproduce: {t} is a pre-training (base) task; choose target-suite tasks")
-        for name in ("demos", "trials", "workers", "batch_size", "warmup_steps", "align_steps",
+        for name in ("demos", "trials", "workers", "envs_per_worker", "batch_size", "warmup_steps", "align_steps",
                      "codebook_steps", "finetune_steps", "noise_trials", "closed_loop_trials"):
             if getattr(self, name) < 1:
                 raise ValueError(f"reproduce: {name} must be >= 1, got {getattr(self, name)}")
         if self.trials > 50 or self.noise_trials > 50 or self.closed_loop_trials > 50:
             raise ValueError("reproduce: trials must be <= 50 (the fixed evaluation initial states)")
+        if self.seeds < 1:
+            raise ValueError(f"reproduce: seeds must be >= 1, got {self.seeds}")
+        if self.noise_tasks < 0:
+            raise ValueError(f"reproduce: noise_tasks must be >= 0 (0: no depth-noise sweep), got {self.noise_tasks}")
+        known = ("di2", *ABLATIONS, *BASELINES)
+        bad = [m for m in self.methods if m not in known]
+        if bad or len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"reproduce: methods {self.methods} (unknown or repeated: {bad or 'repeated'}); "
+                             f"choose among {list(known)}")
+        if self.methods and "di2" not in self.methods:
+            raise ValueError(f"reproduce: methods {self.methods} lacks di2, the method under study "
+                             "(its pipeline also trains the baselines' teacher)")
 
 
 def preset(scale: str) -> dict[str, Any]:
@@ -124,6 +144,21 @@ class _Clock:
         return out
 
 
+def study_methods(cfg: ReproduceConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(DI² and the ablations, the baselines) that the study trains: all of them, or ``cfg.methods``'."""
+    chosen = set(cfg.methods or ("di2", *ABLATIONS, *BASELINES))
+    return (tuple(v for v in ("di2", *ABLATIONS) if v in chosen), tuple(b for b in BASELINES if b in chosen))
+
+
+def seed_configs(cfg: ReproduceConfig) -> list[ReproduceConfig]:
+    """The study of each fine-tuning seed: ``cfg`` itself for one seed, else one per seed under
+    ``<out_dir>/seed<k>`` (its training, evaluations, analyses and report; the data stays at the top)."""
+    if cfg.seeds == 1:
+        return [cfg]
+    return [cfg.replace(seed=k, seeds=1, out_dir=str(Path(cfg.out_dir) / f"seed{k}"))
+            for k in range(cfg.seed, cfg.seed + cfg.seeds)]
+
+
 def _by_suite(tasks: list[str]) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     for t in tasks:
@@ -153,10 +188,15 @@ def collect_data(cfg: ReproduceConfig, size: int, progress: bool) -> Path:
     return combined
 
 
-def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
-                     baselines: tuple[str, ...] = BASELINES) -> list[Any]:
-    """The training pipeline of each variant (DI²'s carries the baselines), as :func:`train_all` runs them."""
+def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] | None = None,
+                     baselines: tuple[str, ...] | None = None) -> list[Any]:
+    """The training pipeline of each variant (DI²'s carries the baselines), as :func:`train_all` runs them
+    (default: the study's methods, :func:`study_methods`)."""
     from di2_trl.recipes import pipeline
+
+    chosen = study_methods(cfg)
+    variants = chosen[0] if variants is None else variants
+    baselines = chosen[1] if baselines is None else baselines
 
     _, window = pipeline.init_policy_shape(init)
     common = {"batch_size": cfg.batch_size, "log_every": 10, "val_batches": 4}
@@ -182,25 +222,26 @@ def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tup
     }, source="reproduce") for variant in variants]
 
 
-def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] = ("di2", *ABLATIONS),
-              baselines: tuple[str, ...] = BASELINES) -> dict[str, Path]:
-    """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable)."""
+def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] | None = None,
+              baselines: tuple[str, ...] | None = None) -> dict[str, Path]:
+    """{variant: final checkpoint} for DI², its ablations and the baselines (each resumable; default: the
+    study's methods)."""
     from di2_trl.recipes import pipeline
 
     ckpts: dict[str, Path] = {}
     for pcfg in pipeline_configs(cfg, data, init, variants, baselines):
         got = pipeline.main(pcfg, resume=True)
         ckpts[pcfg.variant] = got["finetune"]
-        for b in baselines:
+        for b in pcfg.baselines:
             if b in got:
                 ckpts[b] = got[b]
     return ckpts
 
 
 def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
-    """(run name, modality, checkpoint, label) of every evaluation of the tables."""
-    plan = [(f"rgb/{v}", "rgb", ckpts[v], "") for v in (*BASELINES, *ABLATIONS, "di2")]
-    plan += [(f"rgbd/{v}", "rgbd", ckpts[v], "") for v in DEPTH_INPUT]
+    """(run name, modality, checkpoint, label) of every evaluation of the tables (of the methods in ``ckpts``)."""
+    plan = [(f"rgb/{v}", "rgb", ckpts[v], "") for v in (*BASELINES, *ABLATIONS, "di2") if v in ckpts]
+    plan += [(f"rgbd/{v}", "rgbd", ckpts[v], "") for v in DEPTH_INPUT if v in ckpts]
     plan.append(("rgbd/di2", "rgbd", ckpts["di2"], OURS_STAR))
     return plan
 
@@ -208,8 +249,8 @@ def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
 def eval_config(cfg: ReproduceConfig, progress: bool) -> Any:
     from di2_trl.evaluation.runner import EvalConfig
 
-    return EvalConfig(trials=cfg.trials, workers=cfg.workers, seed=cfg.seed, max_steps=cfg.max_steps,
-                      progress=progress)
+    return EvalConfig(trials=cfg.trials, workers=cfg.workers, envs_per_worker=cfg.envs_per_worker, seed=cfg.seed,
+                      max_steps=cfg.max_steps, progress=progress)
 
 
 def evaluate_one(cfg: ReproduceConfig, name: str, modality: str, ck: Path, label: str, progress: bool) -> Any:
@@ -228,15 +269,23 @@ def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -
 ANALYSIS_ROOT = "analysis"
 
 
+def completion_methods(ckpts: dict[str, Path]) -> list[Path]:
+    """DI² and those of its ablations in ``ckpts``: the action-error analyses compare them (none: DI² alone)."""
+    ablations = [ckpts[a] for a in ABLATIONS if a in ckpts]
+    return [ckpts["di2"], *ablations] if ablations else []
+
+
 def analysis_actions(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> Any:
-    """Action error from predicted vs real depth (Fig. 4) of DI² and its ablations (done once)."""
+    """Action error from predicted vs real depth (Fig. 4) of DI² and its ablations (done once; {} without
+    an ablation to compare with)."""
     from di2_trl.evaluation.analysis_actions import action_error
 
     root = Path(cfg.out_dir) / ANALYSIS_ROOT / "actions"
     done = root / "action_error.json"
+    if not completion_methods(ckpts):
+        return {}
     return read_json(done, "action error") if done.is_file() else action_error(
-        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], data, root, max_episodes=cfg.analysis_episodes,
-        progress=progress)
+        completion_methods(ckpts), data, root, max_episodes=cfg.analysis_episodes, progress=progress)
 
 
 def analysis_closed_loop(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
@@ -245,8 +294,10 @@ def analysis_closed_loop(cfg: ReproduceConfig, ckpts: dict[str, Path], progress:
 
     root = Path(cfg.out_dir) / ANALYSIS_ROOT / "closed_loop"
     done = root / "closed_loop.json"
+    if not completion_methods(ckpts):
+        return {}
     return read_json(done, "closed-loop action error") if done.is_file() else closed_loop_action_error(
-        [ckpts["di2"], *(ckpts[a] for a in ABLATIONS)], cfg.tasks, root, trials=cfg.closed_loop_trials,
+        completion_methods(ckpts), cfg.tasks, root, trials=cfg.closed_loop_trials,
         workers=cfg.workers, max_steps=cfg.max_steps, progress=progress)
 
 
@@ -262,13 +313,15 @@ def analysis_features(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, 
 
 def noise_specs(ckpts: dict[str, Path]) -> list[str]:
     """The checkpoints of the depth-noise sweep: the depth-input methods and DI² on RGB-D and on RGB."""
-    return [str(ckpts[v]) for v in DEPTH_INPUT] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
+    return [str(ckpts[v]) for v in DEPTH_INPUT if v in ckpts] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
 
 
 def analysis_noise(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
-    """The depth-noise robustness sweep (each of its evaluations resumable)."""
+    """The depth-noise robustness sweep (each of its evaluations resumable; None with ``noise_tasks=0``)."""
     from di2_trl.evaluation.analysis_noise import noise_sweep
 
+    if not cfg.noise_tasks:
+        return None
     ecfg = eval_config(cfg, progress).replace(trials=cfg.noise_trials)
     return noise_sweep(noise_specs(ckpts), cfg.tasks[: cfg.noise_tasks], cfg.noise_severities,
                        Path(cfg.out_dir) / ANALYSIS_ROOT / "noise", ecfg)
@@ -309,8 +362,8 @@ def study_size(cfg: ReproduceConfig) -> int:
 def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], None] = lambda s: None,
         probe_budget: int = 0) -> Path:
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
-    K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`)
-    and the report shows both."""
+    K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`;
+    with several seeds, at the first) and the report shows both."""
     from di2_trl.recipes.common import resolve_checkpoint
 
     out = check_study_dir(cfg)
@@ -320,7 +373,20 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
 
     log(f"[1/5] data: {cfg.demos} demos x {len(cfg.tasks)} tasks at {size}px")
     data = clock.run("data", lambda: collect_data(cfg, size, progress))
-    log(f"[2/5] training DI², {len(ABLATIONS)} ablations and {len(BASELINES)} baselines from {init}")
+    subs = seed_configs(cfg)
+    for k, sub in enumerate(subs):
+        tag = f" (seed {sub.seed}, {k + 1}/{len(subs)})" if cfg.seeds > 1 else ""
+        sub_clock = clock if cfg.seeds == 1 else _Clock(check_study_dir(sub) / "timing.json")
+        path = run_seed(sub, data, init, sub_clock, progress=progress, log=lambda m, t=tag: log(m + t),
+                        probe_budget=probe_budget if k == 0 else 0)
+    return path if cfg.seeds == 1 else write_seeds_report(cfg, data)
+
+
+def run_seed(cfg: ReproduceConfig, data: Path, init: Path, clock: _Clock, *, progress: bool,
+             log: Callable[[str], None], probe_budget: int = 0) -> Path:
+    """Phases 2–5 of one seed's study (``cfg.out_dir``) on the study's data; returns its ``RESULTS.md``."""
+    variants, baselines = study_methods(cfg)
+    log(f"[2/5] training {', '.join(variants)} and {len(baselines)} baselines from {init}")
     ckpts = clock.run("train", lambda: train_all(cfg, data, init))
     log(f"[3/5] evaluating: {len(eval_plan(ckpts))} runs x {len(cfg.tasks)} tasks x {cfg.trials} trials")
     results = clock.run("eval", lambda: evaluate_all(cfg, ckpts, progress))
@@ -330,9 +396,44 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     if probe_budget:
         log(f"[4b] budget probe: DI² and RGB-RF with {probe_budget}x the steps")
         probes[probe_budget] = clock.run(f"probe_budget{probe_budget}x",
-                                         lambda: budget_probe(cfg, probe_budget, progress=progress))
+                                         lambda: budget_probe(cfg, probe_budget, progress=progress, data=data))
     log("[5/5] report")
     return write_report(cfg, results, ana, probes)
+
+
+def seed_outcomes(sub: ReproduceConfig, data: Path) -> tuple[list[Any], dict[str, Any]]:
+    """A finished seed's evaluations and analyses, read back from its files (nothing runs)."""
+    from di2_trl.recipes.reproduce_phases import checkpoints
+
+    ckpts = checkpoints(sub, data)
+    missing = [str(p) for p in ckpts.values() if not (p / "checkpoint.json").is_file()]
+    if missing:
+        raise FileNotFoundError(f"{sub.out_dir}: the seed's study is unfinished (no checkpoint at {missing[0]})")
+    return evaluate_all(sub, ckpts, progress=False), analyses(sub, ckpts, data, progress=False)
+
+
+def write_seeds_report(cfg: ReproduceConfig, data: Path) -> Path:
+    """``RESULTS.md``, ``claims.json`` (pooled) and ``machine.json`` at the top of a several-seed study, from
+    its seeds' finished studies; returns the path of ``RESULTS.md``."""
+    from di2_trl.evaluation.seeds_report import pooled_claims, seeds_markdown
+
+    out = Path(cfg.out_dir)
+    subs = seed_configs(cfg)
+    outcomes = [seed_outcomes(sub, data) for sub in subs]
+    cl = pooled_claims([r for r, _ in outcomes], [a for _, a in outcomes])
+    atomic_write_json(out / "claims.json", cl)
+    machine = _machine()
+    atomic_write_json(out / "machine.json", machine)
+    timings = [read_json(Path(sub.out_dir) / "timing.json", "timing") for sub in subs]
+    text = seeds_markdown(cfg, [sub.seed for sub in subs], [r for r, _ in outcomes], cl, timings,
+                          read_json(out / "timing.json", "timing"), machine)
+    atomic_write_text(out / "RESULTS.md", text)
+    return out / "RESULTS.md"
+
+
+def _machine() -> dict[str, Any]:
+    return {"python": platform.python_version(), "platform": platform.platform(), "cpus": _cpus(),
+            "date": time.strftime("%Y-%m-%d")}
 
 
 def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
@@ -351,15 +452,15 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
     build_report(results, out / "report.md")
     cl = claims(results, ana)
     atomic_write_json(out / "claims.json", cl)
-    machine = {"python": platform.python_version(), "platform": platform.platform(),
-               "cpus": _cpus(), "date": time.strftime("%Y-%m-%d")}
+    machine = _machine()
     atomic_write_json(out / "machine.json", machine)
     text = results_markdown(cfg, results, ana, cl, read_json(out / "timing.json", "timing"), machine, out)
     atomic_write_text(out / "RESULTS.md", text)
     return out / "RESULTS.md"
 
 
-def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) -> dict[str, Any]:
+def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True,
+                 data: Path | None = None) -> dict[str, Any]:
     """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
@@ -370,7 +471,7 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True) ->
     if factor < 1:
         raise ValueError(f"the budget factor must be >= 1, got {factor}")
     root = Path(cfg.out_dir) / f"probe_budget{factor}x"
-    data = data_dir(cfg)
+    data = data or data_dir(cfg)
     if not (data / "manifest.json").is_file():
         raise FileNotFoundError(f"{data}: the study's dataset is missing; run the study first")
     probe = cfg.replace(out_dir=str(root), warmup_steps=cfg.warmup_steps * factor, align_steps=cfg.align_steps * factor,

@@ -69,8 +69,9 @@ def _train_work(run: Any) -> Work:
 
 def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phase]:
     """Every phase of the study ``cfg`` (with a budget probe of ``probe_budget``× the steps), each after the
-    phases it needs; reads only the initial checkpoint's header, runs nothing."""
-    from di2_trl.recipes import pipeline
+    phases it needs; reads only the initial checkpoint's header, runs nothing. With several seeds, each seed's
+    phases are named ``seed<k>/…`` (and carry ``args["seed"]``), after the one dataset, and the pooled
+    ``report`` comes after every seed's."""
     from di2_trl.recipes.common import resolve_checkpoint
 
     init = resolve_checkpoint(cfg.init_from)
@@ -80,29 +81,51 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
     phases.append(Phase("data/combine", COMBINE, tuple(p.name for p in phases)))
     frames = Work(CACHE, cfg.demos * len(cfg.tasks), "feature_cache")  # demonstrations; priced per frame
     phases.append(Phase("data/cache", CACHE, ("data/combine",), (frames,)))
+    if cfg.seeds == 1:
+        return phases + _seed_phases(cfg, data, init, probe_budget, "")
+    reports = []
+    for k, sub in enumerate(study.seed_configs(cfg)):
+        prefix = f"seed{sub.seed}/"
+        phases += [dataclasses.replace(p, args={**p.args, "seed": sub.seed})
+                   for p in _seed_phases(sub, data, init, probe_budget if k == 0 else 0, prefix)]
+        reports.append(prefix + REPORT)
+    phases.append(Phase(REPORT, REPORT, tuple(reports), args={"probe_budget": probe_budget}))
+    return phases
+
+
+def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budget: int, prefix: str) -> list[Phase]:
+    """One seed's trainings, evaluations, analyses, budget probe and report, named ``prefix + …``."""
+    from di2_trl.recipes import pipeline
+
+    phases: list[Phase] = []
     ckpts: dict[str, Path] = {}
     made_by: dict[str, str] = {}
     for pcfg, run in _trainings(cfg, data, init):
-        name = f"train/{pcfg.variant}/{run.name}"
-        after = tuple(f"train/{pcfg.variant}/{a}" for a in run.after) or ("data/cache",)
+        name = f"{prefix}train/{pcfg.variant}/{run.name}"
+        after = tuple(f"{prefix}train/{pcfg.variant}/{a}" for a in run.after) or ("data/cache",)
         phases.append(Phase(name, TRAIN, after, (_train_work(run),), {"variant": pcfg.variant, "run": run.name}))
         variant = _produces(pcfg, run)
         if variant:
             ckpts[variant], made_by[variant] = run.model, name
     for name, modality, ck, label in study.eval_plan(ckpts):
         variant = next(v for v, p in ckpts.items() if p == ck)
-        phases.append(Phase(f"eval/{name}", EVAL, (made_by[variant],), (_eval_work(cfg, cfg.tasks, cfg.trials),),
+        phases.append(Phase(f"{prefix}eval/{name}", EVAL, (made_by[variant],),
+                            (_eval_work(cfg, cfg.tasks, cfg.trials),),
                             {"name": name, "modality": modality, "variant": variant, "label": label}))
-    replay = Work(OFFLINE, cfg.analysis_episodes, episodes=cfg.analysis_episodes)
-    phases.append(Phase("analysis/actions", OFFLINE, tuple(made_by[v] for v in ("di2", *study.ABLATIONS)),
-                        (dataclasses.replace(replay, amount=replay.amount * (1 + len(study.ABLATIONS))),)))
-    phases.append(Phase("analysis/features", OFFLINE, (made_by["di2"],), (replay,)))
-    phases.append(Phase("analysis/closed_loop", EVAL, tuple(made_by[v] for v in ("di2", *study.ABLATIONS)),
-                        (_eval_work(cfg, cfg.tasks, cfg.closed_loop_trials, 1 + len(study.ABLATIONS)),)))
-    noise_tasks = cfg.tasks[: cfg.noise_tasks]
-    noise_runs = len(cfg.noise_severities) * (len(study.DEPTH_INPUT) + 1) + 1  # + DI² on RGB, once
-    phases.append(Phase("analysis/noise", EVAL, tuple(made_by[v] for v in (*study.DEPTH_INPUT, "di2")),
-                        (_eval_work(cfg, noise_tasks, cfg.noise_trials, noise_runs),)))
+    compared = [v for v in ("di2", *study.ABLATIONS) if v in ckpts]
+    if len(compared) > 1:  # the action errors compare DI² with its ablations
+        replay = Work(OFFLINE, cfg.analysis_episodes * len(compared), episodes=cfg.analysis_episodes)
+        phases.append(Phase(f"{prefix}analysis/actions", OFFLINE, tuple(made_by[v] for v in compared), (replay,)))
+        phases.append(Phase(f"{prefix}analysis/closed_loop", EVAL, tuple(made_by[v] for v in compared),
+                            (_eval_work(cfg, cfg.tasks, cfg.closed_loop_trials, len(compared)),)))
+    phases.append(Phase(f"{prefix}analysis/features", OFFLINE, (made_by["di2"],),
+                        (Work(OFFLINE, cfg.analysis_episodes, episodes=cfg.analysis_episodes),)))
+    if cfg.noise_tasks:
+        depth = [v for v in study.DEPTH_INPUT if v in ckpts]
+        noise_tasks = cfg.tasks[: cfg.noise_tasks]
+        noise_runs = len(cfg.noise_severities) * (len(depth) + 1) + 1  # + DI² on RGB, once
+        phases.append(Phase(f"{prefix}analysis/noise", EVAL, tuple(made_by[v] for v in (*depth, "di2")),
+                            (_eval_work(cfg, noise_tasks, cfg.noise_trials, noise_runs),)))
     if probe_budget:
         probe = cfg.replace(out_dir=str(Path(cfg.out_dir) / f"probe_budget{probe_budget}x"),
                             warmup_steps=cfg.warmup_steps * probe_budget, align_steps=cfg.align_steps * probe_budget,
@@ -110,8 +133,9 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
                             finetune_steps=cfg.finetune_steps * probe_budget)
         runs = pipeline.stage_runs(study.pipeline_configs(probe, data, init, ("di2",), ("rgb",))[0])
         work = (*(_train_work(r) for r in runs), _eval_work(cfg, cfg.tasks, cfg.trials, 2))
-        phases.append(Phase(f"probe_budget{probe_budget}x", TRAIN, ("data/cache",), work, {"factor": probe_budget}))
-    phases.append(Phase(REPORT, REPORT, tuple(p.name for p in phases if p.kind != COLLECT),
+        phases.append(Phase(f"{prefix}probe_budget{probe_budget}x", TRAIN, ("data/cache",), work,
+                            {"factor": probe_budget}))
+    phases.append(Phase(prefix + REPORT, REPORT, ("data/cache", *(p.name for p in phases)),
                         args={"probe_budget": probe_budget}))
     return phases
 
@@ -130,11 +154,12 @@ def _produces(pcfg: Any, run: Any) -> str:
     return run.name.removeprefix("baselines/") if run.name.startswith("baselines/") else ""
 
 
-def checkpoints(cfg: study.ReproduceConfig) -> dict[str, Path]:
-    """{method: final checkpoint} of the study's trainings (where they are or will be)."""
+def checkpoints(cfg: study.ReproduceConfig, data: Path | None = None) -> dict[str, Path]:
+    """{method: final checkpoint} of the study's trainings (where they are or will be) on ``data`` (default:
+    the study's dataset)."""
     from di2_trl.recipes.common import resolve_checkpoint
 
-    runs = _trainings(cfg, study.data_dir(cfg), resolve_checkpoint(cfg.init_from))
+    runs = _trainings(cfg, data or study.data_dir(cfg), resolve_checkpoint(cfg.init_from))
     return {_produces(p, r): r.model for p, r in runs if _produces(p, r)}
 
 
@@ -148,7 +173,13 @@ def run_phase(cfg: study.ReproduceConfig, phase: Phase, *, progress: bool = Fals
     from di2_trl.recipes import pipeline
     from di2_trl.recipes.common import resolve_checkpoint
 
-    data, kind = study.data_dir(cfg), phase.kind
+    data, kind, name = study.data_dir(cfg), phase.kind, phase.name
+    if "seed" in phase.args:  # a seed's phase: that seed's study, on the one dataset
+        cfg = next(s for s in study.seed_configs(cfg) if s.seed == phase.args["seed"])
+        name = name.split("/", 1)[1]
+    elif kind == REPORT and cfg.seeds > 1:
+        study.write_seeds_report(cfg, data)
+        return
     if kind == COLLECT:
         from di2_trl.data.collect import CollectConfig, collect
 
@@ -168,25 +199,25 @@ def run_phase(cfg: study.ReproduceConfig, phase: Phase, *, progress: bool = Fals
         first = pipeline.stage_runs(study.pipeline_configs(cfg, data, resolve_checkpoint(cfg.init_from))[0])[0]
         stage_data(first.config, stage_model(first.config).chains, DistInfo())  # builds the cache on first use
     elif kind == TRAIN and "factor" in phase.args:
-        study.budget_probe(cfg, int(phase.args["factor"]), progress=progress)
+        study.budget_probe(cfg, int(phase.args["factor"]), progress=progress, data=data)
     elif kind == TRAIN:
         a = phase.args
         run = next(r for p, r in _trainings(cfg, data, resolve_checkpoint(cfg.init_from))
                    if p.variant == a["variant"] and r.name == a["run"])
         pipeline.run_one(run, resume=True)
-    elif kind == EVAL and phase.name == "analysis/noise":
-        study.analysis_noise(cfg, checkpoints(cfg), progress)
-    elif kind == EVAL and phase.name == "analysis/closed_loop":
-        study.analysis_closed_loop(cfg, checkpoints(cfg), progress)
+    elif kind == EVAL and name == "analysis/noise":
+        study.analysis_noise(cfg, checkpoints(cfg, data), progress)
+    elif kind == EVAL and name == "analysis/closed_loop":
+        study.analysis_closed_loop(cfg, checkpoints(cfg, data), progress)
     elif kind == EVAL:
         a = phase.args
-        study.evaluate_one(cfg, a["name"], a["modality"], checkpoints(cfg)[a["variant"]], a["label"], progress)
-    elif phase.name == "analysis/actions":
-        study.analysis_actions(cfg, checkpoints(cfg), data, progress)
-    elif phase.name == "analysis/features":
-        study.analysis_features(cfg, checkpoints(cfg), data, progress)
+        study.evaluate_one(cfg, a["name"], a["modality"], checkpoints(cfg, data)[a["variant"]], a["label"], progress)
+    elif name == "analysis/actions":
+        study.analysis_actions(cfg, checkpoints(cfg, data), data, progress)
+    elif name == "analysis/features":
+        study.analysis_features(cfg, checkpoints(cfg, data), data, progress)
     elif kind == REPORT:
-        ckpts = checkpoints(cfg)
+        ckpts = checkpoints(cfg, data)
         results = study.evaluate_all(cfg, ckpts, progress)  # complete: read back, nothing runs
         study.write_report(cfg, results, study.analyses(cfg, ckpts, data, progress))
     else:

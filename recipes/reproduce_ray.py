@@ -120,21 +120,30 @@ def _cpus(cfg: study.ReproduceConfig, phase: Phase) -> int:
     return 1 if phase.kind in (COMBINE, REPORT) else max(1, cfg.workers)
 
 
-def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float) -> None:
-    """``timing.json`` of a Ray study: the seconds of the phases' tasks summed per group (they overlap on a
-    cluster) and the driver's wall time summed over runs."""
-    path = Path(cfg.out_dir) / "timing.json"
+def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float, report: Phase | None = None) -> None:
+    """``timing.json`` of a Ray study before its ``report`` phase: the seconds of the phases' tasks summed per
+    group (they overlap on a cluster) and the driver's wall time summed over runs. A seed's report
+    (``seed<k>/report``) gets its seed's ``timing.json``, from that seed's phases."""
+    seed = (report.args.get("seed") if report is not None else None)
+    if seed is None:
+        mine, path, wall = [p for p in phases if "seed" not in p.args], Path(cfg.out_dir) / "timing.json", wall_s
+    else:
+        sub = next(s for s in study.seed_configs(cfg) if s.seed == seed)
+        mine, path, wall = [p for p in phases if p.args.get("seed") == seed], Path(sub.out_dir) / "timing.json", 0.0
     old = read_json(path, "timing") if path.is_file() else {}
     groups: dict[str, float] = {}
-    for p in phases:
+    for p in mine:
         if is_done(cfg.out_dir, p.name) and p.kind != REPORT:
-            group = p.name.split("/", 1)[0].replace("analysis", "analyses")
+            name = p.name.split("/", 1)[1] if seed is not None else p.name
+            group = name.split("/", 1)[0].replace("analysis", "analyses")
             seconds = float(read_json(record_path(cfg.out_dir, p.name), "phase record")["seconds"])
             groups[group] = groups.get(group, 0.0) + seconds
     ray_old = old if old.get("backend") == "ray" else {}
+    total = float(ray_old.get("total_s", 0.0)) + wall if seed is None else sum(groups.values())
     atomic_write_json(path, {"backend": "ray", "phases": groups, "runs": int(ray_old.get("runs", 0)) + 1,
-                             "total_s": float(ray_old.get("total_s", 0.0)) + wall_s,
-                             "note": "phases: task seconds summed per group (parallel on a cluster); total_s: wall"})
+                             "total_s": total,
+                             "note": "phases: task seconds summed per group (parallel on a cluster); total_s: "
+                                     + ("wall" if seed is None else "the seed's task seconds")})
 
 
 def run_ray(cfg: study.ReproduceConfig, *, address: str | None = None, probe_budget: int = 0, max_retries: int = 2,
@@ -167,7 +176,7 @@ def _schedule(ray: Any, cfg: study.ReproduceConfig, phases: list[Phase], done: s
     while waiting or running:
         for p in [p for p in waiting if all(a in done for a in p.after)]:
             if p.kind == REPORT:
-                write_timing(cfg, phases, time.perf_counter() - t0)
+                write_timing(cfg, phases, time.perf_counter() - t0, p)
             attempts_path(cfg.out_dir, p.name).unlink(missing_ok=True)  # count this run's attempts only
             ref = remote.options(num_cpus=_cpus(cfg, p), max_retries=max_retries, retry_exceptions=True,
                                  name=p.name).remote(cfg_dict, p.name, probe_budget, cwd)

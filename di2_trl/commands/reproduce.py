@@ -10,6 +10,9 @@ HELP = "reproduce the paper's experiments on the project's suites (resumable: re
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", choices=("small", "paper"), default="small",
                    help="small: a few tasks, runs here in under 90 min; paper: the full protocol")
+    p.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help="fine-tuning seeds seed … seed+N-1 over the same pre-trained policy and data, each a whole "
+                        "study in out_dir/seed<k>/, pooled at the top (the same as seeds=N)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--publish", default=None, metavar="FILE.md",
                    help="after the study, write FILE.md from its RESULTS.md, with the figures and result files "
@@ -41,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.recipes.reproduce import load_config
     from di2_trl.recipes.reproduce import run as run_study
 
-    cfg = load_config(args.scale, list(args.overrides))
+    overrides = list(args.overrides) + ([f"seeds={args.seeds}"] if args.seeds is not None else [])
+    cfg = load_config(args.scale, overrides)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0

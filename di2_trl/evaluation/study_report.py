@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,36 +54,69 @@ def _verdict(diff: float, p: float) -> str:
     return "does not hold" if p >= ALPHA else "reversed (significant)"
 
 
+Compare = Callable[[str, str], "dict[str, Any] | None"]
+
+
 def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str, Any]:
-    """The paper's four claims, each with the measured effect, an exact test and a verdict."""
+    """The paper's four claims, each with the measured effect, an exact test and a verdict (one study)."""
+    tables = _tables(results)
+
+    def cmp(a: str, b: str) -> dict[str, Any] | None:
+        ra, rb = _lookup(tables, a), _lookup(tables, b)
+        return None if ra is None or rb is None else compare(ra, rb)
+
+    return claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}))
+
+
+def _tables(results: Sequence[EvalResults]) -> dict[str, dict[str, EvalResults]]:
     rgb, rgbd = _index(results)
+    return {"rgb": rgb, "rgbd": rgbd}
+
+
+def _lookup(tables: dict[str, dict[str, Any]], key: str) -> Any:
+    """``"rgb:di2"`` / ``"rgbd:ours*"``: that input's result of that method, or None."""
+    modality, method = key.split(":", 1)
+    return tables[modality].get(method)
+
+
+NOT_MEASURED = "not measured"
+
+
+def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, Any]) -> dict[str, Any]:
+    """The claims from ``cmp("rgb:di2", "rgb:rgb")`` (A against B: ``difference``, ``p``, ``only_a``, ``only_b``,
+    ``n``; None where a method was not run) and the action-error analyses: one study's paired tests, or those
+    pooled over seeds (:mod:`di2_trl.evaluation.seeds_report`)."""
     out: dict[str, Any] = {"alpha": ALPHA}
-    c = compare(rgb["di2"], rgb["rgb"])
-    out["di2_beats_rgb_rf"] = {"claim": "DI² with RGB only beats RGB-RF", **c,
-                               "verdict": _verdict(c["difference"], c["p"])}
-    drop_di2 = compare(rgbd["ours*"], rgb["di2"])
-    drop_rgbd = compare(rgbd["rgbd"], rgb["rgbd"])
-    collapse = drop_rgbd["difference"] > 0 and drop_rgbd["p"] < ALPHA
-    little = drop_di2["difference"] < drop_rgbd["difference"] and drop_di2["p"] >= ALPHA
-    out["depth_removal"] = {
-        "claim": "DI² loses little when depth is removed, while RGB-D-RF collapses",
-        "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
-        "verdict": "holds" if collapse and little else
-        ("partly: RGB-D-RF collapses, but DI² loses significantly too" if collapse else
-         "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
-    }
-    out["codebook_lowers_action_error"] = _action_claim(analyses.get("actions", {}))
+    c = cmp("rgb:di2", "rgb:rgb")
+    out["di2_beats_rgb_rf"] = {"claim": "DI² with RGB only beats RGB-RF", **(c or {}),
+                               "verdict": NOT_MEASURED if c is None else _verdict(c["difference"], c["p"])}
+    drop_di2, drop_rgbd = cmp("rgbd:ours*", "rgb:di2"), cmp("rgbd:rgbd", "rgb:rgbd")
+    claim = "DI² loses little when depth is removed, while RGB-D-RF collapses"
+    if drop_di2 is None or drop_rgbd is None:
+        out["depth_removal"] = {"claim": claim, "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
+                                "verdict": NOT_MEASURED}
+    else:
+        collapse = drop_rgbd["difference"] > 0 and drop_rgbd["p"] < ALPHA
+        little = drop_di2["difference"] < drop_rgbd["difference"] and drop_di2["p"] >= ALPHA
+        out["depth_removal"] = {
+            "claim": claim, "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
+            "verdict": "holds" if collapse and little else
+            ("partly: RGB-D-RF collapses, but DI² loses significantly too" if collapse else
+             "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
+        }
+    out["codebook_lowers_action_error"] = _action_claim(actions)
     out["codebook_lowers_closed_loop_action_error"] = _action_claim(
-        analyses.get("closed_loop", {}), "the codebook lowers the action error along the policy's own RGB-only "
+        closed_loop, "the codebook lowers the action error along the policy's own RGB-only "
         "rollouts (executed path vs real-depth path, closed loop)", "initial states")
     against = {}
     for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
-        c = compare(rgb["di2"], rgb[v])
-        against[v] = {**c, "verdict": _verdict(c["difference"], c["p"])}
+        c = cmp("rgb:di2", f"rgb:{v}")
+        if c is not None:
+            against[v] = {**c, "verdict": _verdict(c["difference"], c["p"])}
     verdicts = {a["verdict"] for a in against.values()}
     out["di2_beats_distillation_and_dropout"] = {
         "claim": "DI² (RGB only) beats CMKD, CRD, Data Aug and MM Prompt", "per_baseline": against,
-        "verdict": "holds" if verdicts == {"holds"} else
+        "verdict": NOT_MEASURED if not against else "holds" if verdicts == {"holds"} else
         ("does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed"),
     }
     return out
@@ -98,14 +131,15 @@ def _action_claim(actions: dict[str, Any],
     with_cb, without = per.get("di2: DCM + DAC"), per.get("di2_no_dac: DCM alone")
     res: dict[str, Any] = {"claim": claim, "unit": unit}
     if not with_cb or not without or len(with_cb) != len(without):
-        return {**res, "verdict": "not measured"}
+        return {**res, "verdict": NOT_MEASURED}
     ma = [sum(e) / len(e) for e in with_cb]
     mb = [sum(e) / len(e) for e in without]
     lower = sum(a < b for a, b in zip(ma, mb, strict=True))
     higher = sum(a > b for a, b in zip(ma, mb, strict=True))
     mean_a, mean_b = sum(ma) / len(ma), sum(mb) / len(mb)
     p = mcnemar_exact(lower, higher)
-    return {**res, "with_codebook": mean_a, "without_codebook": mean_b, "episodes_lower": lower,
+    return {**res, "with_codebook": mean_a, "without_codebook": mean_b,
+            "reduction": 1 - mean_a / mean_b if mean_b else float("nan"), "episodes_lower": lower,
             "episodes_higher": higher, "p": p, "verdict": _verdict(mean_b - mean_a, p)}
 
 
@@ -125,30 +159,35 @@ def _table_rgb(rgb: dict[str, EvalResults], suites: list[str], rows: Sequence[st
     return lines
 
 
-def _claims_md(cl: dict[str, Any]) -> list[str]:
-    def d(c: dict[str, Any]) -> str:
-        return (f"{100 * c['difference']:+.1f} pts (only A {c['only_a']}, only B {c['only_b']}, n {c['n']}; "
-                f"p = {c['p']:.3g})")
+def _effect(c: dict[str, Any] | None) -> str:
+    if c is None:
+        return "not run"
+    ci = f"; 95 % CI [{100 * c['ci95'][0]:+.1f}, {100 * c['ci95'][1]:+.1f}]" if "ci95" in c else ""
+    return (f"{100 * c['difference']:+.1f} pts{ci} (only A {c['only_a']}, only B {c['only_b']}, n {c['n']}; "
+            f"p = {c['p']:.3g})")
 
+
+def _claims_md(cl: dict[str, Any]) -> list[str]:
     a = cl["di2_beats_rgb_rf"]
     r = cl["depth_removal"]
     b = cl["di2_beats_distillation_and_dropout"]
     lines = ["| claim of the paper | measured here | verdict |", "|---|---|---|",
-             f"| {a['claim']} | DI² − RGB-RF = {d(a)} | **{a['verdict']}** |",
-             f"| {r['claim']} | Ours* − DI² (RGB) = {d(r['di2_drop'])}; RGB-D-RF with − without depth = "
-             f"{d(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
+             f"| {a['claim']} | DI² − RGB-RF = {_effect(a if 'p' in a else None)} | **{a['verdict']}** |",
+             f"| {r['claim']} | Ours* − DI² (RGB) = {_effect(r['di2_drop'])}; RGB-D-RF with − without depth = "
+             f"{_effect(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
     for name in ("codebook_lowers_action_error", "codebook_lowers_closed_loop_action_error"):
         k = cl.get(name)
         if k is None:
             continue
         if "with_codebook" in k:
             lines.append(f"| {k['claim']} | mean error {k['with_codebook']:.4f} with DAC vs "
-                         f"{k['without_codebook']:.4f} without; lower on {k['episodes_lower']} of "
+                         f"{k['without_codebook']:.4f} without ({100 * k.get('reduction', float('nan')):.0f} % "
+                         f"lower); lower on {k['episodes_lower']} of "
                          f"{k['episodes_lower'] + k['episodes_higher']} {k.get('unit', 'episodes')} (sign test "
                          f"p = {k['p']:.3g}) | **{k['verdict']}** |")
         else:
             lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
-    per = "; ".join(f"vs {PAPER_NAMES[v]} {d(c)}" for v, c in b["per_baseline"].items())
+    per = "; ".join(f"vs {PAPER_NAMES[v]} {_effect(c)}" for v, c in b["per_baseline"].items()) or "not run"
     lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
     return lines
 
@@ -174,7 +213,8 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         f"warm-up {cfg.warmup_steps} + align {cfg.align_steps} + codebook {cfg.codebook_steps} + fine-tune "
         f"{cfg.finetune_steps} steps, each baseline {cfg.warmup_steps + cfg.finetune_steps} action-loss steps "
         f"(batch {cfg.batch_size} windows); {cfg.trials} fixed evaluation initial states per task, deterministic "
-        "policies. Cells: success % [Wilson 95 %]; per suite, then over all trials. Paper: LIBERO, 50 "
+        f"policies, evaluated by {cfg.workers} workers × {cfg.envs_per_worker} environments. Cells: success % "
+        "[Wilson 95 %]; per suite, then over all trials. Paper: LIBERO, 50 "
         "trials per task — a different benchmark, policy and budget, shown for direction only.",
         "",
         "## The paper's claims",

@@ -1,0 +1,168 @@
+"""The study pooled over fine-tuning seeds (``di2 reproduce --seeds N``): the per-seed tables, every claim's
+effect pooled over seeds and initial states with its 95 % interval (:func:`~di2_trl.evaluation.stats.pooled_paired`),
+and the issue's science goals beside them. Every number is read from the seeds' own result files."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from di2_trl.evaluation.report import PAPER_NAMES, rate_cell
+from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.stats import Rate, paired, pooled_paired
+from di2_trl.evaluation.study_report import ALPHA, _claims_md, _lookup, _tables, claims_from
+
+# (claim key in claims.json, what is measured, the goal); _goal says whether it is met
+GOALS: tuple[tuple[str, str, str], ...] = (
+    ("di2_beats_rgb_rf", "DI² − RGB-RF (RGB only)", "≥ +5 pts, pooled p < 0.05"),
+    ("depth_removal.di2_drop", "Ours* − DI² (RGB only)", "≥ −1 pt"),
+    ("depth_removal.rgbd_rf_drop", "RGB-D-RF with − without depth", "≥ +30 pts"),
+    ("codebook_lowers_action_error", "action error, DCM + DAC against DCM alone", "≥ 20 % lower"),
+)
+
+
+def pooled_compare(tables: Sequence[dict[str, dict[str, EvalResults]]], a: str, b: str) -> dict[str, Any] | None:
+    """A against B (``"rgb:di2"``, ``"rgbd:ours*"``) pooled over the seeds' tables; None where a seed lacks one."""
+    pairs, rates = [], {"a": [0, 0], "b": [0, 0]}
+    for t in tables:
+        ra, rb = _lookup(t, a), _lookup(t, b)
+        if ra is None or rb is None:
+            return None
+        pairs.append((ra.trials(), rb.trials()))
+        for side, r in (("a", ra), ("b", rb)):
+            o = r.overall()
+            rates[side][0] += o.successes
+            rates[side][1] += o.trials
+    out = pooled_paired(pairs)
+    return {"a": Rate(*rates["a"]).rate, "b": Rate(*rates["b"]).rate, **out,
+            "per_seed": [paired(x, y).difference for x, y in pairs]}
+
+
+def merge_actions(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One action-error analysis from the seeds': each method's episodes of every seed, in seed order ({} when a
+    seed has none)."""
+    merged: dict[str, list[Any]] = {}
+    for ana in per_seed:
+        per = (ana or {}).get("per_step")
+        if not per:
+            return {}
+        for name, episodes in per.items():
+            merged.setdefault(name, []).extend(episodes)
+    return {"per_step": merged}
+
+
+def _goal(cl: dict[str, Any], key: str) -> tuple[float | None, bool | None]:
+    head, _, sub = key.partition(".")
+    c = cl.get(head) or {}
+    c = c.get(sub) if sub else c
+    if not c or ("difference" not in c and "reduction" not in c):
+        return None, None
+    if key == "di2_beats_rgb_rf":
+        return c["difference"], c["difference"] >= 0.05 and c["p"] < ALPHA
+    if key == "depth_removal.di2_drop":
+        return c["difference"], c["difference"] >= -0.01
+    if key == "depth_removal.rgbd_rf_drop":
+        return c["difference"], c["difference"] >= 0.30
+    return c["reduction"], c["reduction"] >= 0.20
+
+
+def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
+                  per_seed_analyses: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The paper's claims pooled over the seeds, with each science goal's value and whether it is met."""
+    if not per_seed_results:
+        raise ValueError("pooled_claims: no seed")
+    tables = [_tables(r) for r in per_seed_results]
+    cl = claims_from(lambda a, b: pooled_compare(tables, a, b),
+                     merge_actions([a.get("actions", {}) for a in per_seed_analyses]),
+                     merge_actions([a.get("closed_loop", {}) for a in per_seed_analyses]))
+    cl["seeds"] = len(per_seed_results)
+    cl["goals"] = []
+    for key, what, goal in GOALS:
+        value, met = _goal(cl, key)
+        cl["goals"].append({"claim": key, "measured": what, "goal": goal, "value": value, "met": met})
+    return cl
+
+
+def _seed_table(per_seed: Sequence[dict[str, EvalResults]], seeds: Sequence[int], rows: Sequence[str]) -> list[str]:
+    head = ["method", *(f"seed {s}" for s in seeds), "pooled"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for v in rows:
+        got = [t.get(v) for t in per_seed]
+        if any(r is None for r in got):
+            continue
+        overall = [r.overall() for r in got]  # type: ignore[union-attr]
+        pooled = Rate(sum(o.successes for o in overall), sum(o.trials for o in overall))
+        name = "Ours* (DI² with real depth)" if v == "ours*" else PAPER_NAMES.get(v, v)
+        lines.append(f"| {name} | " + " | ".join(rate_cell(o) for o in overall) + f" | {rate_cell(pooled)} |")
+    return lines
+
+
+def _goal_value(g: dict[str, Any]) -> str:
+    if g["value"] is None:
+        return "not measured"
+    return f"{100 * g['value']:.0f} % lower" if "action error" in g["measured"] else f"{100 * g['value']:+.1f} pts"
+
+
+def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Sequence[EvalResults]],
+                   cl: dict[str, Any], timings: Sequence[dict[str, Any]], top_timing: dict[str, Any],
+                   machine: dict[str, Any]) -> str:
+    tables = [_tables(r) for r in per_seed_results]
+    total = top_timing.get("total_s", 0.0) + sum(t.get("total_s", 0.0) for t in timings)
+    L = [
+        f"# Results: DI² on the di2-trl suites, {len(seeds)} fine-tuning seeds",
+        "",
+        f"Produced by `di2 reproduce --scale {cfg.scale} --seeds {len(seeds)}` (config: `reproduce.yaml`; each "
+        f"seed's own study, report and `RESULTS.md` under `seed<k>/`). Wall time {total / 60:.1f} min; machine: "
+        f"{machine['cpus']} CPU cores, {machine['platform']}, Python {machine['python']}, {machine['date']}.",
+        "",
+        f"Protocol: tasks {', '.join(f'`{t}`' for t in cfg.tasks)}; {cfg.demos} scripted demonstrations per task "
+        f"(one dataset for every seed); every method fine-tuned from `{cfg.init_from}` at seeds "
+        f"{', '.join(map(str, seeds))} (DI² warm-up {cfg.warmup_steps} + align {cfg.align_steps} + codebook "
+        f"{cfg.codebook_steps} + fine-tune {cfg.finetune_steps} steps, each baseline "
+        f"{cfg.warmup_steps + cfg.finetune_steps}); {cfg.trials} fixed evaluation initial states per task, the same "
+        f"at every seed; evaluation {cfg.workers} workers × {cfg.envs_per_worker} environments. Methods: "
+        f"{', '.join(cfg.methods) or 'all'}.",
+        "",
+        "## The paper's claims, pooled over seeds and initial states",
+        "",
+        *_claims_md(cl),
+        "",
+        "Effects: A's success rate minus B's over every paired trial (same seed, task and initial state) of every "
+        f"seed. p: exact McNemar over all discordant pairs, two-sided, α = {ALPHA}. 95 % CI: two-level bootstrap "
+        "(seeds, then initial states within each task), so it carries the seed-to-seed variation. Action error: "
+        "every seed's held-out episodes, sign test.",
+        "",
+        "## Science goals (the issue's; not asserted anywhere)",
+        "",
+        "| measured | goal | pooled | met |",
+        "|---|---|---|---|",
+        *(f"| {g['measured']} | {g['goal']} | {_goal_value(g)} | "
+          f"{'–' if g['met'] is None else 'yes' if g['met'] else 'no'} |" for g in cl["goals"]),
+        "",
+        "## Per seed",
+        "",
+        "RGB-only input:",
+        "",
+        *_seed_table([t["rgb"] for t in tables], seeds, ["rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd",
+                                                         "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2"]),
+        "",
+        "RGB-D input:",
+        "",
+        *_seed_table([t["rgbd"] for t in tables], seeds, ["rgbd", "data_aug", "mm_prompt", "ours*"]),
+        "",
+    ]
+    head = cl["di2_beats_rgb_rf"]
+    if "per_seed" in head:
+        L += ["DI² − RGB-RF per seed: " + ", ".join(f"seed {s} {100 * d:+.1f} pts"
+                                                   for s, d in zip(seeds, head["per_seed"], strict=True)), ""]
+    L += ["## Wall time per phase", "", "| seed | " + " | ".join(("train", "eval", "analyses")) + " | total |",
+          "|---|---|---|---|---|"]
+    for s, t in zip(seeds, timings, strict=True):
+        ph = t.get("phases", {})
+        L.append(f"| {s} | " + " | ".join(f"{ph.get(k, 0) / 60:.1f} min" for k in ("train", "eval", "analyses"))
+                 + f" | {t.get('total_s', 0) / 60:.1f} min |")
+    L += [f"| data (once) | | | | {top_timing.get('total_s', 0) / 60:.1f} min |", ""]
+    L += ["Each seed's tables, claims, analyses and rollouts: "
+          + ", ".join(f"[seed {s}](seed{s}/RESULTS.md)" for s in seeds) + ".", ""]
+    return "\n".join(L)
+
