@@ -24,6 +24,16 @@ from pathlib import Path
 import torch
 
 
+def random_checkpoint(tmp: str | Path, variant: str, size: int) -> Path:
+    """A randomly initialised policy of the default CPU size for ``size``² envs (seeded by the caller)."""
+    from di2_trl.checkpoint import save_checkpoint
+    from di2_trl.modules.config import ModelConfig
+    from di2_trl.policies import build_policy
+
+    return save_checkpoint(Path(tmp) / "ckpt", build_policy(variant, ModelConfig()),
+                           extra={"env": {"height": size, "width": size}})
+
+
 def run_once(ck: Path, task: str | Sequence[str], trials: int, max_steps: int, workers: int, backend: str,
              envs_per_worker: int = 1) -> dict[str, float]:
     """One evaluation of the first ``trials`` initial states of each task (one task or several)."""
@@ -71,18 +81,13 @@ def main() -> None:
                     help="parallel_env: envs per worker (a VectorEnv); one run per value")
     args = ap.parse_args()
 
-    from di2_trl.checkpoint import save_checkpoint
-    from di2_trl.modules.config import ModelConfig
-    from di2_trl.policies import build_policy
-
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, policy threads {args.threads}, variant "
           f"{args.variant}, env {args.size}², {args.trials} episodes x {args.max_steps} steps of {args.task}")
     with tempfile.TemporaryDirectory() as tmp:
-        ck = save_checkpoint(Path(tmp) / "ckpt", build_policy(args.variant, ModelConfig()),
-                             extra={"env": {"height": args.size, "width": args.size}})
+        ck = random_checkpoint(tmp, args.variant, args.size)
         for backend in args.backend:
             for w in args.workers:
                 if w == 1 and backend != args.backend[0]:

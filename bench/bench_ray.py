@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_eval import run_once  # noqa: E402 - the same measurement as bench/bench_eval.py
+from bench_eval import random_checkpoint, run_once  # noqa: E402 - the same measurement as bench/bench_eval.py
 
 TASKS = ["spatial/bowl_behind_plate", "goal/open_drawer", "object/red_can_in_basket", "goal/close_drawer"]
 
@@ -40,10 +40,7 @@ def main() -> None:
     ap.add_argument("--variant", default="di2")
     args = ap.parse_args()
 
-    from di2_trl.checkpoint import save_checkpoint
     from di2_trl.distributed_ray import ray_session
-    from di2_trl.modules.config import ModelConfig
-    from di2_trl.policies import build_policy
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -52,8 +49,7 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, variant {args.variant}, env {args.size}², "
           f"{n} episodes x {args.max_steps} steps over {len(TASKS)} tasks")
     with tempfile.TemporaryDirectory() as tmp:
-        ck = save_checkpoint(Path(tmp) / "ckpt", build_policy(args.variant, ModelConfig()),
-                             extra={"env": {"height": args.size, "width": args.size}})
+        ck = random_checkpoint(tmp, args.variant, args.size)
         runs = {}
         runs["1 process"] = run_once(ck, TASKS, args.trials, args.max_steps, 1, "parallel_env")
         runs[f"parallel_env x {args.workers}"] = run_once(ck, TASKS, args.trials, args.max_steps, args.workers,

@@ -44,20 +44,26 @@ def time_stage(cfg: RunConfig, steps: int) -> dict[str, float]:
     opt = torch.optim.AdamW(params + loss_module.own_parameters(), lr=1e-4)
     loss_module.train()
     wait = busy = 0.0
+    parts = {"forward": 0.0, "backward": 0.0, "optimizer": 0.0}
     for i in range(steps + 1):  # the first step warms up allocators: not counted
         t0 = time.perf_counter()
         batch = data.train.sample()
         t1 = time.perf_counter()
         loss = total_loss(loss_module(batch))
+        tf = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        tb = time.perf_counter()
         opt.step()
         t2 = time.perf_counter()
         if i:
             wait, busy = wait + t1 - t0, busy + t2 - t1
+            for k, dt in (("forward", tf - t1), ("backward", tb - tf), ("optimizer", t2 - tb)):
+                parts[k] += dt
     windows = steps * cfg.train.batch_size
     return {"windows_per_s": windows / (wait + busy), "data_wait_frac": wait / (wait + busy),
-            "step_s": (wait + busy) / steps}
+            "step_s": (wait + busy) / steps, **{f"{k}_ms": 1000 * v / steps for k, v in parts.items()},
+            "trainable": sum(p.numel() for p in params)}
 
 
 def main() -> None:
@@ -111,6 +117,13 @@ def main() -> None:
         print(f"| {name} | {c['windows_per_s']:.1f} | {n['windows_per_s']:.1f} | "
               f"{c['windows_per_s'] / n['windows_per_s']:.1f}× | {100 * c['data_wait_frac']:.1f}% | "
               f"{100 * n['data_wait_frac']:.1f}% |")
+    print("\nWhere a cached step goes (ms per step; trainable parameters):\n")
+    print("| stage | forward | backward | optimizer | trainable parameters |")
+    print("|---|---|---|---|---|")
+    for name, res in rows:
+        c = res[True]
+        print(f"| {name} | {c['forward_ms']:.1f} | {c['backward_ms']:.1f} | {c['optimizer_ms']:.1f} | "
+              f"{c['trainable']:,} |")
 
 
 if __name__ == "__main__":

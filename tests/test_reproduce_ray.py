@@ -63,7 +63,7 @@ def test_ray_study_stops_naming_the_failed_phase_and_resumes(tmp_path, local_ray
     assert all(p.stat().st_mtime_ns == t for p, t in recorded.items())
     assert warm.stat().st_mtime_ns == warm_mtime
     runs = sorted(p.parent.relative_to(out / "eval").as_posix() for p in (out / "eval").glob("*/*/results.json"))
-    assert len(runs) == 13
+    assert len(runs) == 14  # eval_plan: 10 methods RGB-only, 4 RGB-D
     record = json.loads(record_path(out, "train/di2/align").read_text())
     assert record["attempts"] == 1 and record["seconds"] > 0
     timing = json.loads((out / "timing.json").read_text())

@@ -68,6 +68,12 @@ def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
     for needle in ("2 fine-tuning seeds", "| method | seed 0 | seed 1 | pooled |", "95 % CI", "Science goals",
                    "[seed 1](seed1/RESULTS.md)", "RGB-D-RF"):
         assert needle in text, needle
+    from di2_trl.evaluation.study_report import publish
+
+    pub = publish(out, tmp_path / "pub" / "RESULTS.md")
+    assert "](results/seed1/RESULTS.md)" in pub.read_text()
+    assert (tmp_path / "pub" / "results" / "seed1" / "eval" / "rgb" / "di2" / "results.json").is_file()
+    assert (tmp_path / "pub" / "results" / "seed1" / "RESULTS.md").is_file()
     # resume: nothing retrained; more seeds or another config in the same directory is refused
     weights = "seed*/train/**/model/weights.safetensors"
     before = {p: p.stat().st_mtime_ns for p in out.glob(weights)}
@@ -101,3 +107,29 @@ def test_seed_phases_and_config_errors():
         ReproduceConfig(methods=["rgb"])
     with pytest.raises(ValueError, match="nope"):
         ReproduceConfig(methods=["di2", "nope"])
+
+
+def test_seed_phases_run_one_by_one_as_ray_runs_them(tmp_path):
+    """Every phase of a two-seed study through ``run_phase``, in graph order, with the timing the Ray
+    scheduler writes before each report: the seeds' studies and the pooled report come out."""
+    from di2_trl.data.synthetic import make_synthetic_dataset
+    from di2_trl.recipes.common import run_stage
+    from di2_trl.recipes.reproduce_phases import REPORT, run_phase, study_phases
+    from di2_trl.recipes.reproduce_ray import write_timing
+    from tests.test_recipes import tiny_run
+
+    data = make_synthetic_dataset(tmp_path / "syn", episodes_per_task=3, tasks=1, size=16)
+    pre = run_stage(tiny_run(data, tmp_path / "pre", train={"steps": 2}))
+    over = [a for a in _study_argv(tmp_path / "study", pre)[4:] if not a.startswith("methods=")]
+    cfg = load_config("small", [*over, "seeds=2", "methods=[rgb,di2]", "trials=1"])
+    phases = study_phases(cfg)
+    for p in phases:
+        if p.kind == REPORT:
+            write_timing(cfg, phases, 0.0, p)
+        run_phase(cfg, p)
+    claims = json.loads((tmp_path / "study" / "claims.json").read_text())
+    assert claims["seeds"] == 2 and claims["di2_beats_rgb_rf"]["n"] == 2 * len(TASKS)
+    assert claims["codebook_lowers_action_error"]["verdict"] == "not measured"  # no ablation was run
+    for s in (0, 1):
+        assert (tmp_path / "study" / f"seed{s}" / "RESULTS.md").is_file()
+        assert json.loads((tmp_path / "study" / f"seed{s}" / "timing.json").read_text())["backend"] == "ray"

@@ -310,10 +310,12 @@ def publish(out_dir: str | Path, dest_md: str | Path, notes: str | Path | None =
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no RESULTS.md (run the study first)")
     assets = dest_md.parent / "results"
-    files = [*out.glob("*.png"), *out.glob("report.md"), *out.glob("claims.json"), *out.glob("reproduce.yaml"),
-             *out.glob("timing.json"), *out.glob("machine.json"), *out.glob("analysis/*/*.png"),
-             *out.glob("analysis/*/*.json"), *out.glob("analysis/*/*.md"), *out.glob("eval/*/*/results.*"),
-             *out.glob("eval/rgb/*/videos/*.mp4")]
+    patterns = ("*.png", "report.md", "claims.json", "reproduce.yaml", "timing.json", "machine.json",
+                "analysis/*/*.png", "analysis/*/*.json", "analysis/*/*.md", "eval/*/*/results.*",
+                "eval/rgb/*/videos/*.mp4")
+    # a several-seed study links each seed's own RESULTS.md and its files
+    roots = ["", *(f"{d.name}/" for d in sorted(out.glob("seed*")) if (d / "RESULTS.md").is_file())]
+    files = [f for r in roots for pat in (*patterns, *(("RESULTS.md",) if r else ())) for f in out.glob(r + pat)]
     for f in files:
         target = assets / f.relative_to(out)
         target.parent.mkdir(parents=True, exist_ok=True)
