@@ -8,7 +8,7 @@ from di2_trl.evaluation.report import build_report
 from di2_trl.evaluation.results import NONFINITE_ACTION, Episode, EvalRecordError, EvalResults
 
 REPO = Path(__file__).resolve().parents[1]
-PUBLISHED = sorted((REPO / "docs" / "results" / "eval").glob("*/*/results.json"))
+PUBLISHED = sorted((REPO / "docs" / "archive" / "results_session3" / "eval").glob("*/*/results.json"))  # session 3
 
 
 def _res(variant, modality, successes, n=10, suites=("spatial", "goal")):
@@ -28,6 +28,10 @@ def test_results_roundtrip(tmp_path):
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["failures"] == {"timeout": 6, "diverged": 0, "non-finite action": 0}
     assert data["episodes"][0]["failure"] == "" and data["episodes"][9]["failure"] == "timeout"
+
+
+def test_the_published_results_are_found():
+    assert len(PUBLISHED) == 13  # the session-3 study's table runs: moving them must not skip the test below
 
 
 @pytest.mark.parametrize("path", PUBLISHED, ids=lambda p: "/".join(p.parts[-3:-1]))
