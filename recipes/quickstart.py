@@ -14,8 +14,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# the drawer tasks are the ones the CPU-sized policies learn from a few demonstrations (docs/RESULTS.md)
-DEFAULT_TASKS = ("goal/open_drawer", "goal/close_drawer")
+# a drawer and a pick-and-place: the second is harder than a drawer (the backbone issue's target), and the
+# session-6 policy fine-tuned on it reached 12/20 (RGB-RF) in the small study
+DEFAULT_TASKS = ("goal/open_drawer", "goal/red_cube_in_bowl")
 METHODS = {"RGB-RF (rgb fine-tune)": ("rgb", "rgb"), "DI² (ours)": ("finetune", "di2")}  # name: (ckpt, eval dir)
 
 
