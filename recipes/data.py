@@ -88,9 +88,17 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
     return load_feature_cache(ds, encoder)
 
 
+def sample_seed(cfg: RunConfig, rank: int = 0) -> int:
+    """The seed of a rank's window sampler (order, augmentations): ``window.sample_seed``, moved by the rank and
+    by ``train.seed``."""
+    return cfg.window.sample_seed + 1000 * rank + 1_000_003 * cfg.train.seed
+
+
 def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo) -> RunData:
-    # the train config's batch size is the one that counts; each rank draws its own windows
-    wcfg = cfg.window.replace(batch_size=cfg.train.batch_size, sample_seed=cfg.window.sample_seed + 1000 * dist.rank)
+    # the train config's batch size is the one that counts; each rank draws its own windows, and the
+    # training seed picks them too (with train.seed 0 the order is the one of earlier runs): without it a
+    # run whose every module is pre-trained, such as RGB-RF, came out bit-identical at every seed
+    wcfg = cfg.window.replace(batch_size=cfg.train.batch_size, sample_seed=sample_seed(cfg, dist.rank))
     if features is None:
         # images feed the ViT: keep RGB uint8 (the model normalises it; 4x fewer bytes to gather) and
         # leave depth out when the policy reads none — 2-3x more windows/s (docs/BENCHMARKS.md)

@@ -53,6 +53,16 @@ def _changed(a: dict, b: dict) -> set[str]:
     return {k.split(".", 1)[0] for k in a if k in b and not torch.equal(a[k], b[k])}
 
 
+def test_the_training_seed_moves_the_data_order_of_a_pretrained_run(data, pretrained, tmp_path):
+    """RGB-RF has no fresh module: only the windows it draws can make two seeds differ."""
+    def rgb_rf(seed: int, name: str) -> dict[str, torch.Tensor]:
+        return _state(run_stage(tiny_run(data, tmp_path / name, stage="baseline", variant="rgb",
+                                         init_from=str(pretrained), train={"steps": 2, "seed": seed})))
+
+    zero, one, again = rgb_rf(0, "s0"), rgb_rf(1, "s1"), rgb_rf(1, "s1b")
+    assert _changed(zero, one) and not _changed(one, again)
+
+
 def test_pretrain_writes_checkpoint_config_and_env(pretrained):
     header = read_header(pretrained)
     assert header["variant"] == "rgb" and header["from_cache"] is False  # saved with its ViT: runs on images
