@@ -3,14 +3,19 @@ sampling (images), feature-cache build and cached sampling — measured in inter
 same dataset, reported as ratios; and the paper-scale dataset size it implies.
 
     python bench/bench_frames.py [--dataset DIR | --size 128 --demos 4 --task goal/open_drawer ...] [--rounds 3]
-                                 [--layout zstd|zlib]
+                                 [--layout zstd|zlib] [--cold]
+
+``--cold`` empties the page cache (as root: ``/proc/sys/vm/drop_caches``) before each feature-cache build, as
+a build meets a dataset larger than memory: every frame then comes from the disk.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import shutil
 import statistics
 import tempfile
 import time
@@ -44,6 +49,14 @@ def _time(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
+def _drop_page_cache() -> None:
+    os.sync()
+    try:
+        Path("/proc/sys/vm/drop_caches").write_text("1\n")
+    except OSError as err:
+        raise SystemExit(f"--cold needs root to write /proc/sys/vm/drop_caches ({err})") from err
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", default=None, help="a raw dataset (default: collect one)")
@@ -53,6 +66,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--layout", choices=("zstd", "zlib"), default="zstd")
     ap.add_argument("--batches", type=int, default=20)
+    ap.add_argument("--cold", action="store_true", help="empty the page cache before each cache build (root)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp(prefix="bench_frames_"))
@@ -78,13 +92,15 @@ def main() -> None:
             pbuf.sample()  # starts the prefetch threads
             row[f"sample_images_prefetch2_ms_{d.layout}"] = 1000 * _time(pbuf.sample, args.batches)
             cache_root = d.root / "cache"
-            if cache_root.exists():
-                import shutil
-
-                shutil.rmtree(cache_root)
-            t0 = time.perf_counter()
-            build_feature_cache(d, enc, progress=False)
-            row[f"cache_build_s_{d.layout}"] = time.perf_counter() - t0
+            # overlap=True: the reader thread every build used before session 8 (the raw baseline of the issue)
+            for overlap, tag in ((None, ""), *(((True, "_overlap"),) if d.layout == "raw" else ())):
+                if cache_root.exists():
+                    shutil.rmtree(cache_root)
+                if args.cold:
+                    _drop_page_cache()
+                t0 = time.perf_counter()
+                build_feature_cache(d, enc, progress=False, overlap=overlap)
+                row[f"cache_build_s_{d.layout}{tag}"] = time.perf_counter() - t0
             fbuf = make_window_buffer(d, cfg=wcfg.replace(sample_seed=r), features=load_feature_cache(d, enc))
             row[f"sample_cached_ms_{d.layout}"] = 1000 * _time(fbuf.sample, args.batches)
         rows.append(row)
@@ -95,7 +111,7 @@ def main() -> None:
     steps = _mean_expert_steps()
     out = {
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch threads 2",
-        "dataset": str(args.dataset), "frames": raw.num_steps, "image_size": size,
+        "dataset": str(args.dataset), "cold_page_cache": args.cold, "frames": raw.num_steps, "image_size": size,
         "bytes_per_frame": per_frame, "bytes_ratio_raw_over_compressed": per_frame["raw"] / per_frame[z.layout],
         "convert_s": convert_s,
         "median_over_rounds": {k: med(k) for k in rows[0]},
@@ -104,6 +120,7 @@ def main() -> None:
             "sample_images_prefetch2": med(f"sample_images_prefetch2_ms_{z.layout}")
             / med("sample_images_prefetch2_ms_raw"),
             "cache_build": med(f"cache_build_s_{z.layout}") / med("cache_build_s_raw"),
+            "cache_build_vs_raw_overlap": med(f"cache_build_s_{z.layout}") / med("cache_build_s_raw_overlap"),
             "sample_cached": med(f"sample_cached_ms_{z.layout}") / med("sample_cached_ms_raw"),
         },
         "paper_scale_GB": {lay: per_frame[lay] * PAPER_EPISODES * steps / 1e9 for lay in per_frame},

@@ -335,7 +335,8 @@ def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress:
 
 
 def check_study_dir(cfg: ReproduceConfig) -> Path:
-    """``out_dir``, with the study's ``reproduce.yaml`` (written on the first run; another config is refused)."""
+    """``out_dir``, with the study's ``reproduce.yaml`` (written on the first run; another config is refused,
+    except more ``methods``: a study may grow, what it ran stays valid)."""
     from di2_trl.config import load_yaml, save_yaml
 
     out = Path(cfg.out_dir)
@@ -343,12 +344,20 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
     cfg_path = out / "reproduce.yaml"
     if cfg_path.is_file():
         prev = load_yaml(ReproduceConfig, cfg_path)
-        if prev != cfg:
+        if prev == cfg:
+            return out
+        if not _grows(prev, cfg):
             raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
-                             "rerun with the same settings to resume, or choose another out_dir")
-    else:
-        save_yaml(cfg, cfg_path)
+                             "rerun with the same settings to resume (or with more methods), or choose another "
+                             "out_dir")
+    save_yaml(cfg, cfg_path)
     return out
+
+
+def _grows(prev: ReproduceConfig, cfg: ReproduceConfig) -> bool:
+    """``cfg`` is ``prev`` with methods added."""
+    every = {"di2", *ABLATIONS, *BASELINES}
+    return prev.replace(methods=cfg.methods) == cfg and set(prev.methods or every) < set(cfg.methods or every)
 
 
 def study_size(cfg: ReproduceConfig) -> int:

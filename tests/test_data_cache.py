@@ -104,3 +104,17 @@ def test_sequential_encoder_stores_only_its_final_outputs(ds: Dataset) -> None:
     build_feature_cache(ds, enc, progress=False)
     feats = load_feature_cache(ds, enc)
     assert set(feats.keys(True, True)) == {keys.vit_rgb("front")}
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_the_read_ahead_thread_changes_nothing(tmp_path: Path, overlap: bool) -> None:
+    """With or without the thread that reads the next batch while the encoder runs (on by default on an
+    accelerator only), the same features, batch by batch, including a last partial batch."""
+    ds = open_dataset(make_synthetic_dataset(tmp_path / "ds"))
+    enc = make_encoder()
+    build_feature_cache(ds, enc, batch_size=7, progress=False, overlap=overlap)
+    feats = load_feature_cache(ds, enc)
+    with torch.no_grad():
+        ref = enc(DecodeFrames()(ds.data[:].clone()))
+    for k in (keys.vit_rgb("front"), keys.vit_depth("wrist")):
+        assert torch.allclose(feats.get(k).float(), ref.get(k), atol=2e-3), k

@@ -55,6 +55,18 @@ def test_every_reader_sees_the_same_frames(pair) -> None:
     _same(raw.rows(slice(None)), back.rows(slice(None)))
 
 
+def test_slices_read_the_same_frames(pair) -> None:
+    """Contiguous slices take their own path (each chunk copied once): every edge of a chunk of 5."""
+    raw, z = pair
+    n = raw.num_steps
+    for sl in (slice(0, 5), slice(4, 6), slice(3, 17), slice(n - 2, n + 9), slice(5, 5), slice(8, 3),
+               slice(-7, None), slice(1, 20, 3)):
+        for k in z.frames.keys:
+            got = z.frames.get(k, sl)
+            assert got.dtype == raw.data.get(k).dtype and torch.equal(got, raw.data.get(k)[sl]), (sl, k)
+    _same(raw.rows(slice(2, 13)), z.rows(slice(2, 13)))
+
+
 def test_threads_may_read_at_once(pair) -> None:
     from concurrent.futures import ThreadPoolExecutor
 

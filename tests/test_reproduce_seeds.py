@@ -133,3 +133,22 @@ def test_seed_phases_run_one_by_one_as_ray_runs_them(tmp_path):
     for s in (0, 1):
         assert (tmp_path / "study" / f"seed{s}" / "RESULTS.md").is_file()
         assert json.loads((tmp_path / "study" / f"seed{s}" / "timing.json").read_text())["backend"] == "ray"
+
+
+def test_a_study_may_grow_by_methods_only(tmp_path):
+    from di2_trl.config import load_yaml
+    from di2_trl.recipes.reproduce import check_study_dir
+
+    def cfg(*over: str) -> ReproduceConfig:
+        return load_config("small", [f"out_dir={tmp_path}", *over])
+
+    check_study_dir(cfg("methods=[rgb,di2]"))
+    check_study_dir(cfg("methods=[rgb,di2,rgbd]"))  # more methods: the study grows
+    assert load_yaml(ReproduceConfig, tmp_path / "reproduce.yaml").methods == ["rgb", "di2", "rgbd"]
+    for refused in (["methods=[rgb,di2]"], ["methods=[di2,rgbd,cmkd]"], ["methods=[rgb,di2,rgbd,crd]", "trials=3"]):
+        with pytest.raises(ValueError, match="another config"):  # fewer or other methods, or another field
+            check_study_dir(cfg(*refused))
+    check_study_dir(cfg("methods=[]"))  # every method
+    with pytest.raises(ValueError, match="another config"):
+        check_study_dir(cfg("methods=[rgb,di2,rgbd]"))
+    assert load_yaml(ReproduceConfig, tmp_path / "reproduce.yaml").methods == []

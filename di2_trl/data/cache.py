@@ -75,10 +75,13 @@ def build_feature_cache(
     device: str | torch.device = "cpu",
     dtype: torch.dtype = torch.float16,
     progress: bool = True,
+    overlap: bool | None = None,
 ) -> Path:
     """Run ``encoder`` over every frame (``preprocess`` defaults to :class:`DecodeFrames`: RGB float
     [0, 1], depth metres) and store its ``out_keys`` as ``dtype``. Returns the cache directory;
-    an existing valid cache for the same encoder is reused."""
+    an existing valid cache for the same encoder is reused. ``overlap``: read the next batch in a thread
+    while the encoder runs (default: on an accelerator only; on CPU the encoder keeps every core busy and
+    a reader thread only contends with it, docs/BENCHMARKS.md)."""
     preprocess = preprocess if preprocess is not None else DecodeFrames(ds.cameras)
     key = encoder_key(encoder, preprocess)
     path = cache_dir(ds, key)
@@ -90,12 +93,14 @@ def build_feature_cache(
             load_feature_cache(ds, encoder, preprocess=preprocess)
             return path
         remove_stale_temporaries(ds.root / CACHE_DIR)
+        overlap = torch.device(device).type != "cpu" if overlap is None else overlap
         return _build(ds, encoder, key, path, batch_size=batch_size, preprocess=preprocess, device=device,
-                      dtype=dtype, progress=progress)
+                      dtype=dtype, progress=progress, overlap=overlap)
 
 
 def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, batch_size: int,
-           preprocess: Preprocess, device: str | torch.device, dtype: torch.dtype, progress: bool) -> Path:
+           preprocess: Preprocess, device: str | torch.device, dtype: torch.dtype, progress: bool,
+           overlap: bool) -> Path:
     encoder = encoder.to(device).eval()
     n = ds.num_steps
     in_keys = list(encoder.in_keys)
@@ -103,16 +108,16 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
     starts = list(range(0, n, batch_size))
 
     def read(i: int) -> TensorDictBase:
-        return ds.rows(slice(starts[i], min(starts[i] + batch_size, n)), in_keys).clone()
+        rows = ds.rows(slice(starts[i], min(starts[i] + batch_size, n)), in_keys)
+        return rows if ds.frames is not None else rows.clone()  # decoded frames are copies already
 
-    # the next batch is read (decompressed, for the zlib layout) while the encoder runs on this one
     with atomic_dir(path) as tmp, ThreadPoolExecutor(1) as pool:
         out: TensorDict | None = None
-        pending = pool.submit(read, 0)
+        pending = pool.submit(read, 0) if overlap else None
         for i in tqdm(range(len(starts)), desc="feature cache", unit="batch", disable=not progress):
             start, end = starts[i], min(starts[i] + batch_size, n)
-            frames = pending.result()
-            if i + 1 < len(starts):
+            frames = pending.result() if pending is not None else read(i)
+            if overlap and i + 1 < len(starts):
                 pending = pool.submit(read, i + 1)
             frames = preprocess(frames).to(device)
             res = encoder(frames).select(*out_keys)

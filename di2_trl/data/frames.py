@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import warnings
 import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -169,7 +170,10 @@ class FrameStore:
         except error as err:
             raise DatasetError(f"{self.root / e['file']}: chunk {c} is corrupted ({err})") from err
         dtype = getattr(torch, e["dtype"])
-        t = torch.frombuffer(bytearray(data), dtype=dtype)
+        with warnings.catch_warnings():
+            # read-only bytes, no copy: a chunk is never handed out, only copied from (get)
+            warnings.simplefilter("ignore", UserWarning)
+            t = torch.frombuffer(data, dtype=dtype)
         if t.numel() != n * _prod(e["shape"][1:]):
             raise DatasetError(f"{self.root / e['file']}: chunk {c} holds {t.numel()} values, expected "
                                f"{n} frames of {e['shape'][1:]}")
@@ -185,6 +189,9 @@ class FrameStore:
         e = self._entries[key]
         n = e["shape"][0]
         if isinstance(rows, slice):
+            start, stop, step = rows.indices(n)
+            if step == 1:
+                return self._range(key, start, max(start, stop))
             rows = torch.arange(n)[rows]
         rows = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
         if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= n):
@@ -203,10 +210,24 @@ class FrameStore:
         blocks = parts[0] if len(parts) == 1 else torch.cat(parts)
         return blocks.index_select(0, idx).view(dtype)
 
+    def _range(self, key: tuple[str, str], start: int, stop: int) -> torch.Tensor:
+        """Frames ``start:stop``: each touched chunk copied once into the result (the feature cache's
+        sequential read; :meth:`get`'s gather would copy twice)."""
+        e = self._entries[key]
+        dtype = getattr(torch, e["dtype"])
+        signed = _SIGNED.get(dtype, dtype)
+        out = torch.empty((stop - start, *e["shape"][1:]), dtype=signed)
+        chunk = e["chunk"]
+        for c in range(start // chunk, -(-stop // chunk)):
+            lo, hi = max(start, c * chunk), min(stop, (c + 1) * chunk)
+            out[lo - start:hi - start] = self._chunk(key, c).view(signed)[lo - c * chunk:hi - c * chunk]
+        return out.view(dtype)
+
     def close(self) -> None:
-        for fd in self._fd.values():
+        fds = getattr(self, "_fd", {})  # absent when __init__ refused the entries
+        for fd in fds.values():
             os.close(fd)
-        self._fd.clear()
+        fds.clear()
 
     def __del__(self) -> None:
         self.close()

@@ -262,7 +262,7 @@ class Dataset:
             # copied out of the memory map into a plain TensorDict (torch's foreach ops, which a TensorDict
             # clone uses, have no uint16 kernels: the decoded frames are fresh tensors already)
             td = TensorDict({}, td.batch_size).update(td.clone())
-            rows = torch.arange(self.num_steps)[index] if isinstance(index, slice) else torch.as_tensor(index)
+            rows = index if isinstance(index, slice) else torch.as_tensor(index)
             for k in self.frames.keys:
                 if keys_ is None or k in keys_:
                     td.set(k, self.frames.get(k, rows).reshape(*td.batch_size, *self.frames.shape(k)))
