@@ -275,6 +275,14 @@ def completion_methods(ckpts: dict[str, Path]) -> list[Path]:
     return [ckpts["di2"], *ablations] if ablations else []
 
 
+def _done(path: Path, what: str, methods: list[Path]) -> dict[str, Any] | None:
+    """An analysis already written for exactly these checkpoints (a study grown by methods redoes it)."""
+    if not path.is_file():
+        return None
+    got = read_json(path, what)
+    return got if got.get("checkpoints") == [str(m) for m in methods] else None
+
+
 def analysis_actions(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> Any:
     """Action error from predicted vs real depth (Fig. 4) of DI² and its ablations (done once; {} without
     an ablation to compare with)."""
@@ -282,10 +290,11 @@ def analysis_actions(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, p
 
     root = Path(cfg.out_dir) / ANALYSIS_ROOT / "actions"
     done = root / "action_error.json"
-    if not completion_methods(ckpts):
+    methods = completion_methods(ckpts)
+    if not methods:
         return {}
-    return read_json(done, "action error") if done.is_file() else action_error(
-        completion_methods(ckpts), data, root, max_episodes=cfg.analysis_episodes, progress=progress)
+    return _done(done, "action error", methods) or action_error(
+        methods, data, root, max_episodes=cfg.analysis_episodes, progress=progress)
 
 
 def analysis_closed_loop(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
@@ -294,10 +303,11 @@ def analysis_closed_loop(cfg: ReproduceConfig, ckpts: dict[str, Path], progress:
 
     root = Path(cfg.out_dir) / ANALYSIS_ROOT / "closed_loop"
     done = root / "closed_loop.json"
-    if not completion_methods(ckpts):
+    methods = completion_methods(ckpts)
+    if not methods:
         return {}
-    return read_json(done, "closed-loop action error") if done.is_file() else closed_loop_action_error(
-        completion_methods(ckpts), cfg.tasks, root, trials=cfg.closed_loop_trials,
+    return _done(done, "closed-loop action error", methods) or closed_loop_action_error(
+        methods, cfg.tasks, root, trials=cfg.closed_loop_trials,
         workers=cfg.workers, max_steps=cfg.max_steps, progress=progress)
 
 

@@ -152,3 +152,13 @@ def test_a_study_may_grow_by_methods_only(tmp_path):
     with pytest.raises(ValueError, match="another config"):
         check_study_dir(cfg("methods=[rgb,di2,rgbd]"))
     assert load_yaml(ReproduceConfig, tmp_path / "reproduce.yaml").methods == []
+    # an analysis written before the study grew is redone when its checkpoints are no longer the study's
+    from pathlib import Path
+
+    from recipes.reproduce import _done
+
+    done = tmp_path / "action_error.json"
+    done.write_text(json.dumps({"checkpoints": ["t/di2"], "summary": {}}))
+    assert _done(done, "action error", [Path("t/di2")]) == {"checkpoints": ["t/di2"], "summary": {}}
+    assert _done(done, "action error", [Path("t/di2"), Path("t/di2_no_dac")]) is None
+    assert _done(tmp_path / "none.json", "action error", [Path("t/di2")]) is None
