@@ -197,7 +197,7 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
     rgb, rgbd = _index(results)
     suites = suites_of(results)
     phases = ", ".join(f"{k} {v / 60:.1f} min" for k, v in timing.get("phases", {}).items())
-    cmd = f"python recipes/reproduce.py --scale {cfg.scale}" + "".join(
+    cmd = f"di2 reproduce --scale {cfg.scale}" + "".join(
         f" --probe-budget {p['factor']}" for p in analyses.get("budget_probes") or [])
     L = [
         "# Results: DI² on the di2-trl suites",

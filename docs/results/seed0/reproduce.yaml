@@ -36,3 +36,5 @@ seeds: 1
 methods:
 - rgb
 - di2
+- rgbd
+- di2_no_dac
