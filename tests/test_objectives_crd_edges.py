@@ -5,7 +5,6 @@ errors that name what is wrong — the edges the formula tests of test_objective
 
 from __future__ import annotations
 
-import inspect
 import math
 from types import SimpleNamespace
 
@@ -15,15 +14,17 @@ import torch
 from di2_trl import keys
 from di2_trl.modules.config import DCMConfig
 from di2_trl.modules.dcm import MLPCompletion
-from di2_trl.objectives import CRDLoss, make_loss
+from di2_trl.objectives import ActionLoss, CRDLoss, make_loss
 from tests.test_objectives_crd import CAM, NEG, _batch, _crd
 
 
 def test_defaults_are_those_of_crd():
-    p = inspect.signature(CRDLoss).parameters
-    got = {n: p[n].default for n in ("dim", "temperature", "negatives", "momentum", "objective", "weight")}
-    assert got == {"dim": 128, "temperature": 0.07, "negatives": 4096, "momentum": 0.5, "objective": "nce",
-                   "weight": 1.0}
+    loss = CRDLoss(4, CAM)  # what a loss built without options runs with (not only what its signature says)
+    got = {"dim": loss.student_proj.out_features, "teacher_dim": loss.teacher_proj.out_features,
+           "temperature": loss.temperature, "negatives": loss.negatives, "momentum": loss.momentum,
+           "objective": loss.objective, "weight": loss.weight}
+    assert got == {"dim": 128, "teacher_dim": 128, "temperature": 0.07, "negatives": 4096, "momentum": 0.5,
+                   "objective": "nce", "weight": 1.0}
 
 
 @pytest.mark.parametrize("bad", [{"temperature": 0.0}, {"temperature": -0.1}, {"negatives": 0},
@@ -80,7 +81,7 @@ def test_a_batch_without_a_valid_frame_gives_zero_terms():
     out = out.detach()
     assert float(out["loss_crd"]) == 0.0 and float(out["crd_student"]) == 0.0 and float(out["crd_teacher"]) == 0.0
     got = _crd().contrastive(_batch(mask=(False, False)), negatives=torch.tensor([NEG]))
-    assert set(got) == {"student", "teacher"} and float(got["student"]) == 0.0
+    assert set(got) == {"student", "teacher"} and float(got["student"].detach()) == 0.0
 
 
 def test_forward_logs_each_direction_and_the_in_batch_variant_by_name():
@@ -89,7 +90,7 @@ def test_forward_logs_each_direction_and_the_in_batch_variant_by_name():
     out = loss(_batch())
     terms = _crd().contrastive(_batch(), negatives=torch.tensor([NEG]))
     for name in ("student", "teacher"):
-        assert float(out[f"crd_{name}"]) == pytest.approx(float(terms[name]), rel=1e-6)
+        assert float(out[f"crd_{name}"]) == pytest.approx(float(terms[name].detach()), rel=1e-6)
     plain = CRDLoss(2, CAM, dim=2)  # no bank: the in-batch InfoNCE
     assert set(plain.contrastive(_batch())) == {"in_batch"}
     assert "crd_in_batch" in plain(_batch()).keys()
@@ -133,6 +134,9 @@ def test_loading_another_state_names_the_source_the_class_and_both_banks():
         plain.load_own_state_dict(state, "ckpt/7")
     with pytest.raises(KeyError, match=r"^.loss state: does not match"):
         plain.load_own_state_dict(state)
+    with pytest.raises(KeyError, match=r"^.loss state: does not match ActionLoss's own state: missing \[\], "
+                                       r"unexpected \['memory_student'"):
+        ActionLoss().load_own_state_dict({"memory_student": torch.zeros(1)})
 
 
 def test_an_unknown_completion_shape_is_refused_naming_the_choices():

@@ -155,7 +155,7 @@ def test_a_study_may_grow_by_methods_only(tmp_path):
     # an analysis written before the study grew is redone when its checkpoints are no longer the study's
     from pathlib import Path
 
-    from recipes.reproduce import _done
+    from di2_trl.recipes.reproduce import _done
 
     done = tmp_path / "action_error.json"
     done.write_text(json.dumps({"checkpoints": ["t/di2"], "summary": {}}))
