@@ -118,6 +118,9 @@ def test_errors_name_the_loss_the_key_and_the_shapes():
             _crd().contrastive(td, negatives=torch.tensor([NEG]))
     with pytest.raises(ValueError, match=r"CRDLoss: negatives \[2, 3\] for 1 windows"):
         _crd().contrastive(_batch(), negatives=torch.tensor([NEG, NEG]))
+    two = torch.cat([_batch(episode=0), _batch(episode=9)])  # one window in the bank, one outside it
+    with pytest.raises(KeyError, match=r"training frames of episodes \[9\] have no memory-bank slot"):
+        _crd().contrastive(two, negatives=torch.tensor([NEG, NEG]))
 
 
 def test_loading_another_state_names_the_source_the_class_and_both_banks():
@@ -128,6 +131,9 @@ def test_loading_another_state_names_the_source_the_class_and_both_banks():
         other.load_own_state_dict(state)
     with pytest.raises(ValueError, match=r"^ckpt/7: CRD memory bank"):
         other.load_own_state_dict(state, "ckpt/7")
+    partial = {k: v for k, v in state.items() if k != "bank_episode"} | {"bank_start": torch.tensor([0, 1, 2])}
+    with pytest.raises(ValueError, match=r"bank_start differs: the saved bank holds episodes \[\], this run's"):
+        other.load_own_state_dict(partial)  # a saved state without its episode list still gets the message
     plain = CRDLoss(2, CAM, dim=2)  # no bank: the bank's buffers are unexpected keys, named
     with pytest.raises(KeyError, match=r"^.ckpt/7: does not match CRDLoss's own state: missing \[\], "
                                        r"unexpected \['bank_episode'"):
@@ -142,3 +148,7 @@ def test_loading_another_state_names_the_source_the_class_and_both_banks():
 def test_an_unknown_completion_shape_is_refused_naming_the_choices():
     with pytest.raises(ValueError, match=r"MLPCompletion: shape must be 'release' or 'wide', got 'deep'"):
         MLPCompletion(DCMConfig(), 6, 8, tokens=4, shape="deep")  # type: ignore[arg-type]
+    # the release's hidden width d/2, at least one unit
+    assert MLPCompletion(DCMConfig(), 6, 2, tokens=4).net[0].out_features == 1
+    assert MLPCompletion(DCMConfig(), 6, 3, tokens=4).net[0].out_features == 1
+    assert MLPCompletion(DCMConfig(), 6, 1, tokens=4).net[0].out_features == 1
