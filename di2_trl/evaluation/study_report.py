@@ -108,6 +108,7 @@ def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, An
     out["codebook_lowers_closed_loop_action_error"] = _action_claim(
         closed_loop, "the codebook lowers the action error along the policy's own RGB-only "
         "rollouts (executed path vs real-depth path, closed loop)", "initial states")
+    out["each_component_adds_success"] = _ablation_claim(cmp)
     against = {}
     for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
         c = cmp("rgb:di2", f"rgb:{v}")
@@ -120,6 +121,37 @@ def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, An
         ("does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed"),
     }
     return out
+
+
+# Table III's rows in order, each against the one before it: the DCM in the MLP's place, then the codebook
+ABLATION_STEPS: tuple[tuple[str, str, str], ...] = (
+    ("dcm", "rgb:di2_no_dac", "rgb:di2_mlp_no_dac"),
+    ("dac", "rgb:di2", "rgb:di2_no_dac"),
+)
+
+
+def _ablation_claim(cmp: Compare) -> dict[str, Any]:
+    """Table III (RGB only): DCM only against no DCM and no DAC, then DCM + DAC against DCM only; each step
+    paired where both of its rows were run."""
+    steps = {}
+    for name, a, b in ABLATION_STEPS:
+        c = cmp(a, b)
+        if c is not None:
+            steps[name] = {**c, "verdict": _verdict(c["difference"], c["p"])}
+    verdicts = [c["verdict"] for c in steps.values()]
+    gains = [c["difference"] > 0 for c in steps.values()]
+    if not steps:
+        verdict = NOT_MEASURED
+    elif len(steps) == len(ABLATION_STEPS) and set(verdicts) == {"holds"}:
+        verdict = "holds"
+    elif not any(gains):
+        verdict = "does not hold"
+    elif "holds" in verdicts:
+        verdict = "partly"  # a step holds, another is missing, not significant or reversed
+    else:
+        verdict = "same direction, not significant" if all(gains) else "mixed"
+    return {"claim": "each component adds success (Table III: the DCM in place of the MLP, then the codebook)",
+            "steps": steps, "verdict": verdict}
 
 
 def _action_claim(actions: dict[str, Any],
@@ -187,6 +219,11 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
                          f"p = {k['p']:.3g}) | **{k['verdict']}** |")
         else:
             lines.append(f"| {k['claim']} | – | **{k['verdict']}** |")
+    ab = cl.get("each_component_adds_success")
+    if ab is not None:
+        named = {"dcm": "DI² w/o DAC − no DCM, no DAC", "dac": "DI² − DI² w/o DAC"}
+        done = "; ".join(f"{named[k]} = {_effect(c)}" for k, c in ab["steps"].items()) or "not run"
+        lines.append(f"| {ab['claim']} | {done} | **{ab['verdict']}** |")
     per = "; ".join(f"vs {PAPER_NAMES[v]} {_effect(c)}" for v, c in b["per_baseline"].items()) or "not run"
     lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
     return lines
