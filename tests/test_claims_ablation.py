@@ -1,4 +1,5 @@
-"""Table III's claim: each row against the one before it (DCM only − no DCM/no DAC, DCM + DAC − DCM only)."""
+"""The claims built from paired comparisons: Table III's steps (each row against the one before it) and the
+baselines' claim when only some baselines were run."""
 
 from __future__ import annotations
 
@@ -49,3 +50,11 @@ def test_the_claims_table_names_both_steps() -> None:
     assert "each component adds success" in text
     assert "DI² w/o DAC − no DCM, no DAC = +20.0 pts" in text and "DI² − DI² w/o DAC = +3.0 pts" in text
     assert "**partly**" in text
+
+
+def test_a_verdict_on_some_baselines_names_those_not_run() -> None:
+    effects = {("rgb:di2", "rgb:cmkd"): (0.3, 1e-9)}
+    got = claims_from(_cmp(effects), {}, {})["di2_beats_distillation_and_dropout"]
+    assert got["verdict"] == "holds against CMKD (CRD, Data Aug, MM Prompt not run)"
+    effects.update({("rgb:di2", f"rgb:{v}"): (0.1, 0.01) for v in ("crd", "data_aug", "mm_prompt")})
+    assert claims_from(_cmp(effects), {}, {})["di2_beats_distillation_and_dropout"]["verdict"] == "holds"

@@ -110,18 +110,24 @@ def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, An
         "rollouts (executed path vs real-depth path, closed loop)", "initial states")
     out["each_component_adds_success"] = _ablation_claim(cmp)
     against = {}
-    for v in ("cmkd", "crd", "data_aug", "mm_prompt"):
+    for v in DISTILLATION_AND_DROPOUT:
         c = cmp("rgb:di2", f"rgb:{v}")
         if c is not None:
             against[v] = {**c, "verdict": _verdict(c["difference"], c["p"])}
     verdicts = {a["verdict"] for a in against.values()}
+    verdict = (NOT_MEASURED if not against else "holds" if verdicts == {"holds"} else
+               "does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed")
+    missing = [PAPER_NAMES[v] for v in DISTILLATION_AND_DROPOUT if v not in against]
+    if against and missing:  # a verdict on some baselines is not one on the four
+        verdict = f"{verdict} against {', '.join(PAPER_NAMES[v] for v in against)} ({', '.join(missing)} not run)"
     out["di2_beats_distillation_and_dropout"] = {
         "claim": "DI² (RGB only) beats CMKD, CRD, Data Aug and MM Prompt", "per_baseline": against,
-        "verdict": NOT_MEASURED if not against else "holds" if verdicts == {"holds"} else
-        ("does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed"),
+        "verdict": verdict,
     }
     return out
 
+
+DISTILLATION_AND_DROPOUT = ("cmkd", "crd", "data_aug", "mm_prompt")
 
 # Table III's rows in order, each against the one before it: the DCM in the MLP's place, then the codebook
 ABLATION_STEPS: tuple[tuple[str, str, str], ...] = (

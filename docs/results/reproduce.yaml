@@ -38,3 +38,5 @@ methods:
 - di2
 - rgbd
 - di2_no_dac
+- di2_mlp_no_dac
+- cmkd
