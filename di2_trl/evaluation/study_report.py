@@ -58,7 +58,7 @@ Compare = Callable[[str, str], "dict[str, Any] | None"]
 
 
 def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str, Any]:
-    """The paper's four claims, each with the measured effect, an exact test and a verdict (one study)."""
+    """The paper's claims, each with the measured effect, an exact test and a verdict (one study)."""
     tables = _tables(results)
 
     def cmp(a: str, b: str) -> dict[str, Any] | None:
