@@ -1,7 +1,9 @@
 """The whole DI² sequence from the pre-trained RGB policy: warm-up → align → codebook → fine-tune
 (the stages the variant has), then optionally the baselines on the same data, each from the same
 pre-trained policy. Each stage writes ``<out_dir>/<stage>/`` and starts from the previous one's
-``model/``; with ``--resume`` finished stages are skipped and an interrupted one continues.
+``model/``; with ``--resume`` finished stages are skipped and an interrupted one continues. ``reuse`` takes
+leading stages from another variant's pipeline that trains them alike (:func:`same_stage_training`), as the
+study's DCM alone takes DI²'s warm-up and align.
 
     di2 train pipeline datasets=[runs/data/target] out_dir=runs/di2 baselines=[rgb]
 """
@@ -60,11 +62,18 @@ class PipelineConfig(Config):
     # budget of DI² (the warm-up's training for warm-up + fine-tune steps), else baseline.yaml's + these
     baselines: list[str] = dataclasses.field(default_factory=list)
     baseline: TrainOverrides | None = None
+    # leading stages not trained here but taken from another pipeline's finished run of the same training
+    # (stage → that run's directory, e.g. {"warmup": "runs/di2/warmup"}); checked against its run.yaml
+    reuse: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.variant not in DI2_VARIANTS:
             raise ValueError(f"pipeline variant must be one of {list(DI2_VARIANTS)}, got '{self.variant}'")
+        stages = stages_of(self.variant)
+        if list(self.reuse) != stages[: len(self.reuse)] or "finetune" in self.reuse:
+            raise ValueError(f"pipeline reuse: {sorted(self.reuse)} are not leading stages of '{self.variant}' "
+                             f"before its fine-tuning ({stages}); a stage after a trained one starts elsewhere")
         bad = [b for b in self.baselines if b not in BASELINE_VARIANTS]
         if bad:
             raise ValueError(f"baselines {bad} are not baseline variants {list(BASELINE_VARIANTS)}")
@@ -100,6 +109,19 @@ def stages_of(variant: str) -> list[str]:
     return ["warmup"] + (["align"] if spec.completion else []) + (["codebook"] if spec.codebook else []) + ["finetune"]
 
 
+def same_stage_training(a: str, b: str, stage: str) -> bool:
+    """Whether DI² variants ``a`` and ``b`` train ``stage`` alike, from the same start (so one run serves both):
+    every stage up to it is one of both and their components agree (the warm-up fuses real depth and the
+    align does not quantise, so a codebook that one of them lacks takes no part). The MLP in the DCM's slot
+    is another module even where it is not trained (a checkpoint's ``dcm`` must be the model's), and
+    fine-tuning fuses each variant's own depth source: neither is shared."""
+    stages = stages_of(a)
+    if stage == "finetune" or stage not in stages:
+        return False
+    upto = stages.index(stage) + 1
+    return stages[:upto] == stages_of(b)[:upto] and dict(VARIANTS[a].components) == dict(VARIANTS[b].components)
+
+
 def _finished(out: Path, steps: int) -> bool:
     summary = out / "summary.json"
     return (out / MODEL_DIR / "checkpoint.json").is_file() and summary.is_file() and \
@@ -117,11 +139,13 @@ def stage_config(p: PipelineConfig, stage: str, variant: str, train: TrainConfig
 @dataclasses.dataclass(frozen=True)
 class StageRun:
     """One training run of a pipeline: ``name`` (``<stage>`` or ``baselines/<variant>``, its directory under
-    ``out_dir``), its config, and the names of the runs whose ``model/`` it starts from."""
+    ``out_dir``), its config, and the names of the runs whose ``model/`` it starts from. ``reused``: the
+    pipeline's ``reuse`` names another pipeline's run (``config.out_dir``) for it; nothing is trained here."""
 
     name: str
     config: RunConfig
     after: tuple[str, ...]
+    reused: bool = False
 
     @property
     def out(self) -> Path:
@@ -139,8 +163,10 @@ def stage_runs(p: PipelineConfig) -> list[StageRun]:
     runs: list[StageRun] = []
     init, after = p.init_from, ()
     for stage in stages_of(p.variant):
-        runs.append(StageRun(stage, stage_config(p, stage, p.variant, p.train_of(stage), init, root / stage), after))
-        init, after = str(root / stage / MODEL_DIR), (stage,)
+        out = Path(p.reuse[stage]) if stage in p.reuse else root / stage
+        runs.append(StageRun(stage, stage_config(p, stage, p.variant, p.train_of(stage), init, out), after,
+                             reused=stage in p.reuse))
+        init, after = str(out / MODEL_DIR), (stage,)
     budget = p.train_of("baseline")
     for name in p.baselines:
         teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
@@ -151,10 +177,38 @@ def stage_runs(p: PipelineConfig) -> list[StageRun]:
 
 
 def run_one(run: StageRun, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
-    """Train ``run`` (with ``resume``: skipped when finished, continued when interrupted); its final checkpoint."""
-    if not (resume and _finished(run.out, run.config.train.steps)):
+    """Train ``run`` (with ``resume``: skipped when finished, continued when interrupted); its final checkpoint.
+    A reused run is never trained: it must be finished, and be the training this pipeline would run."""
+    if run.reused:
+        check_reusable(run)
+    elif not (resume and _finished(run.out, run.config.train.steps)):
         run_stage(run.config, resume=resume and run.out.exists(), overwrite=overwrite, trust_code=trust_code)
     return run.model
+
+
+def check_reusable(run: StageRun) -> None:
+    """Refuse to start from another pipeline's ``run.out`` unless it is finished and its ``run.yaml`` is this
+    run's config but for the variant and the directory (the same data, window, training, loss and start)."""
+    from di2_trl.checkpoint import read_header
+    from di2_trl.recipes.common import resolve_checkpoint
+
+    where = f"pipeline reuse of {run.name!r} from {run.out}"
+    if not (run.out / "run.yaml").is_file():
+        raise ValueError(f"{where}: no run there (no run.yaml); train the pipeline that owns it first")
+    saved = load_run_config(run.out / "run.yaml").to_dict()
+    want = run.config.to_dict()
+    for d in (saved, want):
+        del d["variant"], d["out_dir"]
+    inits = [d.pop("init_from") for d in (saved, want)]
+    if inits[0] != inits[1] and inits[0] and inits[1]:  # the same start under two paths: the same weights
+        sums = [read_header(resolve_checkpoint(i))["weights_sha256"] for i in inits]
+        inits = inits if sums[0] != sums[1] else inits[:1] * 2
+    diff = sorted(k for k in want if saved.get(k) != want[k]) + (["init_from"] if inits[0] != inits[1] else [])
+    if diff:
+        raise ValueError(f"{where}: that run trained differently ({', '.join(diff)} differ from this pipeline's)")
+    if not _finished(run.out, run.config.train.steps):
+        raise ValueError(f"{where}: that run is not finished ({run.config.train.steps} steps); train the pipeline "
+                         "that owns it first")
 
 
 def main(p: PipelineConfig, resume: bool = False, overwrite: bool = False, *,

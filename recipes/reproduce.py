@@ -206,20 +206,45 @@ def pipeline_configs(cfg: ReproduceConfig, data: Path, init: Path, variants: tup
         return {**common, "steps": steps, "ckpt_every": every, "val_every": every, "seed": cfg.seed,
                 "optim": {"name": name, "lr": lr, "warmup_steps": warm}}
 
-    return [pipeline.PipelineConfig.from_dict({
-        "variant": variant,
-        "datasets": [str(data)],
-        "init_from": str(init),
-        "out_dir": str(Path(cfg.out_dir) / "train" / variant),
-        "window": {**pipeline.release_windows(window), "random_shift": dict(cfg.random_shift)},
-        "use_cache": not cfg.random_shift,  # the shift moves pixels: the ViT must see the shifted images
-        "warmup": stage(cfg.warmup_steps, cfg.lr),
-        "align": stage(cfg.align_steps, cfg.align_lr),
-        "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
-        "finetune": stage(cfg.finetune_steps, cfg.lr),
-        "baselines": list(baselines) if variant == "di2" else [],
-        "codebook_codes": cfg.codebook_codes,
-    }, source="reproduce") for variant in variants]
+    runs: dict[tuple[str, str], str] = {}  # (variant, stage) → the run directory that trains it
+    configs = []
+    for i, variant in enumerate(variants):
+        reuse = shared_stages(cfg, variant, variants[:i], runs)
+        for st in pipeline.stages_of(variant):
+            runs[(variant, st)] = reuse.get(st, str(Path(cfg.out_dir) / "train" / variant / st))
+        configs.append(pipeline.PipelineConfig.from_dict({
+            "variant": variant,
+            "datasets": [str(data)],
+            "init_from": str(init),
+            "out_dir": str(Path(cfg.out_dir) / "train" / variant),
+            "reuse": reuse,
+            "window": {**pipeline.release_windows(window), "random_shift": dict(cfg.random_shift)},
+            "use_cache": not cfg.random_shift,  # the shift moves pixels: the ViT must see the shifted images
+            "warmup": stage(cfg.warmup_steps, cfg.lr),
+            "align": stage(cfg.align_steps, cfg.align_lr),
+            "codebook": stage(cfg.codebook_steps, cfg.lr, "adam", 0),
+            "finetune": stage(cfg.finetune_steps, cfg.lr),
+            "baselines": list(baselines) if variant == "di2" else [],
+            "codebook_codes": cfg.codebook_codes,
+        }, source="reproduce"))
+    return configs
+
+
+def shared_stages(cfg: ReproduceConfig, variant: str, before: tuple[str, ...], runs: dict[tuple[str, str], str]
+                  ) -> dict[str, str]:
+    """The leading stages ``variant`` takes from a variant configured ``before`` it that trains them alike
+    (:func:`pipeline.same_stage_training`: the DCM alone takes DI²'s warm-up and align, MLP + DAC the MLP
+    row's), as ``{stage: run directory}``. A stage the variant has
+    trained itself (a study begun before its variants shared stages) is kept, and so is every stage after it."""
+    from di2_trl.recipes import pipeline
+
+    reuse: dict[str, str] = {}
+    for stage in pipeline.stages_of(variant):
+        twin = next((v for v in before if pipeline.same_stage_training(v, variant, stage)), None)
+        if twin is None or (Path(cfg.out_dir) / "train" / variant / stage).exists():
+            break
+        reuse[stage] = runs[(twin, stage)]
+    return reuse
 
 
 def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str, ...] | None = None,

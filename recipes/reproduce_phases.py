@@ -8,7 +8,8 @@ Phases (``name``: what it writes under ``out_dir``):
 - ``data/combine``: the study's training dataset (:func:`recipes.reproduce.data_dir`);
 - ``data/cache``: its frozen-ViT feature cache, built once before the trainings that read it;
 - ``train/<variant>/<stage>`` and ``train/di2/baselines/<variant>``: each training run of each pipeline,
-  after the run whose checkpoint it starts from (and cmkd / crd after their teacher, DI²'s warm-up);
+  after the run whose checkpoint it starts from (and cmkd / crd after their teacher, DI²'s warm-up); a stage
+  that another variant trains alike is not a phase of its own (DI²'s warm-up and align serve the DCM alone);
 - ``eval/<modality>/<variant>``: each evaluation of the tables, after the training of its checkpoint;
 - ``analysis/actions``, ``analysis/features``, ``analysis/noise``: the analyses, after their checkpoints;
 - ``probe_budget<K>x`` (with a budget probe), then ``report``, after everything.
@@ -100,13 +101,18 @@ def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budge
     phases: list[Phase] = []
     ckpts: dict[str, Path] = {}
     made_by: dict[str, str] = {}
-    for pcfg, run in _trainings(cfg, data, init):
-        name = f"{prefix}train/{pcfg.variant}/{run.name}"
-        after = tuple(f"{prefix}train/{pcfg.variant}/{a}" for a in run.after) or ("data/cache",)
-        phases.append(Phase(name, TRAIN, after, (_train_work(run),), {"variant": pcfg.variant, "run": run.name}))
-        variant = _produces(pcfg, run)
-        if variant:
-            ckpts[variant], made_by[variant] = run.model, name
+    trained_by: dict[Path, str] = {}  # run directory → the phase that trains it
+    for pcfg in study.pipeline_configs(cfg, data, init):
+        runs = pipeline.stage_runs(pcfg)
+        out_of = {r.name: r.out for r in runs}
+        for run in (r for r in runs if not r.reused):  # a reused run is the phase of the pipeline that trains it
+            name = f"{prefix}train/{pcfg.variant}/{run.name}"
+            after = tuple(trained_by[out_of[a]] for a in run.after) or ("data/cache",)
+            trained_by[run.out] = name
+            phases.append(Phase(name, TRAIN, after, (_train_work(run),), {"variant": pcfg.variant, "run": run.name}))
+            variant = _produces(pcfg, run)
+            if variant:
+                ckpts[variant], made_by[variant] = run.model, name
     for name, modality, ck, label in study.eval_plan(ckpts):
         variant = next(v for v, p in ckpts.items() if p == ck)
         phases.append(Phase(f"{prefix}eval/{name}", EVAL, (made_by[variant],),

@@ -27,13 +27,16 @@ def _core_hours_by_hand(cfg, r: dict) -> dict[str, float]:
     b = cfg.batch_size
     di2 = (cfg.warmup_steps * b / tr["warmup"] + cfg.align_steps * b / tr["align"]
            + cfg.codebook_steps * b / tr["codebook"] + cfg.finetune_steps * b / tr["finetune"])
-    no_dac = di2 - cfg.codebook_steps * b / tr["codebook"]
+    # the ablations train only what DI² (or the MLP row) does not train alike: the DCM alone takes DI²'s
+    # warm-up and align; MLP + DAC the warm-up and align of the MLP row (no DCM, no DAC), trained first
+    codebook, finetune = cfg.codebook_steps * b / tr["codebook"], cfg.finetune_steps * b / tr["finetune"]
+    ablations = (di2 - codebook) + finetune + (codebook + finetune)
     base = (cfg.warmup_steps + cfg.finetune_steps) * b
     baselines = base * (1 / tr["baseline/rgb"] + 3 / tr["warmup"] + 2 / tr["baseline/cmkd"])
     return {
         "collect": len(cfg.tasks) * cfg.demos * expert / r["collect"]["value"] * r["collect"]["cores"] / 3600,
         "cache": len(cfg.tasks) * cfg.demos * expert / r["feature_cache"]["value"] * 2 / 3600,
-        "train": (2 * di2 + 2 * no_dac + baselines) * r["train"]["cores"] / 3600,
+        "train": (di2 + ablations + baselines) * r["train"]["cores"] / 3600,
         "eval": 14 * one_eval * cores / 3600,
         "noise": noise * cores / 3600,
         # DI² and its three ablations, RGB-only, the first closed_loop_trials states of every task
@@ -49,8 +52,11 @@ def test_paper_plan_arithmetic_follows_the_rates():
     t = plan["total"]
     assert t["demonstrations"] == 40 * 50
     assert t["eval_episodes"] == 14 * 40 * 50 + (4 * 5 + 1) * 40 * 20 + 4 * 40 * 2
-    assert t["train_steps"] == 2 * 65_000 + 2 * 60_000 + len(BASELINES) * 40_000
+    assert t["train_steps"] == 65_000 + 60_000 + 20_000 + 25_000 + len(BASELINES) * 40_000
     assert plan["train_steps"]["di2"] == {"warmup": 20_000, "align": 20_000, "codebook": 5_000, "finetune": 20_000}
+    assert plan["train_steps"]["di2_mlp_no_dac"] == {"warmup": 20_000, "align": 20_000, "finetune": 20_000}
+    assert plan["train_steps"]["di2_no_dac"] == {"finetune": 20_000}
+    assert plan["train_steps"]["di2_mlp"] == {"codebook": 5_000, "finetune": 20_000}
     assert plan["train_steps"]["crd"] == {"baseline": 40_000} and set(plan["train_steps"]) == {
         "di2", *ABLATIONS, *BASELINES}
     hand = _core_hours_by_hand(cfg, rates["rates"])
@@ -136,6 +142,12 @@ def test_the_phases_come_after_what_they_need():
     after = {p.name: set(p.after) for p in phases}
     assert after["train/di2/baselines/crd"] == after["train/di2/baselines/cmkd"] == {"train/di2/warmup"}
     assert after["train/di2/align"] == {"train/di2/warmup"} and after["train/di2/warmup"] == {"data/cache"}
+    # the ablations start from the stages DI² (or the MLP row) trains alike, which are not phases of their own
+    assert after["train/di2_no_dac/finetune"] == {"train/di2/align"}
+    assert after["train/di2_mlp_no_dac/align"] == {"train/di2_mlp_no_dac/warmup"}
+    assert after["train/di2_mlp/codebook"] == {"train/di2_mlp_no_dac/align"}
+    assert not {"train/di2_no_dac/warmup", "train/di2_no_dac/align", "train/di2_mlp/warmup",
+                "train/di2_mlp/align"} & set(after)
     assert after["eval/rgbd/di2"] == after["eval/rgb/di2"] == {"train/di2/finetune"}
     assert after["data/combine"] == {f"data/{t}" for t in load_config("small", []).tasks}
     assert after["report"] >= {"probe_budget2x", "analysis/noise", "eval/rgb/rgb"}

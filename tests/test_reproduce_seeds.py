@@ -77,7 +77,8 @@ def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
     # resume: nothing retrained; more seeds or another config in the same directory is refused
     weights = "seed*/train/**/model/weights.safetensors"
     before = {p: p.stat().st_mtime_ns for p in out.glob(weights)}
-    assert len(before) == 2 * 9  # per seed: DI²'s 4 stages, DI² w/o DAC's 3, the 2 baselines
+    # per seed: DI²'s 4 stages, the 2 baselines, DI² w/o DAC's fine-tuning (its warm-up and align are DI²'s)
+    assert len(before) == 2 * 7 and not list(out.glob("seed*/train/di2_no_dac/warmup"))
     assert main(argv) == 0
     assert before == {p: p.stat().st_mtime_ns for p in out.glob(weights)}
     capsys.readouterr()
