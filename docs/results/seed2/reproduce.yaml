@@ -40,3 +40,7 @@ methods:
 - di2_no_dac
 - di2_mlp_no_dac
 - cmkd
+- crd
+- data_aug
+- mm_prompt
+- di2_mlp
