@@ -200,10 +200,9 @@ def check_reusable(run: StageRun) -> None:
     for d in (saved, want):
         del d["variant"], d["out_dir"]
     inits = [d.pop("init_from") for d in (saved, want)]
-    if inits[0] != inits[1] and inits[0] and inits[1]:  # the same start under two paths: the same weights
-        sums = [read_header(resolve_checkpoint(i))["weights_sha256"] for i in inits]
-        inits = inits if sums[0] != sums[1] else inits[:1] * 2
-    diff = sorted(k for k in want if saved.get(k) != want[k]) + (["init_from"] if inits[0] != inits[1] else [])
+    same_start = inits[0] == inits[1] or (all(inits) and len(  # the same start under two paths: the same weights
+        {read_header(resolve_checkpoint(i))["weights_sha256"] for i in inits}) == 1)
+    diff = sorted(k for k in want if saved.get(k) != want[k]) + ([] if same_start else ["init_from"])
     if diff:
         raise ValueError(f"{where}: that run trained differently ({', '.join(diff)} differ from this pipeline's)")
     if not _finished(run.out, run.config.train.steps):

@@ -234,8 +234,8 @@ def shared_stages(cfg: ReproduceConfig, variant: str, before: tuple[str, ...], r
                   ) -> dict[str, str]:
     """The leading stages ``variant`` takes from a variant configured ``before`` it that trains them alike
     (:func:`pipeline.same_stage_training`: the DCM alone takes DI²'s warm-up and align, MLP + DAC the MLP
-    row's), as ``{stage: run directory}``. A stage the variant has
-    trained itself (a study begun before its variants shared stages) is kept, and so is every stage after it."""
+    row's), as ``{stage: run directory}``. A stage the variant has trained itself (a study begun before its
+    variants shared stages) is kept, and so is every stage after it."""
     from di2_trl.recipes import pipeline
 
     reuse: dict[str, str] = {}

@@ -4,6 +4,7 @@ that trained differently, or is not finished, is refused."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -69,6 +70,12 @@ def test_a_reused_run_that_trained_differently_or_is_unfinished_is_refused(data,
     other = _pipeline(data, pretrained, tmp_path / "x", "di2_no_dac", {"warmup": str(di2_runs / "warmup")}, seed=1)
     with pytest.raises(ValueError, match=r"warmup.*trained differently \(train differ"):
         main(other)
+    with pytest.raises(ValueError, match=r"trained differently \(init_from differ"):  # another start
+        main(_pipeline(data, pretrained, tmp_path / "x", "di2_no_dac", {"warmup": str(di2_runs / "warmup")})
+             .replace(init_from=str(di2_runs / "warmup" / "model")))
+    copy = shutil.copytree(pretrained, tmp_path / "copy")  # the same start under another path is the same start
+    moved = _pipeline(data, copy, tmp_path / "moved", "di2_no_dac", {s: str(di2_runs / s) for s in ("warmup", "align")})
+    assert main(moved)["align"] == di2_runs / "align" / "model"
     with pytest.raises(ValueError, match="no run there"):
         main(_pipeline(data, pretrained, tmp_path / "y", "di2_no_dac", {"warmup": str(tmp_path / "none")}))
     unfinished = tmp_path / "unfinished"
