@@ -16,6 +16,7 @@ import torch
 
 from di2_trl import keys
 from di2_trl.data.collect import CollectConfig, collect, episode_seed
+from di2_trl.data.combine import combine_datasets
 from di2_trl.data.manifest import DatasetError
 from di2_trl.data.storage import open_dataset
 
@@ -115,8 +116,14 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
     assert not torch.equal(label[:, :6], executed[:, :6])
     torch.testing.assert_close(label[:, 6], executed[:, 6])  # the gripper command is never perturbed
     # noise-free collection stores no duplicate of the action
-    assert keys.EXPERT_ACTION not in open_dataset(collect(CFG.replace(demos=1, size=16), tmp_path / "clean",
-                                                          workers=1, progress=False)).data.keys()
+    clean = open_dataset(collect(CFG.replace(demos=1, size=16), tmp_path / "clean", workers=1, progress=False))
+    assert keys.EXPERT_ACTION not in clean.data.keys()
+    # mixed with noisy data, a clean episode is labelled with the action it executed
+    mixed = combine_datasets([clean, ds], tmp_path / "mixed")
+    n = clean.num_steps
+    torch.testing.assert_close(mixed.data.get(keys.EXPERT_ACTION)[:n], clean.data.get(keys.ACTION))
+    torch.testing.assert_close(mixed.data.get(keys.EXPERT_ACTION)[n:], label)
+    torch.testing.assert_close(mixed.data.get(keys.ACTION)[n:], executed)
 
 
 def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

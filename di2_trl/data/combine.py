@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from di2_trl import keys
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.frames import DEFAULT_CHUNK, FRAMES_DIR
 from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, VERIFIED, DatasetError
@@ -27,8 +28,9 @@ class _Episodes(Sequence):
     """The episodes to write, read from their source only when asked: a compressed source is
     decoded one episode at a time, not all at once."""
 
-    def __init__(self, items: list[tuple[Dataset, dict[str, Any], dict[str, Any]]]) -> None:
+    def __init__(self, items: list[tuple[Dataset, dict[str, Any], dict[str, Any]]], label_all: bool = False) -> None:
         self.items = items
+        self.label_all = label_all
 
     def __len__(self) -> int:
         return len(self.items)
@@ -38,6 +40,9 @@ class _Episodes(Sequence):
             return [self[j] for j in range(*i.indices(len(self)))]
         ds, ep, info = self.items[i]
         steps = ds.rows(slice(ep["start"], ep["start"] + ep["length"]))
+        if self.label_all and keys.EXPERT_ACTION not in steps.keys():
+            # a clean demonstration's label is the action it executed
+            steps.set(keys.EXPERT_ACTION, steps.get(keys.ACTION).clone())
         return steps, ds.final[ep["index"] : ep["index"] + 1], info
 
 
@@ -103,7 +108,10 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *
         "sources": [{"dir": str(d.root), "suite": d.manifest.get("suite"), "env": d.manifest.get("env")} for d in dss],
         "env": ref.manifest.get("env"),
     }
-    write_dataset(out, _Episodes(episodes), tasks=tasks, cameras=ref.manifest["cameras"], extra=extra,
-                  where=[f"{i[2]['source']} episode {i[2]['source_episode']}" for i in episodes], layout=cfg.layout,
-                  chunk=cfg.chunk)
+    # datasets collected with action noise (DART) keep the expert's clean action apart; mixed with clean
+    # ones, every episode needs that label
+    labelled = any(keys.EXPERT_ACTION in d.data.keys() for d in dss)
+    write_dataset(out, _Episodes(episodes, label_all=labelled), tasks=tasks, cameras=ref.manifest["cameras"],
+                  extra=extra, where=[f"{i[2]['source']} episode {i[2]['source_episode']}" for i in episodes],
+                  layout=cfg.layout, chunk=cfg.chunk)
     return open_dataset(out)
