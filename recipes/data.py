@@ -66,10 +66,11 @@ def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
             raise FileNotFoundError(f"datasets: dataset directory not found: {d}")
     if len(cfg.datasets) == 1:
         return open_dataset(cfg.datasets[0], verify="auto")  # fully verified once, then by size
-    # several suites: one combined dataset, made once beside the run
+    # several suites: one combined dataset, made once beside the run, stored as its sources are (their
+    # zstd frames are 17x smaller than raw ones)
     out = Path(cfg.out_dir) / "combined_data"
     if dist.is_main and not (out / "manifest.json").is_file():
-        combine_datasets(cfg.datasets, out)
+        combine_datasets(cfg.datasets, out, layout=None)
     barrier(dist)
     return open_dataset(out, verify="auto")
 

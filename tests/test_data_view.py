@@ -68,3 +68,13 @@ def test_interrupted_combine_is_redone(root: Path, tmp_path: Path) -> None:
     combine_datasets([root], out)
     (out / "manifest.json").unlink()  # as if killed before the manifest was written
     assert combine_datasets([root], out).num_episodes == open_dataset(root).num_episodes
+
+
+def test_combine_keeps_the_sources_shared_layout(root: Path, tmp_path: Path) -> None:
+    za = combine_datasets([root], tmp_path / "za", layout="zstd")
+    zb = combine_datasets([root], tmp_path / "zb", layout="zstd")
+    both = combine_datasets([za, zb], tmp_path / "both", layout=None)
+    assert both.layout == "zstd" and both.num_steps == 2 * za.num_steps
+    front = keys.rgb("front")
+    assert (both.rows(slice(0, za.num_steps)).get(front) == za.rows(slice(None)).get(front)).all()
+    assert combine_datasets([root, zb], tmp_path / "mixed", layout=None).layout == "raw"

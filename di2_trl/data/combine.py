@@ -65,16 +65,20 @@ def _prepare(out: Path) -> None:
     (out / VERIFIED).unlink(missing_ok=True)
 
 
-def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *, layout: str = "raw",
+def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *, layout: str | None = "raw",
                      chunk: int = DEFAULT_CHUNK) -> Dataset:
     """Concatenate datasets with the same cameras, image sizes and keys into ``out`` (new directory),
-    stored in ``layout``; one source converts a dataset from one layout to the other (``di2 convert``)."""
-    cfg = CombineConfig(sources=[str(getattr(s, "root", s)) for s in sources], layout=layout, chunk=chunk)
-    out = Path(out)
-    _prepare(out)
+    stored in ``layout`` (None: the sources' layout when they share one, else raw); one source converts a
+    dataset from one layout to the other (``di2 convert``)."""
     dss = [s if isinstance(s, Dataset) else open_dataset(s) for s in sources]
     if not dss:
         raise ValueError("combine_datasets: no source datasets")
+    if layout is None:
+        layouts = {d.layout for d in dss}
+        layout = layouts.pop() if len(layouts) == 1 else "raw"
+    cfg = CombineConfig(sources=[str(d.root) for d in dss], layout=layout, chunk=chunk)
+    out = Path(out)
+    _prepare(out)
     ref = dss[0]
     for ds in dss[1:]:
         for cam in set(ref.cameras) | set(ds.cameras):
@@ -101,7 +105,7 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *
             info |= {"task_index": remap[ep["task_index"]], "source": str(ds.root), "source_episode": ep["index"]}
             episodes.append((ds, ep, info))
     out.mkdir(parents=True, exist_ok=True)
-    save_yaml(cfg.replace(sources=[str(d.root) for d in dss]), out / CONFIG)
+    save_yaml(cfg, out / CONFIG)
     extra = {
         "suite": "+".join(str(d.manifest.get("suite")) for d in dss),
         "seed": [d.manifest.get("seed") for d in dss],
