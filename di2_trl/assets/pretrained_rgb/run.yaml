@@ -2,6 +2,7 @@ stage: pretrain
 variant: rgb
 datasets:
 - /work/runs/base50
+- /work/runs/s11/base50_dart03
 window:
   window: 12
   stride: 6
@@ -66,7 +67,7 @@ model:
     input: proj_rgb
     detach_input: true
   codebook:
-    num_codes: 128
+    num_codes: 512
     distance: cosine
     decay: 0.99
     anchor: probrandom
@@ -89,15 +90,16 @@ model:
   dropout_p_rgb: 0.3
   dropout_p_depth: 0.3
   warmup_train_rgb_perceiver: true
+  finetune_lm: false
   di2_train_depth: real
   components: {}
 model_overrides: []
 train:
-  steps: 6000
+  steps: 12000
   batch_size: 16
-  ckpt_every: 1000
-  keep_checkpoints: 2
-  val_every: 1000
+  ckpt_every: 2000
+  keep_checkpoints: 10
+  val_every: 2000
   val_batches: 4
   log_every: 10
   logger: csv
@@ -110,6 +112,7 @@ train:
     name: adamw
     lr: 0.0003
     weight_decay: 0.1
+    decay: all
     betas:
     - 0.9
     - 0.999
@@ -120,10 +123,15 @@ loss:
   pose_loss: huber
   gripper_weight: 0.01
   kd_weight: 1.0
+  kd_camera_reduction: sum
   crd_weight: 1.0
   crd_temperature: 0.07
+  crd_objective: nce
+  crd_negatives: 4096
+  crd_momentum: 0.5
+  crd_dim: 128
 init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: /work/runs/pre_mae
+out_dir: /work/runs/s11/pre_dart
