@@ -19,6 +19,7 @@ from di2_trl.data.windows import WindowReplayBuffer, make_window_buffer, split_e
 from di2_trl.modules.config import ModelConfig
 from di2_trl.train.config import resolve_device
 from di2_trl.train.distributed import DistInfo, barrier
+from di2_trl.train.loop import bars_enabled
 
 if TYPE_CHECKING:
     from di2_trl.recipes.common import RunConfig
@@ -84,7 +85,8 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
     # pre-training reads RGB only; every later stage shares one RGB-D cache per dataset
     encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
     if dist.is_main:
-        build_feature_cache(ds, encoder, batch_size=batch_size, device=resolve_device(device))
+        build_feature_cache(ds, encoder, batch_size=batch_size, device=resolve_device(device),
+                            progress=bars_enabled())
     barrier(dist)
     return load_feature_cache(ds, encoder)
 

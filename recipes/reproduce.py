@@ -408,9 +408,16 @@ def run(cfg: ReproduceConfig, *, progress: bool = True, log: Callable[[str], Non
     """Run (or continue) the whole study; returns the path of ``RESULTS.md``. With ``probe_budget``
     K > 1, DI² and RGB-RF are trained and evaluated again with K times the budget (:func:`budget_probe`;
     with several seeds, at the first) and the report shows both."""
-    from di2_trl.recipes.common import resolve_checkpoint
+    from di2_trl.train.loop import progress_bars
 
     out = check_study_dir(cfg)
+    with progress_bars(progress):
+        return _run(cfg, out, progress, log, probe_budget)
+
+
+def _run(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str], None], probe_budget: int) -> Path:
+    from di2_trl.recipes.common import resolve_checkpoint
+
     clock = _Clock(out / "timing.json")
     init = resolve_checkpoint(cfg.init_from)
     size = study_size(cfg)

@@ -176,6 +176,13 @@ def task_data_dir(cfg: study.ReproduceConfig, task: str) -> Path:
 def run_phase(cfg: study.ReproduceConfig, phase: Phase, *, progress: bool = False) -> None:
     """Do ``phase`` (each kind resumes what an interrupted attempt left: collection, training and evaluation
     continue, the analyses and the combined dataset are written once)."""
+    from di2_trl.train.loop import progress_bars
+
+    with progress_bars(progress):
+        _run_phase(cfg, phase, progress)
+
+
+def _run_phase(cfg: study.ReproduceConfig, phase: Phase, progress: bool) -> None:
     from di2_trl.recipes import pipeline
     from di2_trl.recipes.common import resolve_checkpoint
 

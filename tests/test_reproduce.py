@@ -45,6 +45,7 @@ def test_reproduce_tiny_end_to_end_and_resume(tmp_path, capsys):
             "noise_tasks=1", "noise_trials=1", "noise_severities=[0.0,1.0]",
             "--probe-budget", "2", "--publish", str(tmp_path / "pub" / "RESULTS.md")]
     assert main(argv) == 0
+    assert "warmup-di2" not in capsys.readouterr().err  # --no-progress hides the training loops' bars too
     text = (out / "RESULTS.md").read_text()
     for needle in ("Table II", "Table I ", "Table III", "The paper's claims", "DI²", "RGB-D-RF", "CMKD",
                    "CRD", "MM Prompt", "Data Aug", "Ours*", "63.15", "36.95", "not in the paper", "Action error",

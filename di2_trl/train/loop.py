@@ -12,6 +12,7 @@ step, so no step is logged twice.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 import shutil
 import time
@@ -148,12 +149,32 @@ def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> 
         logger.log_scalar(k, v, step=step)
 
 
+_BARS = contextvars.ContextVar("di2_training_bars", default=True)
+
+
+@contextlib.contextmanager
+def progress_bars(enabled: bool) -> Iterator[None]:
+    """Show or hide the training loops' progress bars (and the feature cache's) inside the block. A caller
+    that runs many stages (``di2 reproduce --no-progress``) turns them off here rather than through the run
+    config, whose every field is part of what makes two runs the same training."""
+    token = _BARS.set(enabled)
+    try:
+        yield
+    finally:
+        _BARS.reset(token)
+
+
+def bars_enabled() -> bool:
+    """Whether :func:`progress_bars` leaves the bars on (the default)."""
+    return _BARS.get()
+
+
 class StepMeter:
     """The progress bar and the fraction of the loop's time spent waiting for data (``data_wait_frac``)."""
 
     def __init__(self, name: str, steps: int, start: int, dist: DistInfo) -> None:
-        self.bar = tqdm(total=steps, initial=start, desc=name, disable=not dist.is_main, dynamic_ncols=True,
-                        leave=False)
+        self.bar = tqdm(total=steps, initial=start, desc=name, disable=not (dist.is_main and bars_enabled()),
+                        dynamic_ncols=True, leave=False)
         self.wait = self.busy = 0.0
         self._t = time.perf_counter()
 
