@@ -58,7 +58,7 @@ def run_once(ck: Path, task: str | Sequence[str], trials: int, max_steps: int, w
     total = stamps[-1] - t0
     out = {"episodes": len(stamps), "steps": steps, "total_s": total, "total_epm": 60 * len(stamps) / total,
            "total_sps": steps / total, "startup_s": stamps[0] - t0}
-    first = workers * (envs_per_worker if backend == "parallel_env" else 1)  # envs stepping at once
+    first = workers * (envs_per_worker if backend != "ray" else 1)  # envs stepping at once
     if len(stamps) > first:
         span = stamps[-1] - stamps[first - 1]  # from the first round of episodes to the end
         n_after = len(stamps) - first
@@ -92,7 +92,7 @@ def main() -> None:
             for w in args.workers:
                 if w == 1 and backend != args.backend[0]:
                     continue  # one worker is in-process whatever the backend
-                for k in args.envs_per_worker if backend == "parallel_env" else [1]:
+                for k in args.envs_per_worker if backend != "ray" else [1]:
                     r = run_once(ck, args.task, args.trials, args.max_steps, w, backend, k)
                     steady = (f"steady {r['steady_epm']:6.2f} episodes/min, {r['steady_sps']:6.1f} steps/s"
                               if "steady_epm" in r else "steady n/a")

@@ -40,6 +40,12 @@ def queue_env(share: Sequence[tuple[str, int]], ids: Sequence[int], factory: Tas
     return TransformedEnv(env, transform()) if transform is not None else env
 
 
+def vector_queue_env(fns: Sequence[Callable[[], EnvBase]], transform: Callable[[], Transform] | None) -> EnvBase:
+    """The queue envs of one worker as one batched env, with ``transform()`` over the batch."""
+    env: EnvBase = VectorEnv(fns)
+    return TransformedEnv(env, transform()) if transform is not None else env
+
+
 def run_episodes(
     items: Sequence[tuple[str, int]],
     slot_factory: SlotFactory,
@@ -63,8 +69,9 @@ def run_episodes(
     policy's primer); ``strings=False`` for task envs without string observations. ``backend``:
     ``"parallel_env"`` steps the envs in ``workers`` processes (one in-process env for a single
     worker) and runs ``policy`` batched here, on ``[workers, envs]``; ``"process"`` is TorchRL's process
-    backend — one collector process per item share (``envs_per_worker`` is ignored), each with its own
-    env and its own policy from ``policy_factory``; ``"ray"``: the same over ``workers`` Ray actors
+    backend — ``workers`` collector processes, each with its own policy from ``policy_factory`` over its
+    own env, or with ``envs_per_worker`` > 1 over its ``VectorEnv`` of that many (the policy batched in the
+    worker, which then never waits for the others); ``"ray"``: one env per worker over ``workers`` Ray actors
     (:mod:`di2_trl.distributed_ray`: the Ray connection this process holds, else a local instance; a
     worker that dies has its unfinished episodes rerun; ``policy_factory`` defaults to copies of
     ``policy``). ``num_threads``: torch threads of this process when it drives worker processes
@@ -76,13 +83,19 @@ def run_episodes(
     if not items:
         return
     indexed = list(enumerate((str(t), int(s)) for t, s in items))
-    per_env_policy = backend != "parallel_env"  # each worker runs its own policy on its own env
-    k, shares = split_slots(indexed, workers, 1 if per_env_policy else envs_per_worker)
+    per_env_policy = backend != "parallel_env"  # each worker runs its own policy on its own env(s)
+    # the process backend's workers may batch envs too; the transform then goes over each worker's batch
+    vector_workers = backend == "process" and envs_per_worker > 1
+    k, shares = split_slots(indexed, workers, 1 if backend == "ray" else envs_per_worker)
+    n_workers = len(shares) // k
     threads = 1 if len(shares) > 1 else None  # several envs share the machine's cores
+    # one worker's envs step here, under the one transform put over them below
+    in_process = backend != "ray" and n_workers == 1
+    each = transform if per_env_policy and not vector_workers and not in_process else None
 
     def env_fn(s: int, share: Sequence[tuple[int, tuple[str, int]]]) -> Callable[[], EnvBase]:
         return functools.partial(queue_env, [it for _, it in share], [i for i, _ in share], slot_factory(s),
-                                 strings=strings, threads=threads, transform=transform if per_env_policy else None)
+                                 strings=strings, threads=threads, transform=each)
 
     fns = [env_fn(s, share) for s, share in enumerate(shares)]
     common: dict[str, Any] = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat",
@@ -95,14 +108,17 @@ def run_episodes(
         factory = policy_factory or functools.partial(_same, policy)
         trajs: Iterator[TensorDictBase] = ray_trajectories(shares, env_fn, factory, frames_per_batch=steps_per_batch,
                                                            exploration_type=exploration_type)
-    elif backend == "process" and len(fns) > 1:
+    elif backend == "process" and not in_process:
         if policy_factory is None:
             raise ValueError("backend 'process' needs a policy_factory (the policy is built in each worker)")
+        if vector_workers:
+            fns = [functools.partial(vector_queue_env, fns[j * k:(j + 1) * k], transform) for j in range(n_workers)]
         # use_buffers=False: with buffers, a worker sends its first batch in shared memory and later ones
         # by writing into it, which updates tensors but not the non-tensor leaves: the parent kept the
         # first episode's task name and instruction, so the episodes after a task switch were mislabelled
         collector = Collector(fns, policy_factory=policy_factory, backend="process", num_collectors=len(fns),
-                              frames_per_batch=steps_per_batch, use_buffers=False, **common)
+                              frames_per_batch=steps_per_batch * (k if vector_workers else 1), use_buffers=False,
+                              **common)
         trajs = iter(collector)
     else:
         if k > 1:

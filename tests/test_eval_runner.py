@@ -172,6 +172,18 @@ def test_process_backend_gives_the_same_episodes(serial_run, ckpts, tmp_path):
     assert res2.episodes == res.episodes[:2]
 
 
+def test_process_backend_batches_envs_in_each_worker(ckpts, tmp_path):
+    """2 process-backend workers x 2 envs (each worker's policy on a batch of 2, its envs switching tasks)
+    give the episodes of the serial run."""
+    tasks = [TASK, "goal/open_drawer", "object/red_can_in_basket"]
+    serial = evaluate(ckpts["di2"], tasks, tmp_path / "s", EvalConfig(trials=2, max_steps=3, progress=False))
+    with _deadline(600):
+        res = evaluate(ckpts["di2"], tasks, tmp_path / "pv", EvalConfig(trials=2, max_steps=3, workers=2,
+                                                                      envs_per_worker=2, backend="process",
+                                                                      progress=False))
+    assert res.episodes == serial.episodes
+
+
 def test_eval_config_validation():
     with pytest.raises(ValueError, match="trials"):
         EvalConfig(trials=51)

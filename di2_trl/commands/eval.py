@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-workers", type=int, default=None, metavar="N",
                    help="ray: actors, each with its env and policy (default: one per CPU of the cluster)")
     p.add_argument("--envs-per-worker", type=int, default=1, metavar="K",
-                   help="parallel_env: envs each worker steps in turn; the policy batch is workers x K")
+                   help="envs each worker steps in turn; the policy batch is workers x K (parallel_env) or K in "
+                        "each worker (process)")
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth-sensor noise severity (rgbd only)")
     p.add_argument("--video", type=int, default=0, metavar="K", help="write K episodes as MP4")
     p.add_argument("--max-steps", type=int, default=None, help="override the tasks' step limit")

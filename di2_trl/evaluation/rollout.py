@@ -132,12 +132,14 @@ def collect_episodes(
     """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
     exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is. The episodes run
     through the shared rollout driver, :func:`envs.episodes.run_episodes` (the one demonstration
-    collection uses too). With the ``parallel_env`` backend each worker steps up to ``envs_per_worker``
-    envs (a ``VectorEnv``), so the policy runs on batches of ``workers * envs_per_worker``."""
+    collection uses too). Each worker steps up to ``envs_per_worker`` envs (a ``VectorEnv``; the ray
+    backend one), so the policy runs on batches of ``workers * envs_per_worker`` here (``parallel_env``) or
+    of ``envs_per_worker`` in each worker (``process``)."""
     primer_spec = chains_primer.primers.clone()
-    # a fresh primer per env (a transform has one parent); over the env the policy runs on here, expanded
-    # to its batch (the process and ray backends' workers put one on each of their envs)
-    expand = backend == "parallel_env" or min(workers, len(items)) <= 1
+    # a fresh primer per env (a transform has one parent); over the env the policy runs on, expanded to its
+    # batch (the process and ray backends' workers put one on each of their unbatched envs)
+    expand = (backend == "parallel_env" or min(workers, len(items)) <= 1
+              or (backend == "process" and envs_per_worker > 1))
     transform = functools.partial(_history_transform, primer_spec, expand)
     slots = functools.partial(_slot_factory, env_cfg, modality, depth_noise, noise_seed)
     episodes = run_episodes(items, slots, policy, workers=workers, envs_per_worker=envs_per_worker,

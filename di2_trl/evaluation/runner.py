@@ -63,7 +63,7 @@ class EvalConfig(Config):
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
     # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.distributed_ray)
     backend: Literal["process", "parallel_env", "ray"] = "parallel_env"
-    # parallel_env only: envs per worker (a VectorEnv), so the policy runs on larger batches
+    # parallel_env and process: envs per worker (a VectorEnv), so the policy runs on larger batches
     envs_per_worker: int = 1
     # ray only: the cluster ("host:port" of its head, "ray://host:port", "auto"); None: a local instance
     ray_address: str | None = None
