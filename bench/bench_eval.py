@@ -3,6 +3,7 @@ workers, on one task's fixed initial states, a randomly initialised policy at th
 
     python bench/bench_eval.py [--variant di2] [--trials 8] [--max-steps 50] [--workers 1 2]
                                [--backend parallel_env process] [--size 128] [--envs-per-worker 1 4]
+                               [--checkpoint pretrained]
 
 Episodes run to ``--max-steps`` (a random policy never succeeds), so episodes/min scales with
 1/max-steps; steps/s is the length-independent figure. "total" includes starting the env (and, for
@@ -78,16 +79,25 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128, help="env image size (the model's ViT size is 128)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the policy process")
     ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1],
-                    help="parallel_env: envs per worker (a VectorEnv); one run per value")
+                    help="envs per worker (a VectorEnv); one run per value")
+    ap.add_argument("--checkpoint", default=None,
+                    help="evaluate this checkpoint (e.g. 'pretrained', the shipped policy at its own image size) "
+                         "instead of a random one at the default CPU size")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
-          f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, policy threads {args.threads}, variant "
-          f"{args.variant}, env {args.size}², {args.trials} episodes x {args.max_steps} steps of {args.task}")
+          f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, policy threads {args.threads}, "
+          f"{args.checkpoint or f'random {args.variant} at env {args.size}²'}, {args.trials} episodes x "
+          f"{args.max_steps} steps of {args.task}")
     with tempfile.TemporaryDirectory() as tmp:
-        ck = random_checkpoint(tmp, args.variant, args.size)
+        if args.checkpoint:
+            from di2_trl.recipes.common import resolve_checkpoint
+
+            ck = resolve_checkpoint(args.checkpoint)
+        else:
+            ck = random_checkpoint(tmp, args.variant, args.size)
         for backend in args.backend:
             for w in args.workers:
                 if w == 1 and backend != args.backend[0]:
