@@ -62,6 +62,9 @@ class ReproduceConfig(Config):
     init_from: str = "shipped"
     workers: int = 2
     envs_per_worker: int = 4  # evaluation: environments stepped together in each worker (a batched policy call)
+    # evaluation backend (di2_trl.evaluation.runner.EvalConfig.backend): parallel_env batches the policy over
+    # every worker's envs in this process; process gives each worker its own policy over its envs
+    eval_backend: Literal["parallel_env", "process"] = "parallel_env"
     batch_size: int = 16
     warmup_steps: int = 600
     align_steps: int = 600
@@ -275,7 +278,7 @@ def eval_config(cfg: ReproduceConfig, progress: bool) -> Any:
     from di2_trl.evaluation.runner import EvalConfig
 
     return EvalConfig(trials=cfg.trials, workers=cfg.workers, envs_per_worker=cfg.envs_per_worker, seed=cfg.seed,
-                      max_steps=cfg.max_steps, progress=progress)
+                      backend=cfg.eval_backend, max_steps=cfg.max_steps, progress=progress)
 
 
 def evaluate_one(cfg: ReproduceConfig, name: str, modality: str, ck: Path, label: str, progress: bool) -> Any:

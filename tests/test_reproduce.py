@@ -10,7 +10,7 @@ import pytest
 from di2_trl.config import ConfigError
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.recipes.common import run_stage
-from di2_trl.recipes.reproduce import ReproduceConfig, eval_plan, load_config
+from di2_trl.recipes.reproduce import ReproduceConfig, eval_config, eval_plan, load_config
 from tests.test_recipes import tiny_run
 
 TASKS = ["object/red_can_in_basket", "goal/open_drawer"]
@@ -31,6 +31,11 @@ def test_presets_and_config_errors():
         ReproduceConfig(tasks=["goal/nope"])
     with pytest.raises(ConfigError, match="unknown_key"):
         load_config("small", ["unknown_key=1"])
+    # the evaluation backend reaches every evaluation's config; the ray backend is the phases' (--backend ray)
+    assert eval_config(small, False).backend == "parallel_env"
+    assert eval_config(load_config("small", ["eval_backend=process"]), False).backend == "process"
+    with pytest.raises((ConfigError, ValueError), match="eval_backend"):
+        load_config("small", ["eval_backend=ray"])
 
 
 def test_reproduce_tiny_end_to_end_and_resume(tmp_path, capsys):

@@ -120,7 +120,8 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
         f"{', '.join(map(str, seeds))} (DI² warm-up {cfg.warmup_steps} + align {cfg.align_steps} + codebook "
         f"{cfg.codebook_steps} + fine-tune {cfg.finetune_steps} steps, each baseline "
         f"{cfg.warmup_steps + cfg.finetune_steps}); {cfg.trials} fixed evaluation initial states per task, the same "
-        f"at every seed; evaluation {cfg.workers} workers × {cfg.envs_per_worker} environments. Methods: "
+        f"at every seed; evaluation {cfg.workers} workers × {cfg.envs_per_worker} environments "
+        f"(`{cfg.eval_backend}` backend). Methods: "
         f"{', '.join(cfg.methods) or 'all'}.",
         "",
         "## The paper's claims, pooled over seeds and initial states",

@@ -256,7 +256,8 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         f"warm-up {cfg.warmup_steps} + align {cfg.align_steps} + codebook {cfg.codebook_steps} + fine-tune "
         f"{cfg.finetune_steps} steps, each baseline {cfg.warmup_steps + cfg.finetune_steps} action-loss steps "
         f"(batch {cfg.batch_size} windows); {cfg.trials} fixed evaluation initial states per task, deterministic "
-        f"policies, evaluated by {cfg.workers} workers × {cfg.envs_per_worker} environments. Cells: success % "
+        f"policies, evaluated by {cfg.workers} workers × {cfg.envs_per_worker} environments (`{cfg.eval_backend}` "
+        "backend). Cells: success % "
         "[Wilson 95 %]; per suite, then over all trials. Paper: LIBERO, 50 "
         "trials per task — a different benchmark, policy and budget, shown for direction only.",
         "",
