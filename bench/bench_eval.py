@@ -3,7 +3,7 @@ workers, on one task's fixed initial states, a randomly initialised policy at th
 
     python bench/bench_eval.py [--variant di2] [--trials 8] [--max-steps 50] [--workers 1 2]
                                [--backend parallel_env process] [--size 128] [--envs-per-worker 1 4]
-                               [--checkpoint pretrained]
+                               [--checkpoint shipped]
 
 Episodes run to ``--max-steps`` (a random policy never succeeds), so episodes/min scales with
 1/max-steps; steps/s is the length-independent figure. "total" includes starting the env (and, for
@@ -81,7 +81,7 @@ def main() -> None:
     ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1],
                     help="envs per worker (a VectorEnv); one run per value")
     ap.add_argument("--checkpoint", default=None,
-                    help="evaluate this checkpoint (e.g. 'pretrained', the shipped policy at its own image size) "
+                    help="evaluate this checkpoint (e.g. 'shipped', the packaged policy at its own image size) "
                          "instead of a random one at the default CPU size")
     args = ap.parse_args()
 
