@@ -1,5 +1,5 @@
 scale: small
-out_dir: /work/runs/seeds3/seed1
+out_dir: /work/runs/seeds3_v2/seed1
 tasks:
 - object/red_can_in_basket
 - spatial/bowl_behind_plate
@@ -33,14 +33,4 @@ noise_severities:
 - 1.0
 - 3.0
 seeds: 1
-methods:
-- rgb
-- di2
-- rgbd
-- di2_no_dac
-- di2_mlp_no_dac
-- cmkd
-- crd
-- data_aug
-- mm_prompt
-- di2_mlp
+methods: []
