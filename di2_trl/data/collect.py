@@ -262,6 +262,9 @@ def _collect(
 
 # the scripted experts finish in 35-45 % of a task's step limit (docs/EXPERTS.md): plan disk for half
 EXPECTED_LENGTH_FRACTION = 0.5
+# zstd stores the base suite's frames at 6.1 % (64 px) and 4.7 % (128 px) of their raw bytes
+# (docs/RELIABILITY.md): plan for a quarter, so a scene that compresses worse still fits
+COMPRESSED_FRACTION = 0.25
 
 
 def _check_plan(out: Path, cfg: CollectConfig, specs: Sequence[Any], env_cfg: Any, num_envs: int) -> None:
@@ -276,7 +279,8 @@ def _check_plan(out: Path, cfg: CollectConfig, specs: Sequence[Any], env_cfg: An
             for ti in range(len(specs))]
     left = sum(max(0, cfg.demos - k) * s.max_steps for k, s in zip(kept, specs, strict=True))
     size = f"{env_cfg.height}x{env_cfg.width}"
-    check_disk(out, int(stored * EXPECTED_LENGTH_FRACTION * (left + total)),
+    dataset = total * (COMPRESSED_FRACTION if cfg.layout != "raw" else 1.0)  # the chunks stay raw
+    check_disk(out, int(stored * EXPECTED_LENGTH_FRACTION * (left + dataset)),
                f"collecting {len(specs)} task(s) x {cfg.demos} demos at {size} (new chunks, then the dataset)")
     longest = max(s.max_steps for s in specs)
     check_memory(num_envs * longest * in_memory,

@@ -79,3 +79,23 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path: Path) -> None:
     (out / ".manifest.json.xyz.tmp").write_text("{")
     collect(cfg, out, workers=1, progress=False)
     assert not list(out.rglob(".*.tmp"))
+
+
+def test_disk_plan_counts_a_compressed_dataset_at_its_fraction(monkeypatch, tmp_path: Path) -> None:
+    """The plan is the raw chunks plus the dataset: raw, or at COMPRESSED_FRACTION for compressed frames."""
+    from types import SimpleNamespace
+
+    import di2_trl.data.collect as c
+
+    needs: dict[str, int] = {}
+    monkeypatch.setattr(c, "check_memory", lambda *a, **k: None)
+    env_cfg = SimpleNamespace(height=16, width=12, cameras=["front", "wrist"])
+    specs = [SimpleNamespace(max_steps=100), SimpleNamespace(max_steps=40)]
+    for layout in ("raw", "zstd", "zlib"):
+        monkeypatch.setattr(c, "check_disk", lambda path, need, what, layout=layout: needs.__setitem__(layout, need))
+        c._check_plan(tmp_path / layout, CFG.replace(layout=layout), specs, env_cfg, 1)
+    steps = CFG.demos * (100 + 40)  # nothing collected yet: every chunk is still to be written
+    stored = 16 * 12 * 2 * (3 + 2) + 256
+    assert needs["raw"] == int(stored * c.EXPECTED_LENGTH_FRACTION * (steps + steps))
+    for layout in ("zstd", "zlib"):
+        assert needs[layout] == int(stored * c.EXPECTED_LENGTH_FRACTION * (steps + c.COMPRESSED_FRACTION * steps))
