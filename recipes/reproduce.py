@@ -119,7 +119,9 @@ class ReproduceConfig(Config):
 def preset(scale: str) -> dict[str, Any]:
     """The fields a scale sets; the command line can still override each of them."""
     if scale == "small":
-        return {"scale": "small"}
+        # on CPU each worker's own policy beats one batched policy (1.2-1.3x, the same episodes; BENCHMARKS.md);
+        # "paper" keeps parallel_env: one batched policy on one GPU
+        return {"scale": "small", "eval_backend": "process"}
     if scale == "paper":
         from di2_trl import envs
         tasks = [t for s in ("spatial", "object", "goal", "long") for t in envs.list_tasks(s)]

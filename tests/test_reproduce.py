@@ -32,8 +32,9 @@ def test_presets_and_config_errors():
     with pytest.raises(ConfigError, match="unknown_key"):
         load_config("small", ["unknown_key=1"])
     # the evaluation backend reaches every evaluation's config; the ray backend is the phases' (--backend ray)
-    assert eval_config(small, False).backend == "parallel_env"
-    assert eval_config(load_config("small", ["eval_backend=process"]), False).backend == "process"
+    assert eval_config(small, False).backend == "process"  # the CPU scale's faster backend
+    assert eval_config(load_config("paper", []), False).backend == "parallel_env"
+    assert eval_config(load_config("small", ["eval_backend=parallel_env"]), False).backend == "parallel_env"
     with pytest.raises((ConfigError, ValueError), match="eval_backend"):
         load_config("small", ["eval_backend=ray"])
 
