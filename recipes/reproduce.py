@@ -63,7 +63,8 @@ class ReproduceConfig(Config):
     workers: int = 2
     envs_per_worker: int = 4  # evaluation: environments stepped together in each worker (a batched policy call)
     # evaluation backend (di2_trl.evaluation.runner.EvalConfig.backend): parallel_env batches the policy over
-    # every worker's envs in this process; process gives each worker its own policy over its envs
+    # every worker's envs in this process; process gives each worker its own policy over its envs (the small
+    # preset's choice; see preset())
     eval_backend: Literal["parallel_env", "process"] = "parallel_env"
     batch_size: int = 16
     warmup_steps: int = 600
