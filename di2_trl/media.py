@@ -68,17 +68,16 @@ def write_mp4(frames_bgr: Iterable[np.ndarray], out: str | Path, fps: int = 20) 
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
-    """Save a matplotlib figure atomically and close it."""
+    """Save a matplotlib figure atomically (rendered in memory, then written and renamed) and close it."""
+    import io
+
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=dpi)
-        tmp.replace(path)
+        fig.savefig(buf, dpi=dpi, format=path.suffix.lstrip(".") or "png")
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_bytes(path, buf.getvalue())
     return path

@@ -254,7 +254,7 @@ class TabletopEnv(EnvBase):
         try:
             for _ in range(10):
                 mujoco.mj_step(self.model, self.data)
-        except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
+        except mujoco.FatalError:  # MuJoCo raises on some divergences; end the episode instead
             self._diverged = True
         self._diverged = self._diverged or self._state_is_bad(np.zeros(len(DIVERGENCE_WARNINGS), np.int64))
         self._steps = 0
@@ -299,7 +299,7 @@ class TabletopEnv(EnvBase):
             self.controller.apply(self.data, a)
             try:
                 mujoco.mj_step(self.model, self.data, nstep=self.config.substeps)
-            except Exception:  # noqa: BLE001 - MuJoCo raises on some divergences; end the episode instead
+            except mujoco.FatalError:  # MuJoCo raises on some divergences; end the episode instead
                 self._diverged = True
             self._diverged = self._diverged or self._state_is_bad(before)
         self._steps += 1

@@ -109,7 +109,8 @@ class EpisodeQueueEnv(EnvBase):
         return self._tag(td)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        assert self._env is not None
+        if self._env is None:
+            raise RuntimeError(f"{type(self).__name__}: step() after close()")
         return self._tag(self._env._step(tensordict))
 
     def _tag(self, td: TensorDictBase) -> TensorDictBase:

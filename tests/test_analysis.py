@@ -69,11 +69,16 @@ def test_feature_fidelity_numbers_and_codebook(setup, tmp_path):
         e = r["per_camera"][cam]
         assert e["dcm_vs_real"]["mse"] > 0 and -1 <= e["dcm_vs_real"]["cosine"] <= 1
         assert {"baseline_mean_real_vs_real", "baseline_shuffled_frame_vs_real"} <= set(e)
+        parts = e["dcm_error_parts"]
+        assert parts["real_var"] == pytest.approx(e["baseline_mean_real_vs_real"]["mse"], rel=1e-5)
+        assert e["dcm_vs_real"]["mse"] == pytest.approx(
+            parts["bias_sq"] + parts["pred_var"] + parts["real_var"] - 2 * parts["cov"], rel=1e-4)
         assert 0 <= e["code_agreement"] <= 1
     cb = r["codebook"]
     assert sum(cb["real_depth"]["counts"]) == 5 * len(keys.CAMERAS) * cfg.perceiver.latents
     assert 1 <= cb["real_depth"]["perplexity"] <= cfg.codebook.num_codes
     assert (tmp_path / "f" / "features.png").stat().st_size > 1000
+    assert "| front | " in (tmp_path / "f" / "features.md").read_text().split("The DCM's error in parts")[1]
     r2 = feature_fidelity(cks["di2_no_dac"], ds, tmp_path / "g", episodes=[1], progress=False)
     assert "codebook" not in r2 and "code_agreement" not in r2["per_camera"]["front"]
 
@@ -91,6 +96,28 @@ def test_trivial_baselines_by_hand():
     assert sorted(perm.tolist()) == [0, 1, 2] and all(perm[i] != i for i in range(3))  # another frame, always
     want = float(((real[perm] - real) ** 2).mean())
     assert b["baseline_shuffled_frame_vs_real"]["mse"] == pytest.approx(want)
+
+
+def test_error_parts_by_hand():
+    from di2_trl.evaluation.analysis_features import error_parts
+
+    real = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])  # 3 frames, 1 token, 2 dims
+    pred = torch.tensor([[[3.0, 0.0]], [[1.0, 2.0]], [[2.0, 1.0]]])
+    d = error_parts(pred, real)
+    # means: real (2/3, 2/3), pred (2, 1) -> bias² ((4/3)² + (1/3)²) / 2 = 17/18
+    assert d["bias_sq"] == pytest.approx(17 / 18)
+    # centred real: (1/3, -2/3), (-2/3, 1/3), (1/3, 1/3); centred pred: (1, -1), (-1, 1), (0, 0)
+    assert d["real_var"] == pytest.approx((1 + 4 + 4 + 1 + 1 + 1) / 9 / 6)
+    assert d["pred_var"] == pytest.approx(4 / 6)
+    assert d["cov"] == pytest.approx((1 / 3 + 2 / 3 + 2 / 3 + 1 / 3) / 6)
+    mse = float(((pred - real) ** 2).mean())
+    assert mse == pytest.approx(d["bias_sq"] + d["pred_var"] + d["real_var"] - 2 * d["cov"])
+    assert d["corr"] == pytest.approx(d["cov"] / (d["pred_var"] * d["real_var"]) ** 0.5)
+    assert d["skill"] == pytest.approx(1 - mse / d["real_var"])
+    assert d["rescaled_mse"] == pytest.approx(d["real_var"] - d["cov"] ** 2 / d["pred_var"])
+    # a prediction that is the real tokens, shifted and spread twice as wide: skill below 0, yet corr 1
+    far = error_parts(2 * (real - real.mean(0)) + real.mean(0) + 0.5, real)
+    assert far["corr"] == pytest.approx(1.0) and far["skill"] < 0 and far["rescaled_mse"] == pytest.approx(0, abs=1e-7)
 
 
 def test_analyses_refuse_bad_input_before_writing(setup, tmp_path):

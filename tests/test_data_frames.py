@@ -121,3 +121,21 @@ def test_damage_is_a_clear_error(pair, tmp_path: Path, capsys) -> None:
     off.write_text(json.dumps(offsets[:-1]))
     with pytest.raises(DatasetError, match=r"depth.wrist.offsets.json"):
         open_dataset(root2, verify="size")
+
+
+def test_a_frame_dtype_that_is_not_a_torch_dtype_is_refused(pair, tmp_path: Path) -> None:
+    _, z = pair
+    root = _copy(z, tmp_path)
+    m = json.loads((root / "manifest.json").read_text())
+    m["arrays"]["frames:rgb.front"]["dtype"] = "os"  # a torch attribute, but a module, not a dtype
+    (root / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"'rgb.front' names dtype 'os', not a torch dtype"):
+        open_dataset(root, verify="size")
+
+
+def test_a_writer_without_frames_is_an_error(tmp_path: Path) -> None:
+    from di2_trl.data.frames import FrameWriter
+
+    w = FrameWriter(tmp_path, keys.rgb("front"))
+    with pytest.raises(ValueError, match=r"rgb.front.zstd: no frames were appended"):
+        w.close()

@@ -127,3 +127,18 @@ def test_image_fed_recipes_sample_uint8_and_only_the_depth_they_read(ds: Dataset
         b = make_data(cfg, ds, None, DistInfo()).train.sample()
         assert b.get(keys.rgb("front")).dtype == torch.uint8
         assert (keys.depth("front") in b.keys(True)) == depth
+
+
+def test_sampler_dumps_and_loads_its_order(ds: Dataset, tmp_path) -> None:
+    """``ReplayBuffer.dumps``/``loads`` keep the sampler's generator and cursor (as JSON)."""
+    cfg = WindowConfig(batch_size=3, sample_seed=5)
+    a = make_window_buffer(ds, cfg=cfg)
+    a.sample()
+    a.sampler.dumps(tmp_path / "s")
+    want = a.sample().get(keys.STEP)
+    b = make_window_buffer(ds, cfg=cfg)
+    b.sampler.loads(tmp_path / "s")
+    assert torch.equal(b.sample().get(keys.STEP), want)
+    other, _ = make_window_buffers(ds, WindowConfig(batch_size=3, val_fraction=0.5))  # fewer windows
+    with pytest.raises(ValueError, match=r"window_sampler.json: saved for \d+ windows, this sampler has"):
+        other.sampler.loads(tmp_path / "s")

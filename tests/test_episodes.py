@@ -63,6 +63,13 @@ def test_queue_env_ids_must_match_the_queue():
         EpisodeQueueEnv([("goal/open_drawer", 1)], functools.partial(_task_env), ids=[0, 1])
 
 
+def test_queue_env_step_after_close_is_an_error():
+    env = EpisodeQueueEnv([("goal/open_drawer", 1)], functools.partial(_task_env))
+    env.close()
+    with pytest.raises(RuntimeError, match="EpisodeQueueEnv: step\\(\\) after close\\(\\)"):
+        env._step(TensorDict({keys.ACTION: torch.zeros(7)}, []))
+
+
 def test_expert_noise_is_drawn_per_episode_from_its_seed():
     noisy = EpisodeNoiseExpert(0.1)
     base = torch.zeros(2, 7)

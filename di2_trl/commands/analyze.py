@@ -96,7 +96,10 @@ def run(args: argparse.Namespace) -> int:
                              trust_code=args.trust_code)
         for cam, e in r["per_camera"].items():
             d = e["dcm_vs_real"]
-            print(f"{cam}: DCM vs real depth tokens: MSE {d['mse']:.4g}, cosine {d['cosine']:.4f}")
+            parts = e["dcm_error_parts"]
+            print(f"{cam}: DCM vs real depth tokens: MSE {d['mse']:.4g}, cosine {d['cosine']:.4f}, "
+                  f"skill {parts['skill']:.3f} (above 0: closer than the mean real token), "
+                  f"correlation {parts['corr']:.3f}")
         if "codebook" in r:
             print(f"codebook perplexity: real {r['codebook']['real_depth']['perplexity']:.1f}, "
                   f"predicted {r['codebook']['predicted_depth']['perplexity']:.1f}")

@@ -105,6 +105,8 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
     n = ds.num_steps
     in_keys = list(encoder.in_keys)
     out_keys = stored_keys(encoder)
+    if n == 0:
+        raise mf.DatasetError(f"{ds.root}: the dataset has no frames to cache")
     starts = list(range(0, n, batch_size))
 
     def read(i: int) -> TensorDictBase:
@@ -131,7 +133,6 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
                 check_disk(tmp, need, f"the feature cache of {n} frames")
                 out = memmap_like_allocated(row.expand(n), tmp / "features")
             out[start:end] = res
-        assert out is not None
         del out
         feats = TensorDict.load_memmap(tmp / "features", allow_pickle=False)
         arrays = mf.array_entries(tmp, "features", feats)

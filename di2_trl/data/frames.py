@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 from di2_trl.data.manifest import DatasetError, key_name
-from di2_trl.io import sha256_file
+from di2_trl.io import atomic_write_text, sha256_file
 
 FRAMES_DIR = "frames"
 DEFAULT_CHUNK = 8  # frames per blob: a 12-frame window touches 2-3 blobs
@@ -97,13 +97,15 @@ class FrameWriter:
 
     def close(self) -> dict[str, Any]:
         """Write the last partial chunk and the offsets; returns the manifest entry."""
+        if self._frame is None:
+            self._fh.close()
+            raise ValueError(f"{self.dir / self.blob_file}: no frames were appended")
         if self._pending:
             self._flush(sum(f.shape[0] for f in self._pending))
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self._fh.close()
-        (self.dir / self.off_file).write_text(json.dumps(self.offsets))
-        assert self._frame is not None, "no frames appended"
+        atomic_write_text(self.dir / self.off_file, json.dumps(self.offsets))
         dtype, shape = self._frame
         return {"file": f"{FRAMES_DIR}/{self.blob_file}", "offsets": f"{FRAMES_DIR}/{self.off_file}",
                 "dtype": str(dtype).removeprefix("torch."), "shape": [self._count, *shape], "chunk": self.chunk,
@@ -138,6 +140,8 @@ class FrameStore:
             size = (root / e["file"]).stat().st_size if (root / e["file"]).is_file() else -1
             if size != e["bytes"]:
                 raise DatasetError(f"{root / e['file']}: {size} bytes, the manifest says {e['bytes']} (truncated?)")
+            if not isinstance(getattr(torch, str(e.get("dtype")), None), torch.dtype):
+                raise DatasetError(f"{root}: frame entry {name!r} names dtype {e.get('dtype')!r}, not a torch dtype")
             self._entries[key], self._offsets[key] = e, offsets  # type: ignore[index]
             self._decoders[key] = _codec(e.get("codec", "zlib"))[1:]  # type: ignore[index]
         # pread: no shared file offset, so prefetch threads can read at once (both codecs release the GIL)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
@@ -19,7 +20,9 @@ from di2_trl.config import Config
 from di2_trl.data.frames import FrameStore
 from di2_trl.data.storage import Dataset
 from di2_trl.data.transforms import DecodeFrames, RandomShift
+from di2_trl.io import atomic_write_json, read_json
 
+_SAMPLER_FILE = "window_sampler.json"
 
 @dataclasses.dataclass
 class WindowConfig(Config):
@@ -132,11 +135,24 @@ class WindowSampler(Sampler):
         self._gen.set_state(state_dict["rng"])
         self._cursor = int(state_dict["cursor"])
 
-    def dumps(self, path: Any) -> None:  # the window table is rebuilt from the dataset
-        ...
+    # ReplayBuffer.dumps/loads: the window table is rebuilt from the dataset, so the state is the order's
+    # generator and cursor, stored as JSON (loading it runs no code)
+    def dumps(self, path: Any) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path / _SAMPLER_FILE, {"windows": self.num_windows, "cursor": self._cursor,
+                                                 "rng": self._gen.get_state().tolist()})
 
     def loads(self, path: Any) -> None:
-        ...
+        file = Path(path) / _SAMPLER_FILE
+        state = read_json(file, "sampler state")
+        if not isinstance(state, dict) or state.get("windows") != self.num_windows:
+            got = state.get("windows") if isinstance(state, dict) else state
+            raise ValueError(f"{file}: saved for {got!r} windows, this sampler has {self.num_windows}")
+        try:
+            self.load_state_dict({"rng": torch.tensor(state["rng"], dtype=torch.uint8), "cursor": state["cursor"]})
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{file}: not a window sampler's state ({type(err).__name__}: {err})") from err
 
     def __repr__(self) -> str:
         return f"WindowSampler(windows={self.num_windows}, T={self.window}, shuffle={self.shuffle})"

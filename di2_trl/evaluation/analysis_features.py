@@ -1,7 +1,8 @@
 """Depth-feature fidelity on held-out demonstrations: how close the depth tokens predicted from RGB
 are to the tokens of real depth (MSE and cosine, per camera; before and after the codebook) beside
-two predictors that ignore the frame (the mean real token, another frame's real tokens), and how
-the codebook is used (histogram of chosen codes, perplexity, unused codes)."""
+two predictors that ignore the frame (the mean real token, another frame's real tokens), the parts of
+the completion's error (bias, spread, correlation with the real tokens), and how the codebook is used
+(histogram of chosen codes, perplexity, unused codes)."""
 
 from __future__ import annotations
 
@@ -58,6 +59,24 @@ def trivial_baselines(real: torch.Tensor, seed: int = 0) -> dict[str, dict[str, 
     return {"baseline_mean_real_vs_real": _pair(mean, real), "baseline_shuffled_frame_vs_real": _pair(real[perm], real)}
 
 
+def error_parts(pred: torch.Tensor, real: torch.Tensor) -> dict[str, float]:
+    """Split the MSE of predicted tokens ``[F, k, D]`` against the real ones into the parts that say why
+    it is what it is: ``mse = bias_sq + pred_var + real_var - 2 cov``, with each slot's mean over the
+    frames removed from each side (``real_var`` is the mean-real-token predictor's MSE).
+    ``corr`` is the pooled correlation of the two frame-dependent parts, ``skill`` is ``1 - mse /
+    real_var`` (above 0: better than the mean token) and ``rescaled_mse`` what the best single scale of
+    the prediction's frame-dependent part, about the real mean, would reach (``real_var (1 - corr²)``):
+    a prediction that correlates with the real tokens but spreads too widely scores well there."""
+    p, r = pred.float(), real.float()
+    dp, dr = p - p.mean(0, keepdim=True), r - r.mean(0, keepdim=True)
+    bias_sq = float(((p.mean(0) - r.mean(0)) ** 2).mean())
+    pv, rv, cov = float((dp**2).mean()), float((dr**2).mean()), float((dp * dr).mean())
+    corr = cov / math.sqrt(pv * rv) if pv > 0 and rv > 0 else 0.0
+    return {"bias_sq": bias_sq, "pred_var": pv, "real_var": rv, "cov": cov, "corr": corr,
+            "skill": 1.0 - float(F.mse_loss(p, r)) / rv if rv > 0 else 0.0,
+            "rescaled_mse": rv * (1.0 - corr**2)}
+
+
 def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str | Path, *,
                      episodes: Sequence[int] | None = None, max_episodes: int = 10, progress: bool = True,
                      trust_code: bool = False) -> dict[str, Any]:
@@ -89,7 +108,9 @@ def feature_fidelity(checkpoint: str | Path, dataset: str | Path, out_dir: str |
     per_cam: dict[str, Any] = {}
     for c in cams:
         real = cat["real"][keys.depth_tokens(c)]
-        entry = {"dcm_vs_real": _pair(cat["pred"][keys.depth_pred_tokens(c)], real), **trivial_baselines(real)}
+        pred = cat["pred"][keys.depth_pred_tokens(c)]
+        entry = {"dcm_vs_real": _pair(pred, real), **trivial_baselines(real),
+                 "dcm_error_parts": error_parts(pred, real)}
         if has_cb:
             entry["quantised_pred_vs_quantised_real"] = _pair(cat["pred"][keys.depth_q_tokens(c)],
                                                               cat["real"][keys.depth_q_tokens(c)])
@@ -121,10 +142,18 @@ def _markdown(r: dict[str, Any]) -> str:
              "", "| camera | comparison | MSE | cosine |", "|---|---|---|---|"]
     for cam, e in r["per_camera"].items():
         for name, v in e.items():
-            if isinstance(v, dict):
+            if isinstance(v, dict) and "mse" in v:
                 lines.append(f"| {cam} | {name.replace('_', ' ')} | {v['mse']:.4g} | {v['cosine']:.4f} |")
         if "code_agreement" in e:
             lines.append(f"| {cam} | same codeword for predicted and real depth | – | {e['code_agreement']:.3f} |")
+    lines += ["", "The DCM's error in parts (`mse = bias² + prediction variance + real variance − 2 cov`; skill = "
+              "1 − MSE / the mean token's MSE; rescaled: the best single scale of the prediction's spread):", "",
+              "| camera | bias² | prediction variance | real variance | correlation | skill | rescaled MSE |",
+              "|---|---|---|---|---|---|---|"]
+    for cam, e in r["per_camera"].items():
+        d = e["dcm_error_parts"]
+        lines.append(f"| {cam} | {d['bias_sq']:.3g} | {d['pred_var']:.3g} | {d['real_var']:.3g} | {d['corr']:.3f} | "
+                     f"{d['skill']:.3f} | {d['rescaled_mse']:.3g} |")
     if "codebook" in r:
         cb = r["codebook"]
         lines += ["", f"Codebook ({cb['num_codes']} codes):", "", "| depth | perplexity | codes used | unused |",
@@ -148,7 +177,7 @@ def _plot(r: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, 2 if has_cb else 1, figsize=(11 if has_cb else 5, 3.8), squeeze=False)
     ax = axes[0, 0]
     cams = list(r["per_camera"])
-    comps = [k for k, v in r["per_camera"][cams[0]].items() if isinstance(v, dict)]
+    comps = [k for k, v in r["per_camera"][cams[0]].items() if isinstance(v, dict) and "cosine" in v]
     width = 0.8 / len(comps)
     for i, comp in enumerate(comps):
         vals = [r["per_camera"][c][comp]["cosine"] for c in cams]

@@ -57,7 +57,8 @@ class _TextBase(TensorDictModuleBase):
         self.in_keys = [keys.INSTRUCTION]
         self.out_keys = [keys.TEXT_TOKENS, keys.TEXT_MASK]
 
-    def encode(self, strings: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, strings: list[str]) -> tuple[torch.Tensor, torch.Tensor]:  # pragma: no cover - interface
+        """Token features ``[B, L, width]`` and their mask ``[B, L]`` for ``strings``; each text slot defines it."""
         raise NotImplementedError
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:

@@ -17,15 +17,10 @@ def _registry() -> dict[str, dict[str, TaskSpec]]:
 
     modules = {"goal": goal}
     for name in ("spatial", "object", "long", "base"):
-        try:
-            modules[name] = importlib.import_module(f"di2_trl.envs.tasks.{name}")
-        except ModuleNotFoundError:
-            continue
+        modules[name] = importlib.import_module(f"di2_trl.envs.tasks.{name}")
     reg: dict[str, dict[str, TaskSpec]] = {}
     index = 0
     for suite in SUITES:
-        if suite not in modules:
-            continue
         reg[suite] = {}
         for t in modules[suite].tasks():
             if t.name in reg[suite]:
