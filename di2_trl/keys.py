@@ -23,6 +23,7 @@ INIT_SEED = "init_seed"  # int64 []: seed of the episode's initial state
 EPISODE = "episode"  # int64 []: episode index inside a dataset
 STEP = "step_count"  # int64 [1]: step inside the episode
 EXPERT_ACTION = "expert_action"  # float32 [7]: the scripted expert's action (privileged)
+EXPERT_CONTACT = "expert_contact"  # bool [1]: that action was made in a contact phase (privileged)
 ACTION = "action"  # float32 [7]: 6-D delta pose in [-1, 1] + gripper (-1 open, +1 close)
 REWARD = "reward"  # float32 [1]: 1 on the step that reaches success
 DONE = "done"

@@ -174,6 +174,7 @@ class TabletopEnv(EnvBase):
         }
         if self.expert_enabled:
             obs[keys.EXPERT_ACTION] = Bounded(-1.0, 1.0, (keys.ACTION_DIM,), dtype=torch.float32)
+            obs[keys.EXPERT_CONTACT] = Categorical(2, (1,), dtype=torch.bool)
         self.observation_spec = Composite(obs)
         self.action_spec = Bounded(-1.0, 1.0, (keys.ACTION_DIM,), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
@@ -379,6 +380,7 @@ class TabletopEnv(EnvBase):
             act = self._expert.act(self.state) if not self._diverged else np.zeros(7, np.float32)
             self._expert_act = act
             out.set(keys.EXPERT_ACTION, torch.as_tensor(np.clip(act, -1, 1), dtype=torch.float32))
+            out.set(keys.EXPERT_CONTACT, torch.tensor([self._expert.in_contact and not self._diverged]))
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:

@@ -93,6 +93,9 @@ def _grasp_yaw(s: SceneState, obj: str, yaw: float, alts: tuple[float, ...]) -> 
 
 class Skill:
     done = False
+    phase = ""
+    # the phases whose actions touch the object: closing on it, pushing or pulling it, letting go
+    CONTACT: frozenset[str] = frozenset()
 
     def act(self, s: SceneState) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
@@ -100,6 +103,8 @@ class Skill:
 
 class PlaceSkill(Skill):
     """Pick ``obj`` and release it on/in ``target`` (plate, cube, bowl, basket, open drawer)."""
+
+    CONTACT = frozenset({"close", "release"})
 
     def __init__(self, st: Place) -> None:
         self.st = st
@@ -224,6 +229,8 @@ class PlaceSkill(Skill):
 class PushSkill(Skill):
     """Push ``obj`` with the closed fingers until it lies on ``zone``."""
 
+    CONTACT = frozenset({"push"})
+
     def __init__(self, st: Push) -> None:
         self.st = st
         self.phase = "above"
@@ -295,6 +302,8 @@ class PushSkill(Skill):
 class DrawerSkill(Skill):
     """Open (hook behind the handle and pull) or close (push the handle) a drawer."""
 
+    CONTACT = frozenset({"move"})
+
     def __init__(self, st: Drawer) -> None:
         self.st = st
         self.phase = "above"
@@ -352,7 +361,8 @@ def make_skill(st: Stage) -> Skill:
 
 
 class TaskExpert:
-    """Runs a task's stages in order; after the last one it holds still with the gripper open."""
+    """Runs a task's stages in order; after the last one it holds still with the gripper open.
+    ``in_contact``: the last action was made in one of its skill's contact phases (``Skill.CONTACT``)."""
 
     def __init__(self, task: TaskSpec) -> None:
         self.task = task
@@ -361,15 +371,20 @@ class TaskExpert:
     def reset(self) -> None:
         self.skills = [make_skill(st) for st in self.task.stages]
         self.k = 0
+        self.in_contact = False
 
     def act(self, s: SceneState) -> np.ndarray:
         while self.k < len(self.skills) and self.skills[self.k].done:
             self.k += 1
         if self.k >= len(self.skills):
+            self.in_contact = False
             a = np.zeros(7, np.float32)
             a[6] = OPEN
             return a
-        return self.skills[self.k].act(s)
+        skill = self.skills[self.k]
+        # the phase the action is made in: act() may move on to the next phase after computing it
+        self.in_contact = skill.phase in skill.CONTACT
+        return skill.act(s)
 
 
 class _NoisyCopy(torch.nn.Module):

@@ -63,6 +63,18 @@ def test_queue_env_ids_must_match_the_queue():
         EpisodeQueueEnv([("goal/open_drawer", 1)], functools.partial(_task_env), ids=[0, 1])
 
 
+def test_free_only_noise_spares_the_contact_steps():
+    base = torch.zeros(4, 7)
+    base[:, 6] = 1.0
+    contact = torch.tensor([[False], [True], [False], [True]])
+    td = TensorDict({keys.EXPERT_ACTION: base, keys.INIT_SEED: torch.tensor([3, 3, 4, 4]),
+                     keys.IS_INIT: torch.ones(4, 1, dtype=torch.bool), keys.EXPERT_CONTACT: contact}, [4])
+    everywhere = EpisodeNoiseExpert(0.1)(td.clone()).get(keys.ACTION)
+    free = EpisodeNoiseExpert(0.1, free_only=True)(td.clone()).get(keys.ACTION)
+    assert torch.equal(free[1], base[1]) and torch.equal(free[3], base[3])  # in contact: the expert's action
+    assert torch.equal(free[[0, 2]], everywhere[[0, 2]]) and not torch.equal(free[0], base[0])
+
+
 def test_queue_env_step_after_close_is_an_error():
     env = EpisodeQueueEnv([("goal/open_drawer", 1)], functools.partial(_task_env))
     env.close()

@@ -75,3 +75,35 @@ def test_fast_expert_path_equals_step_path():
             break
     assert (ok_fast, steps_fast) == (bool(td[keys.SUCCESS].item()), steps)
     assert (a.data.qpos == b.data.qpos).all()
+
+
+# (task, share of the motion on contact steps, motion before the first one in m: the fingers coming down
+# behind the can graze it)
+@pytest.mark.parametrize(("name", "share", "early"), [("goal/push_can_to_mark", 0.75, 0.015),
+                                                       ("goal/open_drawer", 0.95, 0.002)])
+def test_contact_flag_marks_the_steps_that_move_the_object(name, share, early):
+    """``expert_contact`` is set on the steps that push the can or pull the drawer: most of the object's
+    motion happens on them, little of it before the first."""
+    import numpy as np
+
+    t = envs.get_task(name)
+    env = envs.make_env(name, envs.EnvConfig(render=False), init_seeds=[t.eval_seeds[0]], expert=True)
+    td = env.reset()
+    s = env.state
+
+    def where():
+        return np.array([*(s.pos(n)[:2] for n in s.objects),
+                         *([s.drawer(n), 0.0] for n, o in s.objects.items() if o.kind == "cabinet")])
+
+    flags, moved, before = [], [], where()
+    while not td[keys.DONE].item():
+        flags.append(bool(td[keys.EXPERT_CONTACT].item()))
+        td["action"] = td["expert_action"]
+        td = env.step(td)["next"]
+        now = where()
+        moved.append(float(np.linalg.norm(now - before, axis=1).max()))
+        before = now
+    flags, moved = np.array(flags), np.array(moved)
+    assert td[keys.SUCCESS].item() and not flags[0] and flags.sum() >= 5
+    assert moved[flags].sum() >= share * moved.sum()
+    assert moved[: int(np.argmax(flags))].sum() < early

@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-failed", action="store_true",
                    help="keep unsuccessful episodes too (never one whose physics diverged)")
     p.add_argument("--expert-noise", type=float, default=0.0, help="std of noise on the expert's pose actions")
+    p.add_argument("--expert-noise-phases", choices=("all", "free"), default="all",
+                   help="free: no noise while the expert is in contact (closing on, pushing, pulling or "
+                        "releasing an object)")
     p.add_argument("--layout", choices=("raw", "zstd", "zlib"), default="raw",
                    help="image storage: raw memory maps, or lossless compressed chunks (zstd: 10-20x smaller; "
                         "see docs/CONTRACTS.md)")
@@ -39,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.data.storage import describe, open_dataset
 
     cfg = CollectConfig(suite=args.suite, tasks=list(args.task), demos=args.demos, seed=args.seed, size=args.size,
-                        keep_failed=args.keep_failed, expert_noise=args.expert_noise, layout=args.layout)
+                        keep_failed=args.keep_failed, expert_noise=args.expert_noise,
+                        expert_noise_phases=args.expert_noise_phases, layout=args.layout)
     if args.backend == "ray" and (args.workers is not None or args.envs_per_worker is not None):
         raise ValueError("with --backend ray the workers are Ray actors: use --ray-workers, not --workers / "
                          "--envs-per-worker")

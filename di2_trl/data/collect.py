@@ -58,6 +58,8 @@ class CollectConfig(Config):
     size: int = 128  # image height = width
     keep_failed: bool = False
     expert_noise: float = 0.0  # std of Gaussian noise on the expert's 6 pose dims (per-episode RNG)
+    # "free": none on the actions the expert makes in contact (closing, pushing, pulling, releasing)
+    expert_noise_phases: Literal["all", "free"] = "all"
     max_attempts_factor: int = 10  # give up on a task after demos * factor + 10 attempts
     env: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra EnvConfig fields
     # image storage of the dataset (zstd / zlib: lossless, 10-20x smaller; di2_trl.data.frames)
@@ -71,6 +73,8 @@ class CollectConfig(Config):
             raise ValueError(f"size must be >= 8, got {self.size}")
         if self.expert_noise < 0:
             raise ValueError(f"expert_noise must be >= 0, got {self.expert_noise}")
+        if self.expert_noise_phases not in ("all", "free"):
+            raise ValueError(f"expert_noise_phases must be 'all' or 'free', got {self.expert_noise_phases!r}")
 
 
 def episode_seed(seed: int, task: str, attempt: int, forbidden: Sequence[int] = ()) -> int:
@@ -324,7 +328,8 @@ def _run_attempts(
 
     seeds = [episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan]
     items = [(tasks[ti], seed) for (ti, _), seed in zip(plan, seeds, strict=True)]
-    episodes = run_episodes(items, functools.partial(_expert_slot, make, env_cfg), EpisodeNoiseExpert(cfg.expert_noise),
+    episodes = run_episodes(items, functools.partial(_expert_slot, make, env_cfg),
+                            EpisodeNoiseExpert(cfg.expert_noise, free_only=cfg.expert_noise_phases == "free"),
                             workers=workers, envs_per_worker=envs_per_worker, strings=False, transform=InitTracker,
                             num_threads=1, backend=backend)
     with contextlib.closing(episodes):
@@ -339,14 +344,20 @@ class EpisodeNoiseExpert(TensorDictModuleBase):
     """The scripted expert's ``"action"`` (a copy of ``"expert_action"``) plus, with ``noise_std`` > 0,
     Gaussian noise on its 6 pose dims, clipped to [-1, 1], drawn from one generator per episode seeded by
     the episode's initial state (``_noise_gen``; reseeded for each env where ``"is_init"`` is set): the
-    noise of an attempt depends on its seed only, never on the workers or the envs beside it."""
+    noise of an attempt depends on its seed only, never on the workers or the envs beside it.
+    ``free_only``: no noise on the steps whose ``"expert_contact"`` is set (the expert closing on, pushing,
+    pulling or releasing an object); the noise is drawn all the same, so the free steps get the noise
+    they would get without it."""
 
-    def __init__(self, noise_std: float = 0.0) -> None:
+    def __init__(self, noise_std: float = 0.0, *, free_only: bool = False) -> None:
         super().__init__()
         if noise_std < 0 or not math.isfinite(noise_std):
             raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
         self.noise_std = float(noise_std)
+        self.free_only = bool(free_only)
         self.in_keys = [keys.EXPERT_ACTION, keys.INIT_SEED, keys.IS_INIT]
+        if self.free_only:
+            self.in_keys.append(keys.EXPERT_CONTACT)
         self.out_keys = [keys.ACTION]
         self._gens: dict[int, torch.Generator] = {}  # per env of the batch
 
@@ -356,10 +367,13 @@ class EpisodeNoiseExpert(TensorDictModuleBase):
             flat = act.view(-1, act.shape[-1])
             seeds = td.get(keys.INIT_SEED).reshape(-1)
             starts = td.get(keys.IS_INIT).reshape(-1)
+            contact = td.get(keys.EXPERT_CONTACT).reshape(-1) if self.free_only else None
             for i in range(flat.shape[0]):
                 if bool(starts[i]) or i not in self._gens:
                     self._gens[i] = _noise_gen(int(seeds[i]))
                 noise = torch.randn(keys.POSE_DIM, generator=self._gens[i]) * self.noise_std
+                if contact is not None and bool(contact[i]):
+                    continue
                 flat[i, : keys.POSE_DIM] = (flat[i, : keys.POSE_DIM] + noise).clamp(-1, 1)
         td.set(keys.ACTION, act)
         return td
