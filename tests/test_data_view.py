@@ -30,6 +30,14 @@ def test_view_writes_mp4_and_png(root: Path, tmp_path: Path) -> None:
     assert main(["view", str(root), "--episode", "99", "--frame", "0", "--out", str(png)]) != 0
 
 
+def test_view_refuses_an_output_name_of_the_other_format(root: Path, tmp_path: Path, capsys) -> None:
+    assert main(["view", str(root), "--frame", "3", "--out", str(tmp_path / "f.mp4")]) == 2
+    assert "f.mp4: a frame (--frame) is written as .png" in capsys.readouterr().err
+    assert main(["view", str(root), "--out", str(tmp_path / "ep.png")]) == 2
+    assert "ep.png: a video is written as .mp4" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def test_info_prints_summary(root: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["info", str(root), "--verify", "full"]) == 0
     out = capsys.readouterr().out

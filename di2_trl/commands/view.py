@@ -16,9 +16,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from di2_trl.data.storage import open_dataset
     from di2_trl.data.viewer import write_episode_video, write_frame_png
 
+    want = ".png" if args.frame is not None else ".mp4"
+    if Path(args.out).suffix.lower() != want:
+        raise ValueError(f"--out {args.out}: {'a frame (--frame)' if want == '.png' else 'a video'} is written "
+                         f"as {want}, name the file so")
     ds = open_dataset(args.dir, verify="size")
     if args.frame is not None:
         path = write_frame_png(ds, args.episode, args.frame, args.out)
