@@ -24,6 +24,7 @@ from di2_trl.io import atomic_write_json, read_json
 
 _SAMPLER_FILE = "window_sampler.json"
 
+
 @dataclasses.dataclass
 class WindowConfig(Config):
     BOUNDS: ClassVar[dict[str, str]] = {
