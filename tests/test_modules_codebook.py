@@ -20,7 +20,7 @@ def test_init_uniform_range():
     assert cb.embed.abs().max() <= 1 / 512 and cb.embed.shape == (512, 16)
     # U(-1/K, 1/K) fills its range (std 1/(K sqrt 3)): a zero or narrower start fails here
     assert cb.embed.min() < -0.99 / 512 and cb.embed.max() > 0.99 / 512
-    assert float(cb.embed.std()) == pytest.approx(1 / (512 * 3**0.5), rel=0.05)
+    assert float(cb.embed.detach().std()) == pytest.approx(1 / (512 * 3**0.5), rel=0.05)
 
 
 def test_hand_computed_update_closest():
