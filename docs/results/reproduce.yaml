@@ -1,5 +1,5 @@
 scale: small
-out_dir: /work/runs/seeds3_v2
+out_dir: /work/runs/seeds3_v3
 tasks:
 - object/red_can_in_basket
 - spatial/bowl_behind_plate
@@ -12,6 +12,7 @@ size: 0
 init_from: shipped
 workers: 2
 envs_per_worker: 4
+eval_backend: process
 batch_size: 16
 warmup_steps: 600
 align_steps: 600
