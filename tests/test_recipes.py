@@ -189,6 +189,11 @@ def test_cli_train_reports_errors_and_runs(data, pretrained, tmp_path, capsys):
 
     assert main(["train", "align", "train.steps=x"]) == 2
     assert "'train.steps' must be an integer" in capsys.readouterr().err
+    for stage in ("pretrain", "encoder", "pipeline"):  # --help after the stage: its config's keys, nothing run
+        assert main(["train", stage, "--help", f"out_dir={tmp_path / 'h'}"]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: di2 train {stage} ") and f"\nout_dir: {tmp_path / 'h'}\n" in out, out[:300]
+    assert not (tmp_path / "h").exists()
     cfg = tiny_run(data, tmp_path / "o", stage="baseline", variant="rgb", init_from=str(pretrained))
     save_yaml(cfg, tmp_path / "c.yaml")
     assert main(["train", "rgb", "--config", str(tmp_path / "c.yaml"), f"out_dir={tmp_path / 'o'}",

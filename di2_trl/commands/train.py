@@ -34,8 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _split(args: argparse.Namespace) -> None:
-    """Move --resume / --overwrite / --print-config / --trust-code / --config FILE given among the overrides
-    to their attributes."""
+    """Move --resume / --overwrite / --print-config / --trust-code / --config FILE / --help given among the
+    overrides to their attributes."""
     rest, items = [], list(args.overrides)
     while items:
         item = items.pop(0)
@@ -47,6 +47,8 @@ def _split(args: argparse.Namespace) -> None:
             args.print_config = True
         elif item == "--trust-code":
             args.trust_code = True
+        elif item in ("-h", "--help"):  # after STAGE argparse passes it on: show that stage's config keys
+            args.stage_help = True
         elif item == "--config":
             if not items:
                 raise ValueError("--config needs a file")
@@ -66,6 +68,13 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.config import load_yaml
 
     _split(args)
+    if getattr(args, "stage_help", False):
+        print(f"usage: di2 train {args.stage} [--config FILE] [--resume] [--overwrite] [--print-config] "
+              "[--trust-code] [key=value ...]\n\n"
+              "The options are those of `di2 train --help`. Every key of the config below (from --config, "
+              "or recipes/configs/<stage>.yaml, with the overrides given) can be overridden as key=value, "
+              "a nested one by its dotted path (train.steps=100, 'window.random_shift={front: 4}').\n")
+        args.print_config = True
     if args.stage == "pipeline":
         from di2_trl.recipes import pipeline
         from di2_trl.recipes.common import CONFIG_DIR
