@@ -17,31 +17,21 @@ from pathlib import Path
 import torch
 
 from di2_trl.config import load_yaml
-from di2_trl.objectives import make_loss
-from di2_trl.recipes.common import (
-    CONFIG_DIR,
-    RunConfig,
-    StageLoss,
-    action_loss_kw,
-    run_stage,
-    set_trainable,
-    stage_data,
-    stage_model,
-)
+from di2_trl.recipes.common import CONFIG_DIR, RunConfig
+from di2_trl.recipes.train_stage import run_stage, stage_parts
+from di2_trl.stages import STAGES as TABLE
 from di2_trl.train.distributed import DistInfo
 from di2_trl.train.loop import total_loss
 
-STAGES = [("pretrain", "rgb"), ("warmup", "di2"), ("align", "di2"), ("codebook", "di2"), ("finetune", "di2"),
-          ("baseline", "rgb"), ("baseline", "cmkd")]
+# every stage of the table, with the variant it is timed on (the baselines: plain and with a distillation term)
+STAGES = [(name, {"rgb": "rgb", "di2": "di2"}.get(stage.family, "rgb")) for name, stage in TABLE.items()]
+STAGES.append(("baseline", "cmkd"))
 
 
 def time_stage(cfg: RunConfig, steps: int) -> dict[str, float]:
-    chains = stage_model(cfg).chains  # the recipe's first steps: model, data, trainable set, loss
-    data = stage_data(cfg, chains, DistInfo())
-    params = set_trainable(chains, cfg.stage)
-    kw = {} if cfg.stage in ("align", "codebook") else action_loss_kw(cfg)
-    loss_module = StageLoss(make_loss(cfg.variant, cfg.stage, chains, **kw), chains, cfg.stage)
-    opt = torch.optim.AdamW(params + loss_module.own_parameters(), lr=1e-4)
+    run = stage_parts(cfg, DistInfo())  # the loop's own setup: model, data, trainable set, loss
+    data, loss_module, params = run.data, run.loss, run.params
+    opt = torch.optim.AdamW(params, lr=1e-4)
     loss_module.train()
     wait = busy = 0.0
     parts = {"forward": 0.0, "backward": 0.0, "optimizer": 0.0}

@@ -19,7 +19,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 
 from di2_trl.data.collect import CollectConfig, collect  # noqa: E402
-from di2_trl.recipes.common import RunConfig, run_stage  # noqa: E402
+from di2_trl.recipes.common import RunConfig  # noqa: E402
+from di2_trl.recipes.train_stage import run_stage  # noqa: E402
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
@@ -34,8 +34,10 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from di2_trl import keys
+from di2_trl.config import Config
 from di2_trl.modules.contracts import batch_scalar
 from di2_trl.modules.fusion import ModalityDropout  # noqa: F401 - re-exported: the Data Aug / MM Prompt dropout
+from di2_trl.stages import get_stage
 from di2_trl.train.loop import total_loss  # noqa: F401 - one definition, re-exported
 
 NETWORK = "network"  # the attribute (and state_dict prefix) of the network a loss owns
@@ -521,15 +523,52 @@ class CRDLoss(ActionLoss):
         super().load_own_state_dict(state, source)
 
 
-def make_loss(variant: str, stage: str, chains: Any, **kw: Any) -> LossModule:
-    """The loss a recipe uses for ``variant`` at ``stage``; it owns and runs ``chains.train``."""
-    cams, net = list(chains.cfg.cameras), chains.train
-    if stage == "align":
+@dataclass
+class LossConfig(Config):
+    """The ``loss`` section of a run config: the action loss's settings and the distillation baselines'."""
+
+    BOUNDS: ClassVar[dict[str, str]] = {"crd_temperature": "(0, inf)", "crd_negatives": "[1, inf)",
+                                        "crd_momentum": "[0, 1)", "crd_dim": "[1, inf)"}
+    pose_loss: Literal["huber", "mse"] = "huber"  # release: Huber; paper: MSE
+    gripper_weight: float = 0.01
+    kd_weight: float = 1.0  # CMKD: weight of Σ_cams MSE(rgb tokens, depth tokens)
+    kd_camera_reduction: Literal["sum", "mean"] = "sum"  # release: the cameras' MSEs summed
+    crd_weight: float = 1.0  # CRD: weight of the contrastive term
+    crd_temperature: float = 0.07  # τ (CRD's nce_t)
+    # CRD (Tian et al.) with its memory bank of the training frames: its NCE objective or the softmax one
+    crd_objective: Literal["nce", "infonce"] = "nce"
+    crd_negatives: int = 4096  # K negatives per window, drawn from other episodes (CRD's nce_k: 16384)
+    crd_momentum: float = 0.5  # the bank's momentum (CRD's nce_m)
+    crd_dim: int = 128  # the embedding heads' output (CRD's feat_dim)
+
+    def kwargs(self, variant: str) -> dict[str, Any]:
+        """The constructor arguments of ``variant``'s action objective (:data:`VARIANT_LOSSES`)."""
+        kw: dict[str, Any] = {"pose_loss": self.pose_loss, "gripper_weight": self.gripper_weight}
+        if variant == "cmkd":
+            kw |= {"weight": self.kd_weight, "camera_reduction": self.kd_camera_reduction}
+        elif variant == "crd":
+            kw |= {"dim": self.crd_dim, "temperature": self.crd_temperature, "negatives": self.crd_negatives,
+                   "momentum": self.crd_momentum, "objective": self.crd_objective, "weight": self.crd_weight}
+        return kw
+
+
+# the variants whose action objective carries a distillation term from their frozen depth teacher
+VARIANT_LOSSES: dict[str, type[ActionLoss]] = {"cmkd": CMKDLoss, "crd": CRDLoss}
+
+
+def make_loss(variant: str, stage: str, chains: Any, cfg: LossConfig | None = None, *,
+              episodes: Mapping[int, int] | None = None, **kw: Any) -> LossModule:
+    """The loss of ``variant`` at ``stage`` (the stage table's ``loss``: :data:`di2_trl.stages.STAGES`); it owns
+    and runs ``chains.train``. ``cfg``: the run's loss settings (else each loss's defaults); ``kw`` override them;
+    ``episodes``: CRD's memory bank layout (episode → length of the training split)."""
+    cams, net, name = list(chains.cfg.cameras), chains.train, get_stage(stage).loss
+    if name == "align":
         return AlignLoss(cams, net)
-    if stage == "codebook":
+    if name == "codebook":
         return CodebookLoss(net)
-    if variant == "cmkd":
-        return CMKDLoss(cams, net, **kw)
+    kw = {**(cfg.kwargs(variant) if cfg is not None else {}), **kw}
     if variant == "crd":
-        return CRDLoss(chains.cfg.width, cams, net, **kw)
+        return CRDLoss(chains.cfg.width, cams, net, episodes=episodes, **kw)
+    if variant in VARIANT_LOSSES:
+        return VARIANT_LOSSES[variant](cams, net, **kw)
     return ActionLoss(net, **kw)

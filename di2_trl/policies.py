@@ -49,6 +49,7 @@ from di2_trl.modules.hf_vision import HFVisionBackbone
 from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
 from di2_trl.modules.text import make_text_encoder, text_module
 from di2_trl.modules.vit import make_vit, vit_module
+from di2_trl.stages import FLAG_PARTS, get_stage, stage_names
 
 DepthSource = Literal["real", "pred", "q_real", "q_pred"] | None
 
@@ -93,19 +94,19 @@ VARIANTS: dict[str, VariantSpec] = {
                            deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"}),
 }
 
-# the one list of the training stages and of the variants each trains (recipes, CLI and configs import these)
-STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
-DI2_STAGES: tuple[str, ...] = ("warmup", "align", "codebook", "finetune")  # the stages of a DI² variant
+# the variants each family of stages trains (di2_trl.stages.STAGES: a stage's ``family``)
 DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt")
 BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
-# the depth tokens a stage's training chain fuses when not the variant's own: warm-up trains the fusion on
-# RGB + *real, unquantised* depth tokens (METHOD.md stage 1), before the DCM and the codebook are trained
-STAGE_TRAIN_DEPTH: dict[str, DepthSource] = {"warmup": "real"}
+VARIANTS_OF: dict[str, tuple[str, ...]] = {"rgb": ("rgb",), "di2": DI2_VARIANTS, "baseline": BASELINE_VARIANTS}
+STAGES: tuple[str, ...] = stage_names()  # re-exported from the stage table
+DI2_STAGES: tuple[str, ...] = stage_names("di2")
 
 
 def stage_train_depth(stage: str, variant: str) -> DepthSource:
-    """The depth tokens the training chain of ``variant`` fuses at ``stage`` (None: the variant's default)."""
-    return STAGE_TRAIN_DEPTH.get(stage) if VARIANTS[variant].depth_branch and not VARIANTS[variant].teacher else None
+    """The depth tokens the training chain of ``variant`` fuses at ``stage`` (None: the variant's default): the
+    stage table's ``train_depth`` for a variant with its own depth branch."""
+    spec = VARIANTS[variant]
+    return get_stage(stage).train_depth if spec.depth_branch and not spec.teacher else None  # type: ignore[return-value]
 
 
 # --- component registry ------------------------------------------------------------------------
@@ -440,49 +441,22 @@ def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
 
 
 # --- per-stage trainable parameters ---------------------------------------------------------------
-_LM_SIDE = {"text", "visual", "fusion", "head"}
-
-
 def stage_modules(chains: PolicyChains, stage: str) -> set[str]:
-    """Names in ``chains.modules`` that ``stage`` trains (METHOD.md's stage table)."""
-    spec, cfg, have = chains.spec, chains.cfg, set(chains.modules)
-    if stage == "pretrain":
-        names = {"proj_rgb"} | _LM_SIDE | ({"vit"} if not cfg.vit.freeze else set())
-    elif stage == "warmup":
-        if not spec.depth_branch:
-            raise ValueError(f"stage 'warmup' trains the depth branch; variant '{chains.variant}' has none")
-        names = {"proj_depth"} | _LM_SIDE | ({"proj_rgb"} if cfg.warmup_train_rgb_perceiver else set())
-    elif stage == "align":
-        if not spec.completion:
-            raise ValueError(f"stage 'align' trains the DCM; variant '{chains.variant}' has none")
-        names = {"dcm"}
-    elif stage == "codebook":
-        if not spec.codebook:
-            raise ValueError(f"stage 'codebook' trains the codebook; variant '{chains.variant}' has none")
-        names = {"codebook"}
-    elif stage == "finetune":
-        names = set(_LM_SIDE)
-    elif stage == "baseline":
-        if spec.completion or spec.codebook:
-            raise ValueError(f"stage 'baseline' is for the baselines; '{chains.variant}' uses the DI² stages")
-        names = {"proj_rgb"} | _LM_SIDE
-        if spec.depth_branch and not spec.teacher:
-            names.add("proj_depth")
-    else:
-        raise ValueError(f"unknown stage '{stage}'; stages: {list(STAGES)}")
-    return names & have
-
-
-# stages after pre-training: the fusion's LM-side parts stay frozen (release: MPT frozen, its gated
-# cross-attention, input embeddings and head trained) unless cfg.finetune_lm
-_LM_FROZEN_STAGES = ("warmup", "finetune", "baseline")
+    """Names in ``chains.modules`` that ``stage`` trains (the stage table, :data:`di2_trl.stages.STAGES`)."""
+    st, spec = get_stage(stage), chains.spec
+    if st.requires is not None and not getattr(spec, st.requires):
+        raise ValueError(f"stage '{stage}' trains {FLAG_PARTS[st.requires]}; variant '{chains.variant}' has none")
+    if any(getattr(spec, flag) for flag in st.forbids):
+        raise ValueError(f"stage '{stage}' is for the baselines; '{chains.variant}' uses the DI² stages")
+    return st.modules(spec, chains.cfg) & set(chains.modules)
 
 
 def stage_frozen_parts(chains: PolicyChains, stage: str) -> list[str]:
     """Parameter-name prefixes (``"fusion.lm"``, ``"fusion.norm"``) frozen *inside* the modules ``stage`` trains:
-    the fusion's ``LM_PARTS`` (:class:`~di2_trl.modules.contracts.FusionSlot`) after pre-training, unless
-    ``cfg.finetune_lm``. Empty for a stage that does not train the fusion or a fusion without ``LM_PARTS``."""
-    if stage not in _LM_FROZEN_STAGES or chains.cfg.finetune_lm or "fusion" not in stage_modules(chains, stage):
+    the fusion's ``LM_PARTS`` (:class:`~di2_trl.modules.contracts.FusionSlot`) at a stage whose table entry says
+    ``lm_frozen`` (every stage after pre-training), unless ``cfg.finetune_lm``. Empty for a stage that does not
+    train the fusion or a fusion without ``LM_PARTS``."""
+    if not get_stage(stage).lm_frozen or chains.cfg.finetune_lm or "fusion" not in stage_modules(chains, stage):
         return []
     fusion = chains.modules["fusion"]
     return [f"fusion.{part}" for part in getattr(fusion, "LM_PARTS", ()) if hasattr(fusion, part)]
@@ -533,7 +507,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "STAGE_TRAIN_DEPTH", "REGISTRY",
+    "VARIANTS", "VARIANTS_OF", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "REGISTRY",
     "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "stage_parameters", "stage_frozen_parts",

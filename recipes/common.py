@@ -14,7 +14,7 @@ import dataclasses
 import shutil
 import warnings
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -25,12 +25,14 @@ from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.modules.config import ModelConfig
+from di2_trl.objectives import LossConfig  # noqa: F401 - re-exported: the run config's loss section
 from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
     BASELINE_VARIANTS,
     DI2_STAGES,
     DI2_VARIANTS,
     STAGES,
     VARIANTS,
+    VARIANTS_OF,
     PolicyChains,
     build_policy,
     decayed_parameters,
@@ -62,6 +64,7 @@ from di2_trl.recipes.weights import (  # noqa: F401
     read_state,
     resolve_checkpoint,
 )
+from di2_trl.stages import get_stage, stage_names
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import resolve_device
 from di2_trl.train.distributed import DistInfo, barrier, data_parallel, init_distributed  # noqa: F401 - re-exported
@@ -69,7 +72,7 @@ from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import RunState
 from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
 
-Stage = Literal["pretrain", "warmup", "align", "codebook", "finetune", "baseline"]
+Stage = Literal[stage_names()]  # type: ignore[valid-type] # the stage table's names (di2_trl.stages)
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 # legacy: step checkpoints written before the loss's own state (CRD's projections) moved into the
@@ -77,23 +80,6 @@ RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
 LOSS_STATE = "loss_state.safetensors"
 LOSS_STATE_JSON = "loss_state.json"  # its checksums, verified on resume
 LOSS_STATE_FORMAT = "di2-loss-state/1"
-
-
-@dataclasses.dataclass
-class LossConfig(Config):
-    BOUNDS: ClassVar[dict[str, str]] = {"crd_temperature": "(0, inf)", "crd_negatives": "[1, inf)",
-                                        "crd_momentum": "[0, 1)", "crd_dim": "[1, inf)"}
-    pose_loss: Literal["huber", "mse"] = "huber"  # release: Huber; paper: MSE
-    gripper_weight: float = 0.01
-    kd_weight: float = 1.0  # CMKD: weight of Σ_cams MSE(rgb tokens, depth tokens)
-    kd_camera_reduction: Literal["sum", "mean"] = "sum"  # release: the cameras' MSEs summed
-    crd_weight: float = 1.0  # CRD: weight of the contrastive term
-    crd_temperature: float = 0.07  # τ (CRD's nce_t)
-    # CRD (Tian et al.) with its memory bank of the training frames: its NCE objective or the softmax one
-    crd_objective: Literal["nce", "infonce"] = "nce"
-    crd_negatives: int = 4096  # K negatives per window, drawn from other episodes (CRD's nce_k: 16384)
-    crd_momentum: float = 0.5  # the bank's momentum (CRD's nce_m)
-    crd_dim: int = 128  # the embedding heads' output (CRD's feat_dim)
 
 
 @dataclasses.dataclass
@@ -121,13 +107,19 @@ class RunConfig(Config):
         super().__post_init__()
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' is not one of {sorted(VARIANTS)}")
-        if self.stage in DI2_STAGES and self.variant not in DI2_VARIANTS:
-            raise ValueError(f"stage '{self.stage}' is a DI² stage: variant must be one of {list(DI2_VARIANTS)}, "
-                             f"got '{self.variant}' (baselines use stage 'baseline')")
-        if self.stage == "baseline" and self.variant not in BASELINE_VARIANTS:
-            raise ValueError(f"stage 'baseline' trains one of {list(BASELINE_VARIANTS)}, got '{self.variant}'")
-        if self.stage == "pretrain" and self.variant != "rgb":
-            raise ValueError(f"stage 'pretrain' trains the RGB policy: variant must be 'rgb', got '{self.variant}'")
+        family = get_stage(self.stage).family
+        if self.variant not in VARIANTS_OF[family]:
+            raise ValueError(_FAMILY_ERRORS[family].format(stage=self.stage, variant=self.variant,
+                                                           allowed=list(VARIANTS_OF[family])))
+
+
+# a stage's variant outside its family (the stage table's ``family``)
+_FAMILY_ERRORS = {
+    "rgb": "stage '{stage}' trains the RGB policy: variant must be 'rgb', got '{variant}'",
+    "di2": "stage '{stage}' is a DI² stage: variant must be one of {allowed}, got '{variant}' (baselines use stage "
+           "'baseline')",
+    "baseline": "stage '{stage}' trains one of {allowed}, got '{variant}'",
+}
 
 
 def load_run_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = (),
@@ -190,14 +182,10 @@ def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
     """The run's dataset as training / held-out window buffers; with ``use_cache`` they read the frozen-ViT
     features (the dataset's cache for this ViT, built by rank 0 on first use; RGB only for pre-training)."""
     ds = open_run_dataset(cfg, dist)
-    features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size,
-                              depth=cfg.stage != "pretrain", device=cfg.train.device) if cfg.use_cache else None)
+    depth = get_stage(cfg.stage).depth_data
+    features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size, depth=depth,
+                              device=cfg.train.device) if cfg.use_cache else None)
     return make_data(cfg, ds, features, dist)
-
-
-def action_loss_kw(cfg: RunConfig) -> dict[str, Any]:
-    """The action loss's settings (``cfg.loss``), for ActionLoss / CMKDLoss / CRDLoss."""
-    return {"pose_loss": cfg.loss.pose_loss, "gripper_weight": cfg.loss.gripper_weight}
 
 
 class StageLoss(nn.Module):
@@ -263,7 +251,7 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
     if cfg.use_cache and not model_cfg.vit.freeze:
         raise ConfigError("use_cache=true needs a frozen ViT (model.vit.freeze=true); "
                           "set use_cache=false to train the ViT on images")
-    if cfg.variant in ("cmkd", "crd") and not cfg.teacher_from:
+    if VARIANTS[cfg.variant].teacher and not cfg.teacher_from:
         raise ConfigError(f"variant '{cfg.variant}' distils from a trained depth branch: set teacher_from to a "
                           "warm-up run (e.g. teacher_from=runs/di2/warmup)")
 
@@ -389,27 +377,3 @@ def restore_loss_state(loss: StageLoss, d: Path, state: dict[str, torch.Tensor] 
     else:
         raise CheckpointError(f"{d}: no state for the loss's own parameters ({sorted(loss.own_state_dict())}) in "
                               f"its train state nor in {LOSS_STATE}; cannot resume exactly")
-
-
-def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
-    """Run the recipe of ``cfg.stage`` (``recipes/<stage>.py``'s ``main``); returns ``<out_dir>/model``."""
-    import importlib
-
-    recipe = importlib.import_module(f"di2_trl.recipes.{cfg.stage}")
-    return recipe.main(cfg, resume=resume, overwrite=overwrite, trust_code=trust_code)
-
-
-def cli(stage: str, argv: list[str] | None = None) -> Path:
-    """The ``python recipes/<stage>.py [--config FILE] [--resume] [key=value ...]`` entry point."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog=f"recipes/{stage}.py", description=f"train the '{stage}' stage")
-    p.add_argument("--config", default=None, help=f"YAML run config (default: recipes/configs/{stage}.yaml)")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
-    p.add_argument("--overwrite", action="store_true", help="replace the run in out_dir")
-    p.add_argument("--trust-code", action="store_true",
-                   help="import the components that the init_from checkpoint's config names by import path")
-    p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. train.steps=100")
-    args = p.parse_args(argv)
-    cfg = load_run_config(args.config, args.overrides, stage=stage)
-    return run_stage(cfg, resume=args.resume, overwrite=args.overwrite, trust_code=args.trust_code)

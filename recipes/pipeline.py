@@ -18,7 +18,8 @@ from di2_trl.config import Config
 from di2_trl.data.windows import WindowConfig
 from di2_trl.io import read_json
 from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
-from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config, run_stage
+from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config
+from di2_trl.recipes.train_stage import run_stage
 from di2_trl.train import TrainConfig
 
 TrainOverrides = dict[str, Any]

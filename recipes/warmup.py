@@ -2,7 +2,7 @@
 
 The stage builds the ``di2`` chains (as every DI² stage does: no checkpoint is converted between variants);
 its training chain fuses the *real, unquantised* depth tokens of the new depth perceiver (METHOD.md stage 1,
-:data:`di2_trl.policies.STAGE_TRAIN_DEPTH`), so the DCM and the codebook are in the model, untrained and
+the stage table, :data:`di2_trl.stages.STAGES`), so the DCM and the codebook are in the model, untrained and
 unused, until align and codebook train them. Trains the new depth perceiver, the RGB perceiver (the
 release's choice; ``model_overrides=[warmup_train_rgb_perceiver=false]`` is the paper's), the gated
 cross-attention fusion and the head with the action loss; the ViT is frozen (its features cached).
@@ -12,99 +12,9 @@ cross-attention fusion and the head with the action loss; the ViT is frozen (its
 
 from __future__ import annotations
 
-from pathlib import Path
+from di2_trl.recipes.train_stage import cli, stage_main
 
-from di2_trl.objectives import ActionLoss
-from di2_trl.recipes.common import (
-    RunConfig,
-    StageLoss,
-    action_loss_kw,
-    cli,
-    decayed_parameters,
-    run_name,
-    save_final,
-    set_trainable,
-    stage_data,
-    stage_logger,
-    stage_model,
-    stage_run_state,
-    val_batches,
-)
-from di2_trl.train.distributed import init_distributed
-from di2_trl.train.loop import (
-    StepMeter,
-    clip_gradients,
-    deterministic_algorithms,
-    due,
-    finite_loss,
-    log_scalars,
-    make_optimizer,
-    make_scheduler,
-    save_step_checkpoint,
-    scalars,
-    start_state,
-    validate,
-    write_summary,
-)
-from di2_trl.train.rundir import own_run_dir
-
-STAGE = "warmup"
-
-
-def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
-    """Train stage 'warmup'; returns ``<out_dir>/model``. An ``out_dir`` holding a run needs ``resume`` (continue
-    from its last step checkpoint) or ``overwrite``; ``trust_code``: import the components that the
-    ``init_from`` checkpoint's config names by import path."""
-    if cfg.stage != STAGE:
-        raise ValueError(f"recipes/warmup.py runs stage 'warmup', got '{cfg.stage}'")
-    dist = init_distributed()  # one process, or one rank of ``torchrun``
-    with own_run_dir(cfg.out_dir, resume=resume, overwrite=overwrite, is_main=dist.is_main):
-        # model and weights: the di2 chains (frozen ViT included) from the pre-trained RGB policy (init_from);
-        # the depth perceiver, its fusion slots, the DCM and the codebook start fresh
-        model = stage_model(cfg, trust_code=trust_code)
-        chains = model.chains
-        # data: RGB-D windows (with use_cache: of the frozen ViT's RGB and depth features)
-        data = stage_data(cfg, chains, dist)
-        # trainable: depth perceiver, RGB perceiver (release), text side, fusion, head
-        params = set_trainable(chains, STAGE)
-        # loss: the action loss on RGB + real depth tokens (Huber pose + 0.01·BCE gripper)
-        loss = StageLoss(ActionLoss(chains.train, **action_loss_kw(cfg)), chains, STAGE, cfg.train, dist)
-        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(chains))  # release: x-attn weights only
-        scheduler = make_scheduler(optimizer, cfg.train)
-        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
-
-        # --- the loop: sample, loss, backward, clip, step, log, validate, checkpoint -------------------------
-        name, steps = run_name(cfg), cfg.train.steps
-        with deterministic_algorithms(cfg.train.deterministic):  # same data, seed, threads -> same weights
-            start = step = start_state(run, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
-            logger, meter, losses = stage_logger(cfg, dist), StepMeter(name, steps, start, dist), []
-            loss.train()
-            for step in range(start + 1, steps + 1):
-                batch = meter.sample(data.train.sample)
-                out = loss(batch)
-                total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()  # several processes: DDP averages the gradients of all ranks here
-                clip_gradients(params, cfg.train.optim.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                meter.step(float(total.detach()))
-                losses.append(float(total.detach()))
-                metrics = {"loss": losses[-1], **scalars(out), "lr": scheduler.get_last_lr()[0]}
-                val = (validate(loss, val_batches(data, cfg.train.val_batches), dist)
-                       if due(step, cfg.train.val_every, steps) else {})
-                if step % cfg.train.log_every == 0 or val:
-                    log_scalars(logger, {**metrics, **val, "data_wait_frac": meter.data_wait_frac}, step)
-                if due(step, cfg.train.ckpt_every, steps):
-                    save_step_checkpoint(run, step, history_len=len(losses))
-            meter.close()
-            summary = {"steps": step, "final_loss": losses[-1] if losses else None,
-                       "data_wait_frac": meter.data_wait_frac,
-                       **validate(loss, val_batches(data, cfg.train.val_batches), dist)}
-        # --- save: summary.json and <out_dir>/model, the checkpoint the next stage starts from ---------------
-        write_summary(cfg.out_dir, summary, dist)
-        return save_final(cfg, model, data, summary, step, dist)
-
+main = stage_main("warmup")  # the one loop (recipes/train_stage.py), for this stage's runs
 
 if __name__ == "__main__":
-    print(cli(STAGE))
+    print(cli("warmup"))

@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from di2_trl.data.synthetic import make_synthetic_dataset
-from di2_trl.recipes.common import run_stage
+from di2_trl.recipes.train_stage import run_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import resolve_device
 from tests.test_recipes import tiny_run

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from di2_trl.data.synthetic import make_synthetic_dataset
-from di2_trl.recipes.common import run_stage
+from di2_trl.recipes.train_stage import run_stage
 from tests.test_recipes import tiny_run
 
 

@@ -15,7 +15,8 @@ from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.data.windows import split_episodes
 from di2_trl.modules.config import tiny_config
 from di2_trl.recipes import common
-from di2_trl.recipes.common import RunConfig, load_run_config, run_stage
+from di2_trl.recipes.common import RunConfig, load_run_config
+from di2_trl.recipes.train_stage import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -127,7 +128,7 @@ def test_resume_after_kill_continues_identically(data, pretrained, tmp_path, mon
     class Killed(Exception):
         pass
 
-    import di2_trl.recipes.baseline as recipe
+    import di2_trl.recipes.train_stage as recipe
 
     log_scalars = recipe.log_scalars
 

@@ -8,8 +8,8 @@ import json
 import pytest
 
 from di2_trl.data.synthetic import make_synthetic_dataset
-from di2_trl.recipes.common import run_stage
 from di2_trl.recipes.reproduce import load_config
+from di2_trl.recipes.train_stage import run_stage
 from tests.test_recipes import tiny_run
 from tests.test_reproduce import TASKS
 

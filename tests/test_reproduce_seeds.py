@@ -26,7 +26,7 @@ def _successes(path) -> dict[tuple[str, int], bool]:
 def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
     from di2_trl.cli import main
     from di2_trl.data.synthetic import make_synthetic_dataset
-    from di2_trl.recipes.common import run_stage
+    from di2_trl.recipes.train_stage import run_stage
     from tests.test_recipes import tiny_run
 
     data = make_synthetic_dataset(tmp_path / "syn", episodes_per_task=3, tasks=1, size=16)
@@ -114,9 +114,9 @@ def test_seed_phases_run_one_by_one_as_ray_runs_them(tmp_path):
     """Every phase of a two-seed study through ``run_phase``, in graph order, with the timing the Ray
     scheduler writes before each report: the seeds' studies and the pooled report come out."""
     from di2_trl.data.synthetic import make_synthetic_dataset
-    from di2_trl.recipes.common import run_stage
     from di2_trl.recipes.reproduce_phases import REPORT, run_phase, study_phases
     from di2_trl.recipes.reproduce_ray import write_timing
+    from di2_trl.recipes.train_stage import run_stage
     from tests.test_recipes import tiny_run
 
     data = make_synthetic_dataset(tmp_path / "syn", episodes_per_task=3, tasks=1, size=16)

@@ -17,7 +17,7 @@ from di2_trl.modules import tiny_config
 from di2_trl.modules.contracts import SLOTS
 from di2_trl.objectives import make_loss, total_loss
 from di2_trl.policies import REGISTRY, UntrustedCodeError, build_policy, set_trainable
-from di2_trl.recipes.common import run_stage
+from di2_trl.recipes.train_stage import run_stage
 from tests._di2_batch import frame_batch, open_gates, window_batch
 from tests.test_recipes import tiny_run
 

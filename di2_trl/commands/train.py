@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     from di2_trl.policies import BASELINE_VARIANTS
-    from di2_trl.recipes.common import load_run_config, run_stage
+    from di2_trl.recipes.common import load_run_config
+    from di2_trl.recipes.train_stage import run_stage
 
     if args.stage in BASELINE_VARIANTS:
         stage, over = "baseline", [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]

@@ -1,0 +1,161 @@
+"""The one training loop of every stage (pretrain, warmup, align, codebook, finetune, baseline), in the style of
+TorchRL's sota-implementations: the loop in view, the stage's trainable set, depth source and loss chosen from the
+stage table (:data:`di2_trl.stages.STAGES`), its hyperparameters from ``recipes/configs/<stage>.yaml``.
+
+    di2 train STAGE datasets=[DIR] [init_from=CKPT] out_dir=runs/...
+    python -m di2_trl.recipes.STAGE datasets=[DIR] ...          # the same, one file per stage
+    torchrun --nproc-per-node 2 -m di2_trl.recipes.STAGE ...    # data-parallel
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+from torch import nn
+
+from di2_trl.objectives import make_loss
+from di2_trl.recipes.common import (
+    DistInfo,
+    RunConfig,
+    RunData,
+    StageLoss,
+    StageModel,
+    decayed_parameters,
+    load_run_config,
+    run_name,
+    save_final,
+    set_trainable,
+    stage_data,
+    stage_logger,
+    stage_model,
+    stage_run_state,
+    val_batches,
+)
+from di2_trl.stages import get_stage
+from di2_trl.train.distributed import init_distributed
+from di2_trl.train.loop import (
+    StepMeter,
+    clip_gradients,
+    deterministic_algorithms,
+    due,
+    finite_loss,
+    log_scalars,
+    make_optimizer,
+    make_scheduler,
+    save_step_checkpoint,
+    scalars,
+    start_state,
+    validate,
+    write_summary,
+)
+from di2_trl.train.rundir import own_run_dir
+
+
+@dataclasses.dataclass
+class StageParts:
+    """What a stage trains: the model with its weights, the data, the trainable parameters and the loss."""
+
+    model: StageModel
+    data: RunData
+    params: list[nn.Parameter]
+    loss: StageLoss
+
+
+def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> StageParts:
+    """Model, data, trainable set and loss of ``cfg.stage``, each as the stage table says."""
+    stage = get_stage(cfg.stage)  # the run config has checked that it trains this variant
+    # model and weights: the variant's chains (frozen ViT included), from init_from (pre-training: fresh or
+    # init_from); the modules the checkpoint lacks (a new depth perceiver, DCM, codebook) start fresh
+    model = stage_model(cfg, trust_code=trust_code)
+    chains = model.chains
+    # data: windows of the run's datasets, with depth where the stage reads it (use_cache: frozen-ViT features)
+    data = stage_data(cfg, chains, dist)
+    # trainable: the stage table's modules for this variant, less the LM parts frozen inside the fusion
+    params = set_trainable(chains, stage.name)
+    # loss: the table's (action: Huber pose + 0.01·BCE gripper, + CMKD/CRD's term; align; codebook VQ); it owns and
+    # runs the training chain; CRD's embedding heads are its own parameters, trained too
+    core = make_loss(cfg.variant, stage.name, chains, cfg.loss, episodes=data.train_episode_lengths())
+    loss = StageLoss(core, chains, stage.name, cfg.train, dist)
+    return StageParts(model, data, params + loss.own_parameters(), loss)
+
+
+def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
+    """Train stage ``cfg.stage`` of ``cfg.variant``; returns ``<out_dir>/model``. An ``out_dir`` holding a run
+    needs ``resume`` (continue from its last step checkpoint) or ``overwrite``; ``trust_code``: import the
+    components that the ``init_from`` checkpoint's config names by import path."""
+    dist = init_distributed()  # one process, or one rank of ``torchrun``
+    with own_run_dir(cfg.out_dir, resume=resume, overwrite=overwrite, is_main=dist.is_main):
+        # model, data, trainable set, loss: chosen from the stage table (above)
+        parts = stage_parts(cfg, dist, trust_code=trust_code)
+        model, data, params, loss = parts.model, parts.data, parts.params, parts.loss
+        optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(model.chains))  # release: x-attn weights
+        scheduler = make_scheduler(optimizer, cfg.train)
+        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
+
+        # --- the loop: sample, loss, backward, clip, step, log, validate, checkpoint -------------------------
+        name, steps = run_name(cfg), cfg.train.steps
+        with deterministic_algorithms(cfg.train.deterministic):  # same data, seed, threads -> same weights
+            start = step = start_state(run, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
+            logger, meter, losses = stage_logger(cfg, dist), StepMeter(name, steps, start, dist), []
+            loss.train()
+            for step in range(start + 1, steps + 1):
+                batch = meter.sample(data.train.sample)
+                out = loss(batch)
+                total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()  # several processes: DDP averages the gradients of all ranks here
+                clip_gradients(params, cfg.train.optim.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                meter.step(float(total.detach()))
+                losses.append(float(total.detach()))
+                metrics = {"loss": losses[-1], **scalars(out), "lr": scheduler.get_last_lr()[0]}
+                val = (validate(loss, val_batches(data, cfg.train.val_batches), dist)
+                       if due(step, cfg.train.val_every, steps) else {})
+                if step % cfg.train.log_every == 0 or val:
+                    log_scalars(logger, {**metrics, **val, "data_wait_frac": meter.data_wait_frac}, step)
+                if due(step, cfg.train.ckpt_every, steps):
+                    save_step_checkpoint(run, step, history_len=len(losses))
+            meter.close()
+            summary = {"steps": step, "final_loss": losses[-1] if losses else None,
+                       "data_wait_frac": meter.data_wait_frac,
+                       **validate(loss, val_batches(data, cfg.train.val_batches), dist)}
+        # --- save: summary.json and <out_dir>/model, the checkpoint the next stage starts from ---------------
+        write_summary(cfg.out_dir, summary, dist)
+        return save_final(cfg, model, data, summary, step, dist)
+
+
+def stage_main(name: str) -> Callable[..., Path]:
+    """``main`` of ``recipes/<name>.py``: :func:`main` for runs of stage ``name`` only."""
+    get_stage(name)
+
+    def run(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
+        if cfg.stage != name:
+            raise ValueError(f"recipes/{name}.py runs stage '{name}', got '{cfg.stage}'")
+        return main(cfg, resume, overwrite, trust_code=trust_code)
+
+    run.__doc__ = f"Train stage '{name}' (:func:`di2_trl.recipes.train_stage.main`); returns ``<out_dir>/model``."
+    return run
+
+
+def run_stage(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
+    """Run stage ``cfg.stage`` (:func:`main`); returns ``<out_dir>/model``."""
+    return main(cfg, resume=resume, overwrite=overwrite, trust_code=trust_code)
+
+
+def cli(stage: str, argv: list[str] | None = None) -> Path:
+    """The ``python recipes/<stage>.py [--config FILE] [--resume] [key=value ...]`` entry point."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog=f"recipes/{stage}.py", description=f"train the '{stage}' stage")
+    p.add_argument("--config", default=None, help=f"YAML run config (default: recipes/configs/{stage}.yaml)")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in out_dir")
+    p.add_argument("--trust-code", action="store_true",
+                   help="import the components that the init_from checkpoint's config names by import path")
+    p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. train.steps=100")
+    args = p.parse_args(argv)
+    cfg = load_run_config(args.config, args.overrides, stage=stage)
+    return run_stage(cfg, resume=args.resume, overwrite=args.overwrite, trust_code=args.trust_code)
