@@ -18,86 +18,29 @@ A config naming code by import path is only built with ``trust_code=True`` (see
 
 from __future__ import annotations
 
-import hashlib
-import json
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
 
-from di2_trl.io import atomic_write_bytes, atomic_write_json, read_json, sha256_bytes
+from di2_trl.io import atomic_write_json, read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, build_policy, check_trusted
+from di2_trl.tensors import (  # noqa: F401 - re-exported: the codec checkpoints are written with
+    CheckpointError,
+    encode_tensors,
+    load_into,
+    parse_tensors,
+    read_tensor_file,
+    tensors_sha256,
+    write_tensor_file,
+)
 
 FORMAT_VERSION = 1
 WEIGHTS = "weights.safetensors"
 HEADER = "checkpoint.json"
-METADATA_KEY = "di2"  # the one safetensors metadata key: several would be written in a random order
 
 
-class CheckpointError(ValueError):
-    """A checkpoint is missing, malformed, or does not match the model it is loaded into."""
-
-
-# --- verified tensor files -------------------------------------------------------------------------
-def tensors_sha256(state: Mapping[str, torch.Tensor]) -> str:
-    """sha256 over the tensors sorted by name: each one's name, dtype and shape (a JSON line), then its raw
-    bytes. Independent of the file that holds them (metadata, key order), so identical weights hash alike."""
-    h = hashlib.sha256()
-    for name in sorted(state):
-        t = state[name].detach().cpu().contiguous()
-        h.update((json.dumps([name, str(t.dtype).removeprefix("torch."), list(t.shape)]) + "\n").encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def encode_tensors(state: Mapping[str, torch.Tensor], metadata: Mapping[str, Any] | None = None) -> bytes:
-    """safetensors bytes of ``state``; the same tensors and metadata always give the same bytes."""
-    meta = {METADATA_KEY: json.dumps(dict(metadata), sort_keys=True)} if metadata else None
-    return st_save({k: v.detach().cpu().contiguous() for k, v in state.items()}, metadata=meta)
-
-
-def write_tensor_file(path: str | Path, state: Mapping[str, torch.Tensor],
-                      metadata: Mapping[str, Any] | None = None) -> dict[str, str]:
-    """Write ``state`` atomically as safetensors; returns the checksums to record beside it
-    (``{"sha256": of the file's bytes, "tensors_sha256": of the tensors}``) for :func:`read_tensor_file`."""
-    blob = encode_tensors(state, metadata)
-    atomic_write_bytes(path, blob)
-    return {"sha256": sha256_bytes(blob), "tensors_sha256": tensors_sha256(state)}
-
-
-def parse_tensors(blob: bytes, path: str | Path) -> dict[str, torch.Tensor]:
-    """The tensors of safetensors ``blob`` read from ``path``; anything else is a :class:`CheckpointError`."""
-    try:
-        return st_load(blob)
-    except (SafetensorError, ValueError, TypeError, RuntimeError, OverflowError) as err:
-        raise CheckpointError(f"{path}: not a readable safetensors file ({err})") from err
-
-
-def read_tensor_file(path: str | Path, checksums: Mapping[str, Any], *, recorded_in: str | Path,
-                     what: str = "tensor file") -> dict[str, torch.Tensor]:
-    """Read safetensors ``path`` and verify it against ``checksums`` recorded in ``recorded_in``:
-    ``sha256`` (the file's bytes) and/or ``tensors_sha256`` (:func:`tensors_sha256`); at least one is
-    required. Any mismatch or parse error is a :class:`CheckpointError` naming the file."""
-    path = Path(path)
-    file_sum, tensor_sum = checksums.get("sha256"), checksums.get("tensors_sha256")
-    if not path.is_file():
-        raise CheckpointError(f"{what} not found: {path}")
-    if not file_sum and not tensor_sum:
-        raise CheckpointError(f"{recorded_in}: records no checksum for {path}; refusing to read unverified tensors")
-    blob = path.read_bytes()
-    if file_sum and sha256_bytes(blob) != file_sum:
-        raise CheckpointError(f"{path}: checksum does not match the one recorded in {recorded_in} "
-                              "(corrupted, truncated or replaced file)")
-    state = parse_tensors(blob, path)
-    if tensor_sum and tensors_sha256(state) != tensor_sum:
-        raise CheckpointError(f"{path}: its tensors do not match the tensors_sha256 recorded in {recorded_in} "
-                              "(corrupted or replaced file)")
-    return state
 
 
 def checkpoint_dir(path: str | Path) -> Path:
@@ -188,15 +131,6 @@ def load_checkpoint(path: str | Path, *, variant: str | None = None, cfg: ModelC
     return chains
 
 
-def load_weights(chains: PolicyChains, path: str | Path) -> PolicyChains:
-    """Load a checkpoint into existing chains; the variant and config must match."""
-    path = checkpoint_dir(path)
-    header = read_header(path)
-    _check_match(path, header, _config(header, path), chains.variant, chains.cfg)
-    _load_state(chains, _read_state(path, header), path, allow_missing_vit=True)
-    return chains
-
-
 def _config(header: dict[str, Any], path: Path) -> ModelConfig:
     try:
         return ModelConfig.from_dict(header["config"], source=str(path / HEADER))
@@ -216,14 +150,6 @@ def _check_match(path: Path, header: dict[str, Any], saved: ModelConfig, variant
 
 
 def _load_state(chains: PolicyChains, state: dict[str, torch.Tensor], path: Path, allow_missing_vit: bool) -> None:
-    own = chains.modules.state_dict()
     # a cache-fed policy has no ViT; one built on images may take a cache-trained checkpoint's weights
-    skip = {k for k in set(state) ^ set(own) if k.startswith("vit.")} if allow_missing_vit else set()
-    missing = sorted(set(own) - set(state) - skip)
-    unexpected = sorted(set(state) - set(own) - skip)
-    shapes = [f"{k}: checkpoint {list(state[k].shape)} != model {list(own[k].shape)}"
-              for k in sorted(set(own) & set(state)) if state[k].shape != own[k].shape]
-    if missing or unexpected or shapes:
-        lines = [f"missing: {k}" for k in missing] + [f"unexpected: {k}" for k in unexpected] + shapes
-        raise CheckpointError(f"{path}: weights do not match variant '{chains.variant}':\n  " + "\n  ".join(lines))
-    chains.modules.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
+    vit = (lambda k: k.startswith("vit.")) if allow_missing_vit else None
+    load_into(chains.modules, state, source=path, what=f"variant '{chains.variant}'", may_lack=vit, may_drop=vit)

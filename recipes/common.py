@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -20,10 +19,14 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, save_checkpoint, write_tensor_file
+from di2_trl.checkpoint import (
+    CheckpointError,
+    load_into,
+    save_checkpoint,
+)
 from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.windows import WindowConfig
-from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.io import atomic_dir
 from di2_trl.modules.config import ModelConfig
 from di2_trl.objectives import LossConfig  # noqa: F401 - re-exported: the run config's loss section
 from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
@@ -75,11 +78,6 @@ from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
 Stage = Literal[stage_names()]  # type: ignore[valid-type] # the stage table's names (di2_trl.stages)
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint
-# legacy: step checkpoints written before the loss's own state (CRD's projections) moved into the
-# trainer's train_state.safetensors ("loss/*" tensors) carry it in this side file; resume still reads it
-LOSS_STATE = "loss_state.safetensors"
-LOSS_STATE_JSON = "loss_state.json"  # its checksums, verified on resume
-LOSS_STATE_FORMAT = "di2-loss-state/1"
 
 
 @dataclasses.dataclass
@@ -306,7 +304,7 @@ def stage_run_state(cfg: RunConfig, model: StageModel, data: RunData, loss: Stag
         save_yaml(cfg, d / RUN_YAML)
 
     def load_model(d: Path) -> None:
-        chains.modules.load_state_dict(read_state(d))  # verified against the checkpoint's header
+        load_into(chains.modules, read_state(d), source=d, what=f"variant '{chains.variant}'")  # verified state
 
     own = bool(loss.own_state_dict())  # parameters (CRD's heads) or buffers (its memory bank)
     if dist.is_main:
@@ -345,35 +343,11 @@ def save_final(cfg: RunConfig, model: StageModel, data: RunData, summary: dict[s
     return final
 
 
-def save_loss_state(d: Path, loss: nn.Module) -> None:
-    """Legacy side file (``loss_state.{safetensors,json}``): kept to write old-format fixtures; the recipes
-    keep the loss's own state in the trainer's resume state instead."""
-    sums = write_tensor_file(d / LOSS_STATE, loss.state_dict())
-    atomic_write_json(d / LOSS_STATE_JSON, {"format": LOSS_STATE_FORMAT, "file": LOSS_STATE, **sums})
-
-
-def load_loss_state(d: Path) -> dict[str, torch.Tensor]:
-    """The legacy loss state of checkpoint ``d``, verified against ``loss_state.json`` (a checkpoint written
-    before the record existed is read unverified, with a warning)."""
-    if not (d / LOSS_STATE_JSON).is_file() and (d / LOSS_STATE).is_file():
-        warnings.warn(f"{d}: no {LOSS_STATE_JSON} (written before checksums were recorded); "
-                      f"resuming from {d / LOSS_STATE} unverified", stacklevel=2)
-        return parse_tensors((d / LOSS_STATE).read_bytes(), d / LOSS_STATE)
-    record = read_json(d / LOSS_STATE_JSON, "loss state record")
-    if not isinstance(record, dict) or record.get("format") != LOSS_STATE_FORMAT:
-        raise CheckpointError(f"{d / LOSS_STATE_JSON}: not a loss state record of format {LOSS_STATE_FORMAT!r}")
-    return read_tensor_file(d / LOSS_STATE, record, recorded_in=d / LOSS_STATE_JSON, what="loss state")
-
-
 def restore_loss_state(loss: StageLoss, d: Path, state: dict[str, torch.Tensor] | None) -> None:
-    """Resume the loss's own state from step checkpoint ``d``: the ``loss/*`` tensors of its train state, or
-    (checkpoints written before they moved there) the legacy ``loss_state.safetensors``."""
+    """Resume the loss's own state from step checkpoint ``d``: the ``loss/*`` tensors of its train state."""
     if not loss.own_state_dict():
         return
-    if state:
-        loss.load_own_state_dict(state, f"{d} (train state 'loss/*')")
-    elif (d / LOSS_STATE).is_file():
-        loss.load_own_state_dict(load_loss_state(d), str(d / LOSS_STATE))
-    else:
+    if not state:
         raise CheckpointError(f"{d}: no state for the loss's own parameters ({sorted(loss.own_state_dict())}) in "
-                              f"its train state nor in {LOSS_STATE}; cannot resume exactly")
+                              "its train state; cannot resume exactly")
+    loss.load_own_state_dict(state, f"{d} (train state 'loss/*')")

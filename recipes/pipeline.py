@@ -20,6 +20,7 @@ from di2_trl.io import read_json
 from di2_trl.policies import BASELINE_VARIANTS, DI2_VARIANTS, VARIANTS
 from di2_trl.recipes.common import MODEL_DIR, SHIPPED, LossConfig, RunConfig, load_run_config
 from di2_trl.recipes.train_stage import run_stage
+from di2_trl.stages import variant_stages
 from di2_trl.train import TrainConfig
 
 TrainOverrides = dict[str, Any]
@@ -106,8 +107,8 @@ def release_windows(window: int) -> dict[str, int]:
 
 
 def stages_of(variant: str) -> list[str]:
-    spec = VARIANTS[variant]
-    return ["warmup"] + (["align"] if spec.completion else []) + (["codebook"] if spec.codebook else []) + ["finetune"]
+    """The DI² stages ``variant`` runs, in order (the stage table's, less those it has no part for)."""
+    return variant_stages(VARIANTS[variant])
 
 
 def same_stage_training(a: str, b: str, stage: str) -> bool:

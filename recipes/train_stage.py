@@ -10,9 +10,12 @@ stage table (:data:`di2_trl.stages.STAGES`), its hyperparameters from ``recipes/
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
+import torch
+from tensordict import TensorDictBase
 from torch import nn
 
 from di2_trl.objectives import make_loss
@@ -34,8 +37,10 @@ from di2_trl.recipes.common import (
     val_batches,
 )
 from di2_trl.stages import get_stage
+from di2_trl.train import TrainConfig
 from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
+    RunState,
     StepMeter,
     clip_gradients,
     deterministic_algorithms,
@@ -94,37 +99,52 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         scheduler = make_scheduler(optimizer, cfg.train)
         run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
 
-        # --- the loop: sample, loss, backward, clip, step, log, validate, checkpoint -------------------------
-        name, steps = run_name(cfg), cfg.train.steps
-        with deterministic_algorithms(cfg.train.deterministic):  # same data, seed, threads -> same weights
-            start = step = start_state(run, cfg.train.seed, resume)  # the resumed step, or 0 (seeded)
-            logger, meter, losses = stage_logger(cfg, dist), StepMeter(name, steps, start, dist), []
-            loss.train()
-            for step in range(start + 1, steps + 1):
-                batch = meter.sample(data.train.sample)
-                out = loss(batch)
-                total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()  # several processes: DDP averages the gradients of all ranks here
-                clip_gradients(params, cfg.train.optim.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                meter.step(float(total.detach()))
-                losses.append(float(total.detach()))
-                metrics = {"loss": losses[-1], **scalars(out), "lr": scheduler.get_last_lr()[0]}
-                val = (validate(loss, val_batches(data, cfg.train.val_batches), dist)
-                       if due(step, cfg.train.val_every, steps) else {})
-                if step % cfg.train.log_every == 0 or val:
-                    log_scalars(logger, {**metrics, **val, "data_wait_frac": meter.data_wait_frac}, step)
-                if due(step, cfg.train.ckpt_every, steps):
-                    save_step_checkpoint(run, step, history_len=len(losses))
-            meter.close()
-            summary = {"steps": step, "final_loss": losses[-1] if losses else None,
-                       "data_wait_frac": meter.data_wait_frac,
-                       **validate(loss, val_batches(data, cfg.train.val_batches), dist)}
-        # --- save: summary.json and <out_dir>/model, the checkpoint the next stage starts from ---------------
-        write_summary(cfg.out_dir, summary, dist)
-        return save_final(cfg, model, data, summary, step, dist)
+        # the loop (below), then <out_dir>/summary.json and <out_dir>/model, the checkpoint the next stage starts from
+        summary, _ = train_loop(run, loss, params, data.train.sample, lambda: val_batches(data, cfg.train.val_batches),
+                                cfg.train, run_name(cfg), dist, stage_logger(cfg, dist), resume=resume)
+        return save_final(cfg, model, data, summary, summary["steps"], dist)
+
+
+def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sample: Callable[[], TensorDictBase],
+               val: Callable[[], Iterable[TensorDictBase]], cfg: TrainConfig, name: str, dist: DistInfo,
+               logger: Any = None, *, resume: bool = False,
+               on_step: Callable[[int, dict[str, float]], None] | None = None) -> tuple[dict[str, Any], list[dict]]:
+    """The loop: sample, loss, backward, clip, step, log, validate, checkpoint — for ``cfg.steps`` steps from
+    the resumed step (or 0). ``loss(batch)`` returns the ``loss_*`` terms (several ranks: its training forward
+    runs under DDP, as :class:`~di2_trl.recipes.common.StageLoss` does); ``run`` holds the optimiser, scheduler
+    and what the step checkpoints save. Returns the summary (``summary.json``) and each step's metrics."""
+    optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
+        start = step = start_state(run, cfg.seed, resume)  # the resumed step, or 0 (seeded)
+        meter, history = StepMeter(name, steps, start, dist), []
+        loss.train()
+        for step in range(start + 1, steps + 1):
+            batch = meter.sample(sample)
+            out = loss(batch)
+            total = finite_loss(out, name, step - 1)  # a non-finite loss stops the run
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()  # several processes: DDP averages the gradients of all ranks here
+            clip_gradients(params, cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            meter.step(float(total.detach()))
+            metrics = {"loss": float(total.detach()), **scalars(out), "lr": scheduler.get_last_lr()[0]}
+            history.append(dict(metrics))
+            held_out = validate(loss, val(), dist) if due(step, cfg.val_every, steps) else {}
+            metrics.update(held_out)
+            if step % cfg.log_every == 0 or held_out:
+                log_scalars(logger, {**metrics, "data_wait_frac": meter.data_wait_frac}, step)
+            if on_step is not None:
+                on_step(step, metrics)
+            if due(step, cfg.ckpt_every, steps):
+                save_step_checkpoint(run, step, history_len=len(history))
+        meter.close()
+        summary = {"steps": step, "final_loss": history[-1]["loss"] if history else None,
+                   "data_wait_frac": meter.data_wait_frac, **validate(loss, val(), dist)}
+    write_summary(run.out_dir, summary, dist)
+    return summary, history
 
 
 def stage_main(name: str) -> Callable[..., Path]:

@@ -10,7 +10,7 @@ import torch
 import yaml
 
 import di2_trl
-from di2_trl.checkpoint import HEADER, checkpoint_dir, read_header, read_weights
+from di2_trl.checkpoint import HEADER, checkpoint_dir, load_into, read_header, read_weights
 from di2_trl.io import read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
@@ -98,26 +98,11 @@ def init_weights(chains: PolicyChains, ckpt: Path, *, only: set[str] | None = No
     ``visual.slot_embed`` (rows ``rgb/<cam>...``) initialises the RGB slots of a variant that also fuses depth
     (rows ``rgb/<cam>...`` then ``depth/<cam>...``); the depth slots, and MM Prompt's ``visual.prompts``, keep
     their fresh initialisation."""
-    state = read_state(ckpt)
-    own = chains.modules.state_dict()
-    loaded: set[str] = set()
-    take: dict[str, torch.Tensor] = {}
-    for k, v in state.items():
-        mod = k.split(".", 1)[0]
-        if (only is not None and mod not in only) or mod not in chains.modules:
-            continue
-        if k not in own:
-            raise ValueError(f"{ckpt}: tensor '{k}' has no counterpart in variant '{chains.variant}'")
-        if k == RGB_SLOTS and v.shape[0] < own[k].shape[0] and v.shape[1:] == own[k].shape[1:]:
-            v = torch.cat([v, own[k][v.shape[0]:]])  # an RGB policy's slots into an RGB-D variant's
-        if own[k].shape != v.shape:
-            raise ValueError(f"{ckpt}: '{k}' is {list(v.shape)} in the checkpoint, {list(own[k].shape)} in the model "
-                             "(model config differs from the checkpoint's)")
-        take[k] = v
-        loaded.add(mod)
-    for mod in loaded:
-        missing = [k for k in own if k.startswith(mod + ".") and k not in take and k != PROMPTS]
-        if missing:
-            raise ValueError(f"{ckpt}: module '{mod}' is incomplete in the checkpoint (missing {missing[:5]})")
-    chains.modules.load_state_dict(take, strict=False)
-    return sorted(loaded)
+
+    def rgb_slots(key: str, saved: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        if key == RGB_SLOTS and saved.shape[0] < own.shape[0] and saved.shape[1:] == own.shape[1:]:
+            return torch.cat([saved, own[saved.shape[0]:]])  # an RGB policy's slots into an RGB-D variant's
+        return saved
+
+    return load_into(chains.modules, read_state(ckpt), source=ckpt, what=f"variant '{chains.variant}'", only=only,
+                     partial=True, adapt=rgb_slots, may_lack=lambda k: k == PROMPTS, error=ValueError)

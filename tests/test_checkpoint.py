@@ -14,7 +14,7 @@ from di2_trl.checkpoint import (
     CheckpointError,
     encode_tensors,
     load_checkpoint,
-    load_weights,
+    load_into,
     read_header,
     read_weights,
     save_checkpoint,
@@ -43,7 +43,7 @@ def test_roundtrip_same_outputs(tmp_path):
     f = frame_batch(CFG, 1, depth=False)
     torch.testing.assert_close(ch.deploy(f.clone())[keys.ACTION], ch2.deploy(f.clone())[keys.ACTION])
     fresh = build_policy("di2", CFG)
-    load_weights(fresh, tmp_path / "ck")
+    load_into(fresh.modules, read_weights(tmp_path / "ck"), source=tmp_path / "ck", what="the model")
     torch.testing.assert_close(fresh.modules["head"].lstm.weight_hh_l0, ch.modules["head"].lstm.weight_hh_l0)
 
 
@@ -56,7 +56,8 @@ def test_mismatch_errors_list_differences(tmp_path):
     with pytest.raises(CheckpointError, match=r"config width: 32 != 48"):
         load_checkpoint(tmp_path / "ck", cfg=other)
     with pytest.raises(CheckpointError, match="variant"):
-        load_weights(build_policy("rgbd", CFG), tmp_path / "ck")
+        load_into(build_policy("rgbd", CFG).modules, read_weights(tmp_path / "ck"), source=tmp_path / "ck",
+                  what="variant 'rgbd'")
 
 
 def test_corrupt_or_missing(tmp_path):
@@ -135,7 +136,7 @@ def test_read_weights_verifies_and_names_the_file(tmp_path):
     with pytest.raises(CheckpointError, match=f"{ck / WEIGHTS}: checksum does not match"):
         read_weights(ck)
     with pytest.raises(CheckpointError, match="checksum does not match"):
-        load_weights(build_policy("rgb", CFG), ck)
+        load_into(build_policy("rgb", CFG).modules, read_weights(ck), source=ck, what="the model")
     # not safetensors at all (checksum made to match): a CheckpointError naming the file, no SafetensorError
     (ck / WEIGHTS).write_bytes(b"this is not a safetensors file")
     h = json.loads((ck / HEADER).read_text())

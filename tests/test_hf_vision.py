@@ -67,7 +67,7 @@ def test_bad_backbones_are_clear_errors(tmp_path: Path) -> None:
 
 
 def test_hf_backbone_through_the_vit_slot_and_checkpoints(tmp_path: Path) -> None:
-    from di2_trl.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
+    from di2_trl.checkpoint import CheckpointError, load_checkpoint, load_into, read_weights, save_checkpoint
     from di2_trl.modules.config import tiny_config
     from di2_trl.policies import build_policy
 
@@ -84,7 +84,8 @@ def test_hf_backbone_through_the_vit_slot_and_checkpoints(tmp_path: Path) -> Non
     for k, v in chains.modules.state_dict().items():
         assert torch.equal(back.modules.state_dict()[k], v)
     with pytest.raises(CheckpointError, match="vit"):
-        load_weights(build_policy("di2", tiny_config()), ck)  # the project's ViT: another backbone
+        # the project's ViT: another backbone
+        load_into(build_policy("di2", tiny_config()).modules, read_weights(ck), source=ck, what="the model")
     (path / "model.safetensors").rename(path / "gone.safetensors")
     with pytest.raises(BackboneError, match="cannot load"):
         build_policy("di2", cfg)

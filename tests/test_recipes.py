@@ -304,19 +304,6 @@ def test_resume_refuses_a_corrupted_step_checkpoint(data, pretrained, tmp_path):
     assert read_header(tmp_path / "model")["extra"]["steps"] == 3
 
 
-def test_loss_state_is_verified(tmp_path):
-    from di2_trl.checkpoint import CheckpointError
-    from tests.helpers.untrusted import flip_byte
-
-    lin = torch.nn.Linear(4, 3)
-    common.save_loss_state(tmp_path, lin)
-    back = common.load_loss_state(tmp_path)
-    assert torch.equal(back["weight"], lin.weight.detach())
-    flip_byte(tmp_path / common.LOSS_STATE)
-    with pytest.raises(CheckpointError, match=f"{tmp_path / common.LOSS_STATE}: checksum does not match"):
-        common.load_loss_state(tmp_path)
-
-
 def test_import_paths_inherited_from_init_from_need_trust_code(data, pretrained, tmp_path, monkeypatch):
     from di2_trl import policies
     from di2_trl.policies import UntrustedCodeError
@@ -381,7 +368,7 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
 
     from di2_trl.checkpoint import write_tensor_file
     from di2_trl.io import atomic_write_json
-    from di2_trl.train.state import STATE_JSON, STATE_TENSORS
+    from di2_trl.train.state import STATE_FORMAT, STATE_JSON, STATE_TENSORS
 
     warm = run_stage(tiny_run(data, tmp_path / "warm", stage="warmup", variant="di2", init_from=str(pretrained),
                               train={"steps": 2}))
@@ -393,7 +380,7 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
     full = tmp_path / "full"
     run_stage(cfg(full))
     step = full / "checkpoints" / "step_0000003"
-    assert not (step / common.LOSS_STATE).exists()  # no side file: the loss's own state is in the train state
+    assert not (step / "loss_state.safetensors").exists()  # no side file: the loss's own state is in the train state
     proj = {k: v for k, v in load_file(str(step / STATE_TENSORS)).items() if k.startswith("loss/")}
     # the embedding heads and CRD's memory bank (its slots, normalisation constants and layout)
     assert sorted(proj) == ["loss/bank_episode", "loss/bank_length", "loss/bank_start", "loss/memory_student",
@@ -410,21 +397,17 @@ def test_crd_resumes_exactly_with_its_projections_in_the_train_state(data, pretr
     save_yaml(cfg(cut), cut / common.RUN_YAML)
     run_stage(cfg(cut), resume=True)
     assert losses(cut) == pytest.approx(losses(full), rel=1e-6, abs=1e-7) and len(losses(cut)) == 6
-    # a step checkpoint written before: the projections in loss_state.safetensors, none in the train state
+    # a train state without the loss's own tensors (as a step checkpoint of an older version): a clear error
     old = _cut_at(full, tmp_path / "old", 3)
     save_yaml(cfg(old), old / common.RUN_YAML)
     ck = old / "checkpoints" / "step_0000003"
     tensors = {k: v for k, v in load_file(str(ck / STATE_TENSORS)).items() if not k.startswith("loss/")}
     meta = json.loads((ck / STATE_JSON).read_text())
-    meta["tensors"] = {"file": STATE_TENSORS, **write_tensor_file(ck / STATE_TENSORS, tensors)}
+    meta["tensors"] = {"file": STATE_TENSORS, **write_tensor_file(ck / STATE_TENSORS, tensors,
+                                                                  metadata={"step": 3, "format": STATE_FORMAT})}
     atomic_write_json(ck / STATE_JSON, meta)
     with pytest.raises(common.CheckpointError, match="no state for the loss's own parameters"):
         run_stage(cfg(old), resume=True)
-    sums = write_tensor_file(ck / common.LOSS_STATE, {k[len("loss/"):]: v for k, v in proj.items()})
-    atomic_write_json(ck / common.LOSS_STATE_JSON, {"format": common.LOSS_STATE_FORMAT, "file": common.LOSS_STATE,
-                                                    **sums})
-    run_stage(cfg(old), resume=True)
-    assert losses(old) == pytest.approx(losses(full), rel=1e-6, abs=1e-7)
 
 
 def test_pipeline_stages_train_as_their_own_configs_say():

@@ -73,7 +73,7 @@ class _GatherLoss(torch.nn.Module):
 def _gather_run(out: Path, deterministic: bool = True) -> torch.Tensor:
     from tensordict import TensorDict
 
-    from di2_trl.train import Trainer
+    from tests.helpers.tiny_regression import TinyRun
 
     torch.manual_seed(0)
     model = _GatherLoss()
@@ -83,8 +83,7 @@ def _gather_run(out: Path, deterministic: bool = True) -> torch.Tensor:
     def sample() -> TensorDict:
         return TensorDict({"idx": torch.randint(0, 64, (4096,)), "v": torch.randn(4096, 256)}, [4096])
 
-    Trainer(model, list(model.parameters()), sample, cfg, out, save_model=lambda d: None,
-            load_model=lambda d: None, val_batches=lambda: [sample()]).fit()
+    TinyRun(model, cfg, out, sample_fn=sample, val=lambda: [sample()]).fit()
     return model.w.detach().clone()
 
 
@@ -102,7 +101,7 @@ def test_resume_verifies_the_training_state(tmp_path):
     import json
 
     from di2_trl.checkpoint import CheckpointError
-    from di2_trl.train.state import OLD_STATE_FORMAT, STATE_JSON, STATE_TENSORS
+    from di2_trl.train.state import OLD_STATE_FORMATS, STATE_JSON, STATE_TENSORS
     from tests.helpers.untrusted import flip_byte
 
     make_trainer(tmp_path, CFG.replace(steps=4)).fit()
@@ -117,9 +116,43 @@ def test_resume_verifies_the_training_state(tmp_path):
     (step / STATE_JSON).write_text(json.dumps({k: v for k, v in meta.items() if k != "tensors"}))
     with pytest.raises(CheckpointError, match="no checksum record"):
         make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
-    # a state written before checksums were recorded still resumes, with a warning
-    old = {**{k: v for k, v in meta.items() if k != "tensors"}, "format": OLD_STATE_FORMAT}
-    (step / STATE_JSON).write_text(json.dumps(old))
-    with pytest.warns(UserWarning, match="unverified"):
-        summary = make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
+    # a state of an older format (no checksums, or the step in the JSON only): one format, a clear error
+    for fmt in OLD_STATE_FORMATS:
+        (step / STATE_JSON).write_text(json.dumps({**meta, "format": fmt}))
+        with pytest.raises(CheckpointError, match=f"older format \\({fmt}\\).*start the run again"):
+            make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
+    (step / STATE_JSON).write_text(json.dumps(meta))
+    summary = make_trainer(tmp_path, CFG.replace(steps=6)).fit(resume=True)
     assert summary["steps"] == 6
+
+
+def test_resume_refuses_a_step_that_disagrees_with_its_state(tmp_path):
+    """An edited step (train_state.json 8 -> 5, or latest.json) would resume step-8 weights as step 5: refused."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from di2_trl.checkpoint import CheckpointError, write_tensor_file
+    from di2_trl.train.state import STATE_FORMAT, STATE_JSON, STATE_TENSORS
+
+    make_trainer(tmp_path, CFG.replace(steps=8)).fit()
+    step = tmp_path / "checkpoints" / "step_0000008"
+    meta = json.loads((step / STATE_JSON).read_text())
+    (step / STATE_JSON).write_text(json.dumps({**meta, "step": 5}))
+    with pytest.raises(CheckpointError, match="step 5 disagrees with the step 8 stored with its tensors"):
+        make_trainer(tmp_path, CFG).fit(resume=True)
+    (step / STATE_JSON).write_text(json.dumps(meta))
+    pointer = tmp_path / "checkpoints" / "latest.json"
+    pointer.write_text(json.dumps({"path": step.name, "step": 5}))
+    with pytest.raises(CheckpointError, match=r"at step 8, its name and .*latest.json \(step 5\)"):
+        make_trainer(tmp_path, CFG).fit(resume=True)
+    pointer.write_text(json.dumps({"path": step.name, "step": 8}))
+    # the tensors rewritten with step 5 and their checksums recorded: the optimiser's own step count still says 8
+    tensors = load_file(str(step / STATE_TENSORS))
+    sums = write_tensor_file(step / STATE_TENSORS, tensors, metadata={"step": 5, "format": STATE_FORMAT})
+    (step / STATE_JSON).write_text(json.dumps({**meta, "step": 5, "tensors": {"file": STATE_TENSORS, **sums}}))
+    with pytest.raises(CheckpointError, match="the optimiser has taken 8 steps, the state says 5"):
+        make_trainer(tmp_path, CFG).fit(resume=True)
+    sums = write_tensor_file(step / STATE_TENSORS, tensors, metadata={"step": 8, "format": STATE_FORMAT})
+    (step / STATE_JSON).write_text(json.dumps({**meta, "tensors": {"file": STATE_TENSORS, **sums}}))
+    assert make_trainer(tmp_path, CFG).fit(resume=True)["steps"] == 12

@@ -6,7 +6,7 @@ them. A component is either
 - a *core* ``nn.Module`` with the slot's ``forward`` below: the chain wraps it with the slot's keys
   (:mod:`di2_trl.keys`); nothing else of it is called or read unless listed here; or
 - a ``TensorDictModule`` (``TensorDictModuleBase``) with exactly the slot's ``in_keys`` and at least
-  its required ``out_keys`` (:data:`SLOT_KEYS`), used as is.
+  its required ``out_keys`` (those the chain gives a core in that slot, :mod:`di2_trl.keys`), used as is.
 
 Shapes use ``*B`` for the leading batch dims (``[B, T]`` in training, ``[B]`` or none in deployment),
 ``C`` cameras (``cfg.cameras``, in that order), ``S = cfg.vit.image_size``, ``D_vit = cfg.vit.width``,
@@ -24,8 +24,6 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import nn
-
-from di2_trl import keys
 
 SLOTS: tuple[str, ...] = ("vit", "text", "proj_rgb", "proj_depth", "dcm", "codebook", "fusion", "head")
 
@@ -132,33 +130,6 @@ SLOT_PROTOCOLS: dict[str, type] = {
 }
 
 
-def slot_keys(slot: str, cfg: Any, *, dcm_from_vit: bool = False) -> dict[str, list]:
-    """The keys a TensorDictModule in ``slot`` reads and (at least) writes for a chain over ``cfg.cameras``
-    (the depth-side variants of a per-camera slot are the same with ``vit_depth``/``depth_*`` keys)."""
-    cams = list(cfg.cameras)
-    if slot == "vit":
-        return {"in": [keys.rgb_in(c) for c in cams], "out": [keys.vit_rgb(c) for c in cams]}
-    if slot == "text":
-        return {"in": [keys.INSTRUCTION], "out": [keys.TEXT_TOKENS, keys.TEXT_MASK]}
-    if slot == "proj_rgb":
-        return {"in": [keys.vit_rgb(c) for c in cams], "out": [keys.rgb_tokens(c) for c in cams]}
-    if slot == "proj_depth":
-        return {"in": [keys.vit_depth(c) for c in cams], "out": [keys.depth_tokens(c) for c in cams]}
-    if slot == "dcm":
-        src = keys.vit_rgb if dcm_from_vit else keys.rgb_tokens
-        return {"in": [src(c) for c in cams], "out": [keys.depth_pred_tokens(c) for c in cams]}
-    if slot == "codebook":
-        return {"in": [keys.depth_tokens(c) for c in cams],
-                "out": [keys.depth_q_tokens(c) for c in cams] + [keys.codebook_index(c) for c in cams]
-                + [keys.CODEBOOK_LOSS]}
-    if slot == "fusion":
-        return {"in": [keys.TEXT_TOKENS, keys.TEXT_MASK, keys.VISUAL_TOKENS, keys.VISUAL_MASK],
-                "out": [keys.LM_HIDDEN]}
-    if slot == "head":
-        return {"in": [keys.HEAD_IN, keys.MASK], "out": [keys.POSE, keys.GRIPPER_LOGIT]}
-    raise KeyError(f"unknown component slot '{slot}'; slots: {list(SLOTS)}")
-
-
 def check_component(slot: str, module: nn.Module, where: str) -> None:
     """Raise ``TypeError`` naming ``where`` when a core module lacks what ``slot``'s contract needs
     (a ``forward``; the head's ``in_dim``)."""
@@ -216,6 +187,6 @@ def broadcast_scalars(values: Mapping[str, torch.Tensor], batch_size: torch.Size
 
 __all__ = [
     "SLOTS", "SLOT_PROTOCOLS", "CodebookSlot", "DCMSlot", "FusionSlot", "HeadSlot", "ProjectorSlot", "TextSlot",
-    "ViTSlot", "batch_scalar", "broadcast_scalars", "check_component", "last_from_forward", "slot_keys",
+    "ViTSlot", "batch_scalar", "broadcast_scalars", "check_component", "last_from_forward",
     "usage_stats",
 ]

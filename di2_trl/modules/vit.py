@@ -9,8 +9,10 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from di2_trl.io import read_json
 from di2_trl.modules.common import Attention, FeedForward, FreezableEncoder, PerKey, check_last_dims, flatten_batch
 from di2_trl.modules.config import ViTConfig
+from di2_trl.tensors import load_into, parse_tensors, read_tensor_file
 
 
 class _Block(nn.Module):
@@ -63,8 +65,6 @@ def load_vit_weights(vit: ViT, path: str | Path) -> None:
     """Load weights from a local safetensors file; the error lists missing/unexpected/misshapen keys.
     A file with an ``encoder.json`` beside it (an encoder run's output) is verified against its checksums
     and its ViT architecture; any other file is read as is (no checksum is recorded for it)."""
-    from di2_trl.checkpoint import parse_tensors, read_tensor_file  # not at the top: checkpoint imports modules
-    from di2_trl.io import read_json
 
     path = Path(path)
     if not path.is_file():
@@ -81,18 +81,8 @@ def load_vit_weights(vit: ViT, path: str | Path) -> None:
         state = read_tensor_file(path, rec, recorded_in=record, what="ViT weights")
     else:
         state = parse_tensors(path.read_bytes(), path)
-    own = vit.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    bad = [f"{k}: file {list(state[k].shape)} != model {list(own[k].shape)}"
-           for k in sorted(set(own) & set(state)) if state[k].shape != own[k].shape]
-    if missing or unexpected or bad:
-        raise ValueError(
-            f"{path}: ViT weights do not match the model (config {vit.cfg.to_dict()}): "
-            f"missing={missing[:10]} unexpected={unexpected[:10]} shape mismatch={bad[:10]}"
-        )
     frozen = vit.frozen
-    vit.load_state_dict(state)
+    load_into(vit, state, source=path, what=f"the ViT (config {vit.cfg.to_dict()})", error=ValueError)
     if frozen:
         vit.freeze()
 

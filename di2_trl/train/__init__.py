@@ -1,6 +1,6 @@
-"""Generic imitation-training machinery shared by every recipe: loop, state, logging, DDP."""
+"""Generic imitation-training machinery shared by every stage: the loop's helpers, state, logging, DDP. The one
+loop is ``recipes/train_stage.py`` (:func:`di2_trl.recipes.train_stage.train_loop`)."""
 
 from di2_trl.train.config import OptimConfig, TrainConfig
-from di2_trl.train.trainer import Trainer
 
-__all__ = ["OptimConfig", "TrainConfig", "Trainer"]
+__all__ = ["OptimConfig", "TrainConfig"]

@@ -27,6 +27,7 @@ from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.tensors import CheckpointError
 from di2_trl.train.config import TrainConfig
 from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, gather_objects
 from di2_trl.train.logging import truncate_csv_logs
@@ -273,6 +274,11 @@ def resume_state(run: RunState) -> int | None:
     if saved_world != run.dist.world_size:
         raise ValueError(f"{path}: saved with {saved_world} processes, resumed with {run.dist.world_size}")
     step = int(meta["step"])
+    pointed = read_json(run.ckpt_root / LATEST, "checkpoint pointer").get("step")
+    if path.name != f"step_{step:07d}" or pointed not in (None, step):
+        raise CheckpointError(f"{path}: its training state is at step {step}, its name and {run.ckpt_root / LATEST} "
+                              f"(step {pointed}) say otherwise; refusing to resume from a state that disagrees "
+                              "with itself")
     if run.load_loss_state is not None:
         run.load_loss_state(path, meta.get("module_state") or None)
     if run.load_sampler_state is not None:

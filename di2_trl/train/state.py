@@ -1,25 +1,28 @@
 """Training state (optimizer, scheduler, RNG streams, step) as safetensors + JSON: no pickle on load.
 
-The JSON records the checksums of the safetensors file; resuming verifies them
-(:func:`di2_trl.checkpoint.read_tensor_file`), so a corrupted state is refused rather than resumed from."""
+One format (:data:`STATE_FORMAT`). The JSON records the checksums of the safetensors file; resuming verifies them
+(:func:`di2_trl.tensors.read_tensor_file`), so a corrupted state is refused rather than resumed from. The step is
+stored with the tensors it belongs to (the safetensors metadata, under the checksum) and the loop checks it against
+the JSON, the directory's name, ``latest.json``, the optimiser's own step count and the scheduler's: a state that
+disagrees with itself is refused. States of the older formats are a clear error (start the run again)."""
 
 from __future__ import annotations
 
 import random
-import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from di2_trl.checkpoint import CheckpointError, parse_tensors, read_tensor_file, write_tensor_file
 from di2_trl.io import atomic_write_json, read_json
+from di2_trl.tensors import CheckpointError, read_metadata, read_tensor_file, write_tensor_file
 
 STATE_TENSORS = "train_state.safetensors"
 STATE_JSON = "train_state.json"
-STATE_FORMAT = "di2-train-state/2"  # /2: records the checksums of STATE_TENSORS ("tensors")
-OLD_STATE_FORMAT = "di2-train-state/1"  # no checksums: still resumed from, with a warning
+STATE_FORMAT = "di2-train-state/3"  # checksums of STATE_TENSORS ("tensors"); the step inside the tensors' metadata
+# /1: no checksums; /2: the step in the JSON only (an edited step resumed the wrong weights)
+OLD_STATE_FORMATS = ("di2-train-state/1", "di2-train-state/2")
 MODULE_PREFIX = "loss/"  # tensors of the loss's own parameters (not in the model checkpoint)
 
 
@@ -82,7 +85,7 @@ def save_train_state(
         tensors[f"{MODULE_PREFIX}{name}"] = t.detach().contiguous().clone()
     sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
     # written inside a checkpoint directory that is itself renamed into place atomically
-    sums = write_tensor_file(directory / STATE_TENSORS, tensors)
+    sums = write_tensor_file(directory / STATE_TENSORS, tensors, metadata={"step": step, "format": STATE_FORMAT})
     meta = {
         "format": STATE_FORMAT,
         "tensors": {"file": STATE_TENSORS, **sums},
@@ -105,11 +108,20 @@ def load_train_state(
 ) -> dict[str, Any]:
     meta = read_json(directory / STATE_JSON, "training state")
     fmt = meta.get("format") if isinstance(meta, dict) else None
-    if fmt not in (STATE_FORMAT, OLD_STATE_FORMAT):
+    if fmt in OLD_STATE_FORMATS:
+        raise CheckpointError(f"{directory / STATE_JSON}: training state of an older format ({fmt}); this version "
+                              f"resumes {STATE_FORMAT} only: start the run again (--overwrite), or finish it with "
+                              "the version that wrote it")
+    if fmt != STATE_FORMAT:
         raise ValueError(
             f"{directory / STATE_JSON}: training state of format {fmt!r}, expected {STATE_FORMAT!r}"
         )
-    tensors = _read_state_tensors(directory, meta)
+    tensors, saved_step = _read_state_tensors(directory, meta)
+    if saved_step != meta.get("step"):
+        raise CheckpointError(f"{directory / STATE_JSON}: step {meta.get('step')!r} disagrees with the step "
+                              f"{saved_step} stored with its tensors ({directory / STATE_TENSORS}); refusing to "
+                              "resume from a state that disagrees with itself")
+    _check_optimizer_step(directory, tensors, saved_step)
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
         if key.startswith("optim/"):
@@ -127,6 +139,10 @@ def load_train_state(
             g["betas"] = tuple(g["betas"])
     optimizer.load_state_dict({"state": state, "param_groups": groups})
     scheduler.load_state_dict({**scheduler.state_dict(), **meta["scheduler"], "lr_lambdas": [None]})
+    if "last_epoch" in meta["scheduler"] and meta["scheduler"]["last_epoch"] != saved_step:
+        raise CheckpointError(f"{directory / STATE_JSON}: the scheduler is at step {meta['scheduler']['last_epoch']}, "
+                              f"the state at step {saved_step}; refusing to resume from a state that disagrees with "
+                              "itself")
     ranks = len(meta["rng_meta"])
     if rank >= ranks:
         raise ValueError(f"{directory}: saved by {ranks} ranks, cannot resume rank {rank}")
@@ -136,16 +152,24 @@ def load_train_state(
     return meta
 
 
-def _read_state_tensors(directory: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """The state's tensors, verified against the checksums its JSON records."""
+def _read_state_tensors(directory: Path, meta: dict[str, Any]) -> tuple[dict[str, torch.Tensor], int | None]:
+    """The state's tensors, verified against the checksums its JSON records, and the step stored with them."""
     path = directory / STATE_TENSORS
-    if meta["format"] == OLD_STATE_FORMAT:
-        if not path.is_file():
-            raise CheckpointError(f"training state not found: {path}")
-        warnings.warn(f"{directory / STATE_JSON}: training state written before checksums were recorded "
-                      f"({OLD_STATE_FORMAT}); resuming from {path} unverified", stacklevel=3)
-        return parse_tensors(path.read_bytes(), path)
     record = meta.get("tensors")
     if not isinstance(record, dict) or record.get("file") != STATE_TENSORS:
         raise CheckpointError(f"{directory / STATE_JSON}: no checksum record 'tensors' for {STATE_TENSORS}")
-    return read_tensor_file(path, record, recorded_in=directory / STATE_JSON, what="training state")
+    tensors = read_tensor_file(path, record, recorded_in=directory / STATE_JSON, what="training state")
+    try:
+        step = read_metadata(path.read_bytes()).get("step")
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: {err}") from err
+    return tensors, step
+
+
+def _check_optimizer_step(directory: Path, tensors: dict[str, torch.Tensor], step: int | None) -> None:
+    """Adam-like optimisers count their own steps: the parameters updated most recently were updated ``step``
+    times."""
+    counts = [float(v) for k, v in tensors.items() if k.startswith("optim/") and k.endswith("/step")]
+    if counts and (step is None or max(counts) != step):
+        raise CheckpointError(f"{directory}: the optimiser has taken {max(counts):g} steps, the state says {step}; "
+                              "refusing to resume from a state that disagrees with itself")
