@@ -202,6 +202,7 @@ def test_cli_train_reports_errors_and_runs(data, pretrained, tmp_path, capsys):
     assert (tmp_path / "o" / "model" / "checkpoint.json").is_file()
 
 
+@pytest.mark.slow  # torchrun ranks
 def test_ddp_two_processes_on_a_recipe(data, pretrained, tmp_path):
     from tests.test_ddp import torchrun
 

@@ -45,6 +45,7 @@ def test_resume_refuses_corrupt_pointer(tmp_path):
         make_trainer(tmp_path, CFG).fit(resume=True)
 
 
+@pytest.mark.slow  # torchrun ranks
 def test_ddp_two_processes_average_gradients(tmp_path):
     from tests.test_ddp import torchrun
 
