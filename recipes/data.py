@@ -22,7 +22,7 @@ from di2_trl.train.distributed import DistInfo, barrier
 from di2_trl.train.loop import bars_enabled
 
 if TYPE_CHECKING:
-    from di2_trl.recipes.common import RunConfig
+    from di2_trl.recipes.run_config import RunConfig
 
 
 class FeaturesToFloat(Transform):

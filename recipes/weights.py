@@ -4,7 +4,6 @@ run directory), the model config it implies and copying a checkpoint's modules i
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 import yaml
@@ -14,12 +13,9 @@ from di2_trl.checkpoint import HEADER, checkpoint_dir, load_into, read_header, r
 from di2_trl.io import read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
-
-if TYPE_CHECKING:
-    from di2_trl.recipes.common import RunConfig
+from di2_trl.recipes.run_config import SHIPPED, RunConfig
 
 ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
-SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
 SHIPPED_DIR = ASSETS / "pretrained_rgb"
 MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
 RGB_SLOTS = "visual.slot_embed"  # the fusion's slot embeddings: rgb/<cam>... (then depth/<cam>... with depth)
