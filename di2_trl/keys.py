@@ -106,6 +106,12 @@ HEAD_IN = (FEATURES, "head_in")  # [D_in]: per-frame input of the LSTM head (fus
 HISTORY = "history"
 HISTORY_FEATURES = (HISTORY, "head_in")  # [T, D_in]: rolling window of head inputs, oldest first
 HISTORY_LEN = (HISTORY, "len")  # int64 [1]: number of valid entries in the window
+HISTORY_CHUNKS = (HISTORY, "chunks")  # [k, k, 7]: the chunks predicted 0..k-1 steps ago, entry 0 = this step's
+HISTORY_AGE = (HISTORY, "age")  # int64 [1]: steps since the episode started (the chunk head's deployment)
+# --- action chunks and normalisation (the chunk head) -------------------------------------------
+ACTION_CHUNK = "action_chunk"  # float32 [k, 7]: the label of this step and the k-1 after it (same episode)
+ACTION_CHUNK_MASK = "action_chunk_mask"  # bool [k]: False past the episode's end
+POSE_NORM = (PRED, "pose_norm")  # the predicted pose in the normalised action space (training chain)
 IS_INIT = "is_init"  # bool [1]: written by torchrl's InitTracker on reset
 
 

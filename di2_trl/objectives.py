@@ -149,40 +149,56 @@ class ActionLoss(_Base):
     @dataclass
     class _AcceptedKeys:
         pose: NestedKey = keys.POSE
+        pose_norm: NestedKey = keys.POSE_NORM
         gripper_logit: NestedKey = keys.GRIPPER_LOGIT
         action: NestedKey = keys.ACTION
         expert_action: NestedKey = keys.EXPERT_ACTION
+        action_chunk: NestedKey = keys.ACTION_CHUNK
+        action_chunk_mask: NestedKey = keys.ACTION_CHUNK_MASK
         mask: NestedKey = keys.MASK
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     out_keys = ["loss_pose", "loss_gripper"]
 
-    def __init__(self, network: TensorDictModuleBase | None = None, *, pose_loss: Literal["huber", "mse"] = "huber",
-                 gripper_weight: float = 0.01, huber_delta: float = 1.0) -> None:
+    def __init__(self, network: TensorDictModuleBase | None = None, *,
+                 pose_loss: Literal["huber", "mse", "l1"] = "huber", gripper_weight: float = 0.01,
+                 huber_delta: float = 1.0, norm: nn.Module | None = None) -> None:
         super().__init__(network)
-        if pose_loss not in ("huber", "mse"):
-            raise ValueError(f"ActionLoss: pose_loss = {pose_loss!r} is not 'huber' or 'mse'")
+        if pose_loss not in ("huber", "mse", "l1"):
+            raise ValueError(f"ActionLoss: pose_loss = {pose_loss!r} is not 'huber', 'mse' or 'l1'")
         self.pose_loss, self.gripper_weight, self.huber_delta = pose_loss, gripper_weight, huber_delta
+        # action normalisation (modules.head.PoseNorm): the pose is compared in the normalised space
+        self.norm = norm
 
     def action_terms(self, td: TensorDictBase) -> dict[str, torch.Tensor]:
         k = self.tensor_keys
-        pose = _get(td, k.pose, "ActionLoss")
+        normed = self.norm is not None and getattr(self.norm, "enabled", False)
+        pose = _get(td, k.pose_norm if normed else k.pose, "ActionLoss")
         logit = _get(td, k.gripper_logit, "ActionLoss")
         # demonstrations collected with action noise carry the expert's clean action: that is the label
         label = k.expert_action if k.expert_action in td.keys(include_nested=True) else k.action
         action = _get(td, label, "ActionLoss")
+        w = _mask(td, pose, 2 if pose.dim() == action.dim() + 1 else 1, k.mask)
+        if pose.dim() == action.dim() + 1:  # a chunk head: [*B, T, k, 6] against the labels of the next k steps
+            label = k.action_chunk
+            action = _get(td, label, "ActionLoss (chunk head: a window buffer made with action_chunk = k)")
+            chunk_mask = _get(td, k.action_chunk_mask, "ActionLoss").reshape(action.shape[:-1])
+            w = w.unsqueeze(-1) * chunk_mask.to(w.device, torch.float32)  # steps past an episode's end: masked
         if action.shape[-1] != keys.ACTION_DIM or action.shape[:-1] != pose.shape[:-1]:
             raise ValueError(f"ActionLoss: {label!r} shape {list(action.shape)} does not match the prediction "
                              f"{list(pose.shape[:-1])} + [{keys.ACTION_DIM}]")
         target = action[..., : keys.POSE_DIM].to(pose.dtype)
+        if normed:
+            target = self.norm.normalize(target)
         if self.pose_loss == "huber":
             per = F.huber_loss(pose, target, reduction="none", delta=self.huber_delta).mean(-1)
+        elif self.pose_loss == "l1":
+            per = F.l1_loss(pose, target, reduction="none").mean(-1)
         else:
             per = F.mse_loss(pose, target, reduction="none").mean(-1)
         grip_t = (action[..., keys.POSE_DIM :] > 0).to(logit.dtype)
         bce = F.binary_cross_entropy_with_logits(logit, grip_t, reduction="none").mean(-1)
-        w = _mask(td, pose, 1, k.mask)
         return {"loss_pose": _masked_mean(per, w), "loss_gripper": self.gripper_weight * _masked_mean(bce, w)}
 
     def forward(self, td: TensorDictBase) -> TensorDict:
@@ -529,7 +545,7 @@ class LossConfig(Config):
 
     BOUNDS: ClassVar[dict[str, str]] = {"crd_temperature": "(0, inf)", "crd_negatives": "[1, inf)",
                                         "crd_momentum": "[0, 1)", "crd_dim": "[1, inf)"}
-    pose_loss: Literal["huber", "mse"] = "huber"  # release: Huber; paper: MSE
+    pose_loss: Literal["huber", "mse", "l1"] = "huber"  # release: Huber; paper: MSE; ACT / OpenVLA-OFT: L1
     gripper_weight: float = 0.01
     kd_weight: float = 1.0  # CMKD: weight of Σ_cams MSE(rgb tokens, depth tokens)
     kd_camera_reduction: Literal["sum", "mean"] = "sum"  # release: the cameras' MSEs summed
@@ -567,6 +583,11 @@ def make_loss(variant: str, stage: str, chains: Any, cfg: LossConfig | None = No
     if name == "codebook":
         return CodebookLoss(net)
     kw = {**(cfg.kwargs(variant) if cfg is not None else {}), **kw}
+    head = chains.cfg.head
+    if head.pose_low:  # action normalisation: the loss compares poses in the normalised space
+        from di2_trl.modules.head import PoseNorm
+
+        kw.setdefault("norm", PoseNorm(head.pose_low, head.pose_high))
     if variant == "crd":
         return CRDLoss(chains.cfg.width, cams, net, episodes=episodes, **kw)
     if variant in VARIANT_LOSSES:

@@ -24,6 +24,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from di2_trl import keys
+from di2_trl.modules.chunk_head import ChunkActionHead, ChunkEnsembleHead
 from di2_trl.modules.codebook import DepthAwareCodebook, codebook_module
 from di2_trl.modules.config import ModelConfig, component_args, component_target
 from di2_trl.modules.contracts import SLOTS, check_component
@@ -40,6 +41,7 @@ from di2_trl.modules.fusion import (
 )
 from di2_trl.modules.head import (
     ActionHead,
+    PoseNorm,
     RecurrentActionHead,
     TrainActionHead,
     head_input_module,
@@ -128,7 +130,9 @@ REGISTRY: dict[str, dict[str, Factory]] = {
             "mlp_wide": lambda c: MLPCompletion(c.dcm, _dcm_in(c), c.width, c.perceiver.latents, shape="wide")},
     "codebook": {"dac": lambda c: DepthAwareCodebook(c.codebook, c.width)},
     "fusion": {"gated_xattn": lambda c: GatedFusion(c.fusion, c.width)},
-    "head": {"lstm": lambda c: ActionHead(c.head, head_in_dim(c))},
+    # lstm: the paper's RoboFlamingo head (one action per step); chunk: the next head.chunk actions per step
+    "head": {"lstm": lambda c: ActionHead(c.head, head_in_dim(c)), "chunk": lambda c: ChunkActionHead(c.head,
+                                                                                                      head_in_dim(c))},
 }
 
 
@@ -408,11 +412,14 @@ def _chain(modules: nn.ModuleDict, cfg: ModelConfig, spec: VariantSpec, from_cac
     steps.append(_wrap("fusion", modules["fusion"], fusion_module, fin, [keys.LM_HIDDEN]))
     steps.append(pool_module())
     steps.append(head_input_module(cfg.head.use_proprio))
-    head = modules["head"]
+    head, norm = modules["head"], PoseNorm(cfg.head.pose_low, cfg.head.pose_high)
     if training:
-        steps.append(TrainActionHead(head))
+        steps.append(TrainActionHead(head, norm))
+    elif int(getattr(head, "chunk", 1)) > 1:  # a chunk head: ACT's temporal ensembling (or receding horizon)
+        steps.append(ChunkEnsembleHead(head, cfg.head.window, m=cfg.head.ensemble_m, execute=cfg.head.execute,
+                                       unnormalize=norm))
     else:
-        steps.append(RecurrentActionHead(head, cfg.head.window))
+        steps.append(RecurrentActionHead(head, cfg.head.window, unnormalize=norm))
     return TensorDictSequential(*steps)
 
 

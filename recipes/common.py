@@ -53,6 +53,7 @@ from di2_trl.recipes.data import (  # noqa: F401
     load_sampler_state,
     make_data,
     open_run_dataset,
+    pose_range,
     sampler_state,
     val_batches,
 )
@@ -104,6 +105,12 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     model_cfg = effective_model_config(cfg)
+    if model_cfg.head.normalize and not model_cfg.head.pose_low:
+        if cfg.init_from:
+            raise ConfigError(f"head.normalize: the head of init_from = '{cfg.init_from}' was trained without action "
+                              "normalisation; normalise a fresh head (pre-training with init_from='')")
+        low, high = pose_range(cfg)
+        model_cfg = model_cfg.replace(head={**model_cfg.head.to_dict(), "pose_low": low, "pose_high": high})
     check_init_code(cfg, model_cfg, trust_code)
     check_config(cfg, model_cfg)
     init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
@@ -124,7 +131,7 @@ def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
     depth = get_stage(cfg.stage).depth_data
     features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size, depth=depth,
                               device=cfg.train.device) if cfg.use_cache else None)
-    return make_data(cfg, ds, features, dist)
+    return make_data(cfg, ds, features, dist, action_chunk=int(getattr(chains.modules["head"], "chunk", 1)))
 
 
 class StageLoss(nn.Module):

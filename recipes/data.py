@@ -91,13 +91,27 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
     return load_feature_cache(ds, encoder)
 
 
+def pose_range(cfg: RunConfig) -> tuple[list[float], list[float]]:
+    """Per-dimension (min, max) of the pose labels over the run's datasets (their manifests' action statistics):
+    the bounds of the head's action normalisation (``head.normalize``)."""
+    from di2_trl.data.storage import open_dataset
+
+    if not cfg.datasets:
+        raise ConfigError("head.normalize: no dataset to take the action statistics from (datasets=[DIR, ...])")
+    stats = [open_dataset(d).action_stats() for d in cfg.datasets]
+    low = [min(s["min"][i] for s in stats) for i in range(keys.POSE_DIM)]
+    high = [max(s["max"][i] for s in stats) for i in range(keys.POSE_DIM)]
+    return low, high
+
+
 def sample_seed(cfg: RunConfig, rank: int = 0) -> int:
     """The seed of a rank's window sampler (order, augmentations): ``window.sample_seed``, moved by the rank and
     by ``train.seed``."""
     return cfg.window.sample_seed + 1000 * rank + 1_000_003 * cfg.train.seed
 
 
-def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo) -> RunData:
+def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: DistInfo, *,
+              action_chunk: int = 1) -> RunData:
     # the train config's batch size is the one that counts; each rank draws its own windows, and the
     # training seed picks them too (with train.seed 0 the order is the one of earlier runs): without it a
     # run whose every module is pre-trained, such as RGB-RF, came out bit-identical at every seed
@@ -110,9 +124,9 @@ def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: Di
         wcfg = wcfg.replace(rgb_float=False, depth=VARIANTS[cfg.variant].depth_branch)
     train_eps, val_eps = split_episodes(ds, wcfg.val_fraction, wcfg.split_seed)
     extra = [FeaturesToFloat()] if features is not None else []
-    tr = make_window_buffer(ds, train_eps, wcfg, features=features, extra_transforms=extra)
-    va = (make_window_buffer(ds, val_eps, wcfg, features=features, shuffle=False, extra_transforms=extra)
-          if val_eps else None)
+    kw = {"features": features, "extra_transforms": extra, "action_chunk": action_chunk}  # k > 1: a chunk head's
+    tr = make_window_buffer(ds, train_eps, wcfg, **kw)
+    va = make_window_buffer(ds, val_eps, wcfg, shuffle=False, **kw) if val_eps else None
     return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}),
                    split_record(ds, wcfg.val_fraction, wcfg.split_seed, val_eps), list(train_eps))
 

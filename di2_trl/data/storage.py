@@ -186,6 +186,7 @@ def write_dataset(
     data = TensorDict.load_memmap(root / mf.DATA_DIR, allow_pickle=False)
     fin = TensorDict.load_memmap(root / mf.FINAL_DIR, allow_pickle=False)
     arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin) | frames
+    stats = {k: action_stats(data.get(k)) for k in (keys.ACTION, keys.EXPERT_ACTION) if k in data.keys()}
     man = {
         "format": mf.FORMAT,
         "format_version": mf.FORMAT_VERSION,
@@ -201,9 +202,17 @@ def write_dataset(
         "num_episodes": len(episodes),
         "episodes": table,
         "arrays": arrays,
+        "action_stats": stats,  # per-dimension min/max/mean/std of the actions (the chunk head's normalisation)
     }
     atomic_write_json(root / mf.MANIFEST, man)
     return man
+
+
+def action_stats(actions: torch.Tensor) -> dict[str, list[float]]:
+    """Per-dimension ``min``, ``max``, ``mean``, ``std`` of an ``[N, 7]`` action column."""
+    a = torch.as_tensor(actions).double()
+    return {"min": a.amin(0).tolist(), "max": a.amax(0).tolist(), "mean": a.mean(0).tolist(),
+            "std": a.std(0, correction=0).tolist()}
 
 
 _OWN_ENTRIES = {"collect.json", mf.CONFIG, CHUNKS_DIR, mf.DATA_DIR, mf.FINAL_DIR, FRAMES_DIR, mf.VERIFIED}
@@ -294,6 +303,13 @@ class Dataset:
             torch.tensor([ep["start"] for ep in eps], dtype=torch.int64),
             torch.tensor([ep["length"] for ep in eps], dtype=torch.int64),
         )
+
+    def action_stats(self, key: str | None = None) -> dict[str, list[float]]:
+        """:func:`action_stats` of the label column (``expert_action`` where the data has it, else ``action``):
+        recorded in the manifest at collection, computed here for a dataset written before."""
+        key = key or (keys.EXPERT_ACTION if keys.EXPERT_ACTION in self.data.keys() else keys.ACTION)
+        recorded = (self.manifest.get("action_stats") or {}).get(key)
+        return recorded if recorded is not None else action_stats(self.data.get(key))
 
     def episode_tasks(self) -> torch.Tensor:
         return torch.tensor([ep["task_index"] for ep in self.manifest["episodes"]], dtype=torch.int64)

@@ -235,6 +235,20 @@ def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0) -> tup
     return sorted(train), sorted(val)
 
 
+def action_chunks(labels: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
+                  k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[N, k, 7]`` labels of each row and the ``k − 1`` rows after it in its episode, and the ``[N, k]`` mask that
+    is False past the episode's end (those entries repeat the episode's last label: masked in the loss)."""
+    n = labels.shape[0]
+    row = torch.arange(n, dtype=torch.int64)
+    end = torch.empty(n, dtype=torch.int64)  # the last row of each row's episode
+    for s0, length in zip(starts.tolist(), lengths.tolist(), strict=True):
+        end[s0: s0 + length] = s0 + length - 1
+    ahead = row[:, None] + torch.arange(k, dtype=torch.int64)[None, :]
+    mask = ahead <= end[:, None]
+    return labels[torch.minimum(ahead, end[:, None])], mask
+
+
 def make_window_buffer(
     ds: Dataset,
     episodes: Sequence[int] | None = None,
@@ -245,10 +259,13 @@ def make_window_buffer(
     shuffle: bool = True,
     augment: bool = True,
     extra_transforms: Sequence[Transform] = (),
+    action_chunk: int = 1,
 ) -> WindowReplayBuffer:
     """A window buffer over ``episodes`` of ``ds`` (all by default). With ``features`` (a feature
     cache, [N] rows aligned with the dataset) the batches carry the cached keys; images are then
-    left out unless ``images=True``."""
+    left out unless ``images=True``. ``action_chunk`` = k > 1: each frame also carries the label of the next
+    k − 1 steps (``"action_chunk"`` ``[k, 7]``, ``"action_chunk_mask"`` ``[k]``, :func:`action_chunks`) for a chunk
+    head; the label is the expert's action where the data has it, else the executed one."""
     cfg = cfg or WindowConfig()
     episodes = list(range(ds.num_episodes)) if episodes is None else list(episodes)
     starts, lengths = ds.episode_bounds()
@@ -265,6 +282,11 @@ def make_window_buffer(
         data = TensorDict({}, data.batch_size).update(data).update(features)
     if not cfg.depth:
         data = data.exclude(*[keys.depth(cam) for cam in ds.cameras])
+    if action_chunk > 1:
+        label = keys.EXPERT_ACTION if keys.EXPERT_ACTION in ds.data.keys() else keys.ACTION
+        chunk, chunk_mask = action_chunks(torch.as_tensor(ds.data.get(label)).float(), starts, lengths, action_chunk)
+        data = TensorDict({}, data.batch_size).update(data).update({keys.ACTION_CHUNK: chunk,
+                                                                     keys.ACTION_CHUNK_MASK: chunk_mask})
     with_images = keys.rgb(ds.cameras[0]) in data.keys(True) or keys.rgb(ds.cameras[0]) in frame_keys
     tfs: list[Transform] = []
     if with_images:

@@ -157,6 +157,9 @@ class HeadConfig(Config):
         "dropout": "[0, 1)",
         "proprio_dim": "[1, inf)",
         "window": "[1, inf)",
+        "chunk": "[1, 1000]",
+        "ensemble_m": "[0, inf)",
+        "execute": "[0, inf)",
     }
     hidden: int = 256
     # one layer at the CPU size: re-running a 2-layer LSTM over the 12-step window each control step
@@ -166,6 +169,26 @@ class HeadConfig(Config):
     use_proprio: bool = False
     proprio_dim: int = 15
     window: int = 12
+    # the chunk head (components={head: chunk}): k actions predicted per step (OpenVLA-OFT on LIBERO: 8), deployed
+    # with ACT's temporal ensembling, weights exp(-m·i) from the oldest prediction (ACT: m = 0.01), or with
+    # execute = n > 0 (receding horizon: a new chunk every n <= k steps)
+    chunk: int = 8
+    ensemble_m: float = 0.01
+    execute: int = 0
+    # action normalisation of the pose, min/max of the training data to [-1, 1] (empty: none, every checkpoint
+    # written before it); filled from the dataset by pre-training with head.normalize=true
+    normalize: bool = False
+    pose_low: tuple[float, ...] = ()
+    pose_high: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.execute > self.chunk:
+            raise ValueError(f"head.execute = {self.execute} must be <= head.chunk = {self.chunk} (a plan cannot "
+                             "run past its chunk)")
+        if len(self.pose_low) != len(self.pose_high) or len(self.pose_low) not in (0, 6):
+            raise ValueError(f"head.pose_low / head.pose_high: 6 values each (or both empty), got "
+                             f"{len(self.pose_low)} and {len(self.pose_high)}")
 
 
 @dataclasses.dataclass

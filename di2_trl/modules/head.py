@@ -82,40 +82,74 @@ class ActionHead(nn.Module):
         return self.pose(last), self.gripper(last)
 
 
+class PoseNorm(nn.Module):
+    """Per-dimension action normalisation of the pose, min/max to [−1, 1] (the range of the head's tanh):
+    ``normalize(p) = (p − offset) / scale`` with ``offset = (high + low) / 2``, ``scale = (high − low) / 2``.
+    A dimension with no spread (high = low: a pose axis the data never moves) keeps scale 1, so it maps to 0 and
+    back without a division by zero. Empty bounds: the identity (every checkpoint written before normalisation).
+    The bounds live in the model config (``head.pose_low`` / ``head.pose_high``), so checkpoints carry them; the
+    buffers are not saved."""
+
+    def __init__(self, low: list[float] | tuple[float, ...] = (), high: list[float] | tuple[float, ...] = ()) -> None:
+        super().__init__()
+        self.enabled = bool(low) or bool(high)
+        if self.enabled and not (len(low) == len(high) == keys.POSE_DIM):
+            raise ValueError(f"head.pose_low / head.pose_high: need {keys.POSE_DIM} values each (one per pose "
+                             f"dimension), got {len(low)} and {len(high)}")
+        lo = torch.tensor(list(low) or [-1.0] * keys.POSE_DIM, dtype=torch.float32)
+        hi = torch.tensor(list(high) or [1.0] * keys.POSE_DIM, dtype=torch.float32)
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or bool((hi < lo).any()):
+            raise ValueError(f"head.pose_low / head.pose_high must be finite with low <= high, got {lo.tolist()} "
+                             f"and {hi.tolist()}")
+        scale = (hi - lo) / 2
+        self.register_buffer("offset", (hi + lo) / 2, persistent=False)
+        self.register_buffer("scale", torch.where(scale > 0, scale, torch.ones_like(scale)), persistent=False)
+
+    def normalize(self, pose: torch.Tensor) -> torch.Tensor:
+        return (pose - self.offset.to(pose.dtype)) / self.scale.to(pose.dtype) if self.enabled else pose
+
+    def unnormalize(self, pose: torch.Tensor) -> torch.Tensor:
+        return pose * self.scale.to(pose.dtype) + self.offset.to(pose.dtype) if self.enabled else pose
+
+
 class RecurrentActionHead(TensorDictModuleBase):
     """Deployment head: append this frame to the rolling window, run the LSTM over it, act.
 
     ``[B]`` (or unbatched) frames; the core is any head of the slot's contract
     (:class:`di2_trl.modules.contracts.HeadSlot`). The window lives in ``("history", "head_in")`` [T, D] (oldest
     first, valid entries at the front) and ``("history", "len")``; the updated window is written
-    under ``"next"`` so that ``step_mdp`` carries it to the next step.
+    under ``"next"`` so that ``step_mdp`` carries it to the next step. ``unnormalize``: the head's pose is in the
+    normalised action space (:class:`PoseNorm`); the action is mapped back to the env's units.
     """
 
-    def __init__(self, core: nn.Module, window: int) -> None:
+    def __init__(self, core: nn.Module, window: int, *, unnormalize: nn.Module | None = None) -> None:
         super().__init__()
         self.core = core
         self.window = window
+        self.norm = unnormalize if unnormalize is not None else PoseNorm()
         self.in_keys = [keys.HEAD_IN, keys.HISTORY_FEATURES, keys.HISTORY_LEN, keys.IS_INIT]
         self.out_keys = [keys.POSE, keys.GRIPPER_LOGIT, keys.ACTION,
                          ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
 
+    def state_spec(self) -> dict:
+        """The recurrent state under ``"history"``: name → spec (per env)."""
+        from torchrl.data import Unbounded
+
+        return {"head_in": Unbounded(shape=(self.window, self.core.in_dim)),
+                "len": Unbounded(shape=(1,), dtype=torch.int64)}
+
     def make_tensordict_primer(self):  # noqa: ANN201 - torchrl type
-        """A ``TensorDictPrimer`` that adds the (zero) rolling window to the env's reset output."""
-        from torchrl.data import Composite, Unbounded
+        """A ``TensorDictPrimer`` that adds the (zero) recurrent state to the env's reset output."""
+        from torchrl.data import Composite
         from torchrl.envs import TensorDictPrimer
 
-        spec = Composite({
-            keys.HISTORY: Composite({
-                "head_in": Unbounded(shape=(self.window, self.core.in_dim)),
-                "len": Unbounded(shape=(1,), dtype=torch.int64),
-            })
-        })
-        return TensorDictPrimer(spec, default_value=0.0)
+        return TensorDictPrimer(Composite({keys.HISTORY: Composite(self.state_spec())}), default_value=0.0)
 
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
+    def window_step(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Append this frame to the window (reset where ``is_init``); the core's output at its last valid frame,
+        the new window and its length, all ``[B, ...]``."""
         x = td.get(keys.HEAD_IN)
-        unbatched = x.dim() == 1
-        if unbatched:
+        if x.dim() == 1:
             x = x.unsqueeze(0)
         b, d, T = x.shape[0], x.shape[-1], self.window
         hist = td.get(keys.HISTORY_FEATURES, None)
@@ -136,14 +170,29 @@ class RecurrentActionHead(TensorDictModuleBase):
             pose, grip = self.core.last(hist, n)
         else:
             pose, grip = last_from_forward(self.core, hist, n)
-        action = torch.cat([pose, torch.where(grip > 0, 1.0, -1.0)], -1)
-        if unbatched:
-            pose, grip, action, hist, n = (t.squeeze(0) for t in (pose, grip, action, hist, n))
+        return pose, grip, hist, n
+
+    def to_action_units(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.norm.unnormalize(pose)
+
+    def write(self, td: TensorDictBase, pose: torch.Tensor, grip: torch.Tensor, action: torch.Tensor,
+              hist: torch.Tensor, n: torch.Tensor) -> None:
+        if td.get(keys.HEAD_IN).dim() == 1:
+            hist, n = hist.squeeze(0), n.squeeze(0)
         td.set(keys.POSE, pose)
         td.set(keys.GRIPPER_LOGIT, grip)
         td.set(keys.ACTION, action)
         td.set(("next", *keys.HISTORY_FEATURES), hist)
         td.set(("next", *keys.HISTORY_LEN), n)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        unbatched = td.get(keys.HEAD_IN).dim() == 1
+        pose, grip, hist, n = self.window_step(td)
+        pose = self.to_action_units(pose)
+        action = torch.cat([pose, torch.where(grip > 0, 1.0, -1.0)], -1)
+        if unbatched:
+            pose, grip, action = (t.squeeze(0) for t in (pose, grip, action))
+        self.write(td, pose, grip, action, hist, n)
         return td
 
 
@@ -157,13 +206,16 @@ def head_input_module(use_proprio: bool) -> TensorDictModule:
 
 
 class TrainActionHead(TensorDictModuleBase):
-    """Training head over ``[B, T]`` windows; uses ``"mask"`` (episode-start padding) when present."""
+    """Training head over ``[B, T]`` windows; uses ``"mask"`` (episode-start padding) when present. With action
+    normalisation (``norm``) the core predicts normalised poses: they are written to ``("pred", "pose_norm")`` (what
+    the loss compares with the normalised targets) and, in the env's units, to ``("pred", "pose")``."""
 
-    def __init__(self, core: nn.Module) -> None:
+    def __init__(self, core: nn.Module, norm: PoseNorm | None = None) -> None:
         super().__init__()
         self.core = core
+        self.norm = norm if norm is not None else PoseNorm()
         self.in_keys = [keys.HEAD_IN, keys.MASK]
-        self.out_keys = [keys.POSE, keys.GRIPPER_LOGIT]
+        self.out_keys = [keys.POSE, keys.GRIPPER_LOGIT] + ([keys.POSE_NORM] if self.norm.enabled else [])
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         mask = td.get(keys.MASK, None)
@@ -173,6 +225,9 @@ class TrainActionHead(TensorDictModuleBase):
         else:
             mask = None
         pose, grip = self.core(x, mask)
+        if self.norm.enabled:
+            td.set(keys.POSE_NORM, pose)
+            pose = self.norm.unnormalize(pose)
         td.set(keys.POSE, pose)
         td.set(keys.GRIPPER_LOGIT, grip)
         return td
