@@ -54,8 +54,20 @@ DepthSource = Literal["real", "pred", "q_real", "q_pred"] | None
 
 
 @dataclasses.dataclass(frozen=True)
+class PaperNumbers:
+    """A method's success % in the paper (LIBERO, 50 trials per task); None where the paper has no such row."""
+
+    rgb: float | None = None  # Table II, RGB-only input: the average over the suites
+    rgb_suites: Mapping[str, float] = dataclasses.field(default_factory=dict)  # Table II per suite, where given
+    rgbd: float | None = None  # Table I, RGB-D input (DI²'s: Ours*, its codebook fed real depth)
+    ablation: float | None = None  # Table III
+    ablation_row: str = ""  # Table III's name of the row
+
+
+@dataclasses.dataclass(frozen=True)
 class VariantSpec:
-    """What a variant computes; ``train_depth``/``deploy_depth`` name the depth tokens fused."""
+    """What a variant computes; ``train_depth``/``deploy_depth`` name the depth tokens fused. Its method facts
+    (``label``, ``tables``, ``paper``) are what every report reads."""
 
     depth_branch: bool = False  # Proj_depth on real depth (training)
     completion: bool = False  # DCM (or its MLP ablation)
@@ -69,28 +81,47 @@ class VariantSpec:
     rgb_only: bool = True  # the deployment chain reads no depth key
     # the variant's default component per slot (registry names); cfg.components overrides them
     components: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    label: str = ""  # the method's name in the tables (the paper's where it has one)
+    rgbd_label: str = ""  # its name with RGB-D input where that is another method of the paper (Ours*)
+    # the study's tables it is a row of: "I" (RGB-D input), "II" (RGB-only input), "III" (the ablation)
+    tables: tuple[str, ...] = ()
+    paper: PaperNumbers = PaperNumbers()
 
 
+# in the order of the tables (a report lists methods in this order)
 VARIANTS: dict[str, VariantSpec] = {
-    "rgb": VariantSpec(),
-    "rgbd": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real"),
-    "data_aug": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", dropout=True),
+    "rgb": VariantSpec(label="RGB-RF", tables=("II",), paper=PaperNumbers(
+        rgb=57.95, rgb_suites={"object": 86.2, "spatial": 69.6, "long": 24.2, "goal": 51.8})),
+    "rgbd": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", label="RGB-D-RF",
+                        tables=("I", "II"), paper=PaperNumbers(rgb=15.65, rgbd=61.25)),
+    "data_aug": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", dropout=True,
+                            label="Data Aug", tables=("I", "II"), paper=PaperNumbers(rgb=54.50, rgbd=58.45)),
     "mm_prompt": VariantSpec(depth_branch=True, train_depth="real", rgbd_deploy_depth="real", dropout=True,
-                             prompts=True),
-    "cmkd": VariantSpec(depth_branch=True, teacher=True),
-    "crd": VariantSpec(depth_branch=True, teacher=True),
+                             prompts=True, label="MM Prompt", tables=("I", "II"),
+                             paper=PaperNumbers(rgb=48.90, rgbd=58.75)),
+    "cmkd": VariantSpec(depth_branch=True, teacher=True, label="CMKD", tables=("II",), paper=PaperNumbers(rgb=50.60)),
+    "crd": VariantSpec(depth_branch=True, teacher=True, label="CRD", tables=("II",), paper=PaperNumbers(rgb=47.60)),
     "di2_gt": VariantSpec(depth_branch=True, codebook=True, train_depth="q_real", deploy_depth="q_real",
-                          rgbd_deploy_depth="q_real", rgb_only=False),
+                          rgbd_deploy_depth="q_real", rgb_only=False, label="Ours* (real depth)"),
     "di2": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
-                       deploy_depth="q_pred", rgbd_deploy_depth="q_real"),
-    "di2_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
-                              rgbd_deploy_depth="real"),
+                       deploy_depth="q_pred", rgbd_deploy_depth="q_real", label="DI²",
+                       rgbd_label="Ours* (DI² with real depth)", tables=("I", "II", "III"),
+                       paper=PaperNumbers(rgb=63.15, rgb_suites={"object": 78.6, "spatial": 71.2, "long": 36.4,
+                                                                 "goal": 66.4},
+                                          rgbd=63.95, ablation=63.15, ablation_row="DCM + DAC")),
     # Table III's first row: no DCM (the release's MLP in its place) and no DAC
     "di2_mlp_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
-                                  rgbd_deploy_depth="real", components={"dcm": "mlp"}),
+                                  rgbd_deploy_depth="real", components={"dcm": "mlp"},
+                                  label="DI² w/o DCM, w/o DAC (MLP)", tables=("III",),
+                                  paper=PaperNumbers(ablation=36.95, ablation_row="w/o DCM, w/o DAC")),
+    "di2_no_dac": VariantSpec(depth_branch=True, completion=True, train_depth="real", deploy_depth="pred",
+                              rgbd_deploy_depth="real", label="DI² w/o DAC (DCM only)", tables=("III",),
+                              paper=PaperNumbers(ablation=60.20, ablation_row="DCM only")),
     # not a row of the paper: the MLP in place of the DCM, with the codebook
     "di2_mlp": VariantSpec(depth_branch=True, completion=True, codebook=True, train_depth="q_real",
-                           deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"}),
+                           deploy_depth="q_pred", rgbd_deploy_depth="q_real", components={"dcm": "mlp"},
+                           label="DI² MLP + DAC (not in the paper)", tables=("III",),
+                           paper=PaperNumbers(ablation_row="not in the paper (MLP + DAC)")),
 }
 
 # the one list of the training stages and of the variants each trains (recipes, CLI and configs import these)

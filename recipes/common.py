@@ -263,7 +263,7 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
     if cfg.use_cache and not model_cfg.vit.freeze:
         raise ConfigError("use_cache=true needs a frozen ViT (model.vit.freeze=true); "
                           "set use_cache=false to train the ViT on images")
-    if cfg.variant in ("cmkd", "crd") and not cfg.teacher_from:
+    if VARIANTS[cfg.variant].teacher and not cfg.teacher_from:
         raise ConfigError(f"variant '{cfg.variant}' distils from a trained depth branch: set teacher_from to a "
                           "warm-up run (e.g. teacher_from=runs/di2/warmup)")
 

@@ -158,7 +158,7 @@ class StageRun:
 
 def stage_runs(p: PipelineConfig) -> list[StageRun]:
     """The pipeline's training runs in the order :func:`main` runs them: the variant's stages, each from the
-    previous one's model, then the baselines from ``init_from`` (cmkd / crd with the warm-up as teacher)."""
+    previous one's model, then the baselines from ``init_from`` (a distilling one with the warm-up as teacher)."""
     root = Path(p.out_dir)
     runs: list[StageRun] = []
     init, after = p.init_from, ()
@@ -169,7 +169,7 @@ def stage_runs(p: PipelineConfig) -> list[StageRun]:
         init, after = str(out / MODEL_DIR), (stage,)
     budget = p.train_of("baseline")
     for name in p.baselines:
-        teacher = str(root / "warmup" / MODEL_DIR) if name in ("cmkd", "crd") else ""
+        teacher = str(root / "warmup" / MODEL_DIR) if VARIANTS[name].teacher else ""
         runs.append(StageRun(f"baselines/{name}", stage_config(p, "baseline", name, budget, p.init_from,
                                                                root / "baselines" / name, teacher),
                              ("warmup",) if teacher else ()))

@@ -20,6 +20,30 @@ DEFAULT_TASKS = ("goal/open_drawer", "goal/red_cube_in_bowl")
 METHODS = {"RGB-RF (rgb fine-tune)": ("rgb", "rgb"), "DI² (ours)": ("finetune", "di2")}  # name: (ckpt, eval dir)
 
 
+def pipeline_config(data: str | Path, init: str | Path, out: str | Path, *, steps: int = 300,
+                    batch_size: int = 16) -> Any:
+    """The quickstart's training: DI²'s pipeline and the RGB baseline, each stage as its YAML
+    (``recipes/configs/<stage>.yaml``) says but for the budgets, batch and warm-up stated here (and the
+    warm-up's and fine-tuning's learning rate, the small study's)."""
+    from di2_trl.recipes import pipeline
+
+    _, window = pipeline.init_policy_shape(init)
+    train = {"batch_size": batch_size, "ckpt_every": max(1, steps // 2), "val_every": max(1, steps // 2),
+             "val_batches": 2}
+    return pipeline.PipelineConfig.from_dict({
+        "variant": "di2",
+        "datasets": [str(data)],
+        "init_from": str(init),
+        "out_dir": str(Path(out) / "train"),
+        "window": pipeline.release_windows(window),
+        "warmup": {**train, "steps": steps, "optim": {"lr": 3e-4, "warmup_steps": 10}},
+        "align": {**train, "steps": steps, "optim": {"warmup_steps": 10}},
+        "codebook": {**train, "steps": max(1, steps // 2)},
+        "finetune": {**train, "steps": steps, "optim": {"lr": 3e-4, "warmup_steps": 10}},
+        "baselines": ["rgb"],
+    }, source="quickstart")
+
+
 def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: int | None = None, steps: int = 300,
         batch_size: int = 16, trials: int = 10, max_steps: int | None = None, workers: int = 2,
         init_from: str = "shipped", progress: bool = True,
@@ -37,7 +61,7 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     init = resolve_checkpoint(init_from)
-    init_size, window = pipeline.init_policy_shape(init)
+    init_size, _ = pipeline.init_policy_shape(init)
     size = size or init_size
     tasks = list(tasks) or list(DEFAULT_TASKS)
 
@@ -47,20 +71,7 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
     data = collect(ccfg, out / "data", workers=workers, progress=progress)
 
     log(f"[2/4] DI² (warmup -> align -> codebook -> finetune) and the RGB baseline from {init}")
-    train = {"batch_size": batch_size, "ckpt_every": max(1, steps // 2), "val_every": max(1, steps // 2),
-             "val_batches": 2, "log_every": 10}
-    pcfg = pipeline.PipelineConfig.from_dict({
-        "variant": "di2",
-        "datasets": [str(data)],
-        "init_from": str(init),
-        "out_dir": str(out / "train"),
-        "window": pipeline.release_windows(window),
-        "warmup": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 3e-4, "warmup_steps": 10}},
-        "align": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 1e-3, "warmup_steps": 10}},
-        "codebook": {**train, "steps": max(1, steps // 2), "optim": {"name": "adam", "lr": 3e-4, "warmup_steps": 0}},
-        "finetune": {**train, "steps": steps, "optim": {"name": "adamw", "lr": 3e-4, "warmup_steps": 10}},
-        "baselines": ["rgb"],
-    }, source="quickstart")
+    pcfg = pipeline_config(data, init, out, steps=steps, batch_size=batch_size)
     ckpts = pipeline.main(pcfg, resume=True)
 
     log(f"[3/4] evaluating with RGB-only input: {trials} trials x {len(tasks)} tasks")

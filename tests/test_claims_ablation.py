@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from di2_trl.evaluation.study_report import _claims_md, claims_from
+from di2_trl.study.report import _claims_md, claims_from
 
 
 def _cmp(effects: dict[tuple[str, str], tuple[float, float]]):

@@ -138,7 +138,7 @@ def test_rgb_and_depth_of_a_camera_shift_by_one_offset_through_the_buffer(tmp_pa
 def test_the_di2_configs_use_512_codes(tmp_path):
     from di2_trl.recipes.common import load_run_config
     from di2_trl.recipes.pipeline import PipelineConfig
-    from di2_trl.recipes.reproduce import ReproduceConfig
+    from di2_trl.study.config import ReproduceConfig
 
     assert load_run_config(None, stage="pretrain").model.codebook.num_codes == 512
     assert "codebook.num_codes=512" in load_run_config(None, stage="warmup").model_overrides

@@ -10,7 +10,8 @@ import pytest
 from di2_trl.config import ConfigError
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.recipes.common import run_stage
-from di2_trl.recipes.reproduce import ReproduceConfig, eval_config, eval_plan, load_config
+from di2_trl.study.config import ReproduceConfig, load_config
+from di2_trl.study.runs import eval_config, eval_plan
 from tests.test_recipes import tiny_run
 
 TASKS = ["object/red_can_in_basket", "goal/open_drawer"]

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from di2_trl import envs
-from di2_trl.recipes.reproduce import ABLATIONS, BASELINES, load_config
-from di2_trl.recipes.reproduce_plan import RATES, RatesError, load_rates, make_plan
+from di2_trl.study.config import ABLATIONS, BASELINES, load_config
+from di2_trl.study.plan import RATES, RatesError, load_rates, make_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,7 +131,7 @@ def test_cli_plan_prints_and_writes_without_running(tmp_path, capsys):
 
 
 def test_the_phases_come_after_what_they_need():
-    from di2_trl.recipes.reproduce_phases import study_phases
+    from di2_trl.study.phases import study_phases
 
     phases = study_phases(load_config("small", []), probe_budget=2)
     seen: set[str] = set()

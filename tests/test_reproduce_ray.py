@@ -9,13 +9,13 @@ import pytest
 
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.recipes.common import run_stage
-from di2_trl.recipes.reproduce import load_config
+from di2_trl.study.config import load_config
 from tests.test_recipes import tiny_run
 from tests.test_reproduce import TASKS
 
 ray = pytest.importorskip("ray")
 
-from di2_trl.recipes.reproduce_ray import PhaseFailedError, is_done, record_path, run_ray  # noqa: E402
+from di2_trl.study.ray_backend import PhaseFailedError, is_done, record_path, run_ray  # noqa: E402
 
 TINY = ["demos=2", "size=32", "trials=1", "workers=1", "batch_size=2", "warmup_steps=2", "align_steps=2",
         "codebook_steps=1", "finetune_steps=2", "max_steps=3", "videos=0", "analysis_episodes=1", "noise_tasks=1",
@@ -73,7 +73,7 @@ def test_ray_study_stops_naming_the_failed_phase_and_resumes(tmp_path, local_ray
 def test_an_unreachable_address_is_refused_naming_it():
     import socket
 
-    from di2_trl.recipes.reproduce_ray import connect
+    from di2_trl.study.ray_backend import connect
 
     with socket.socket() as s:  # a port that nothing listens on
         s.bind(("127.0.0.1", 0))

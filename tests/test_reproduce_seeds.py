@@ -8,7 +8,7 @@ import json
 import pytest
 
 from di2_trl.evaluation.stats import mcnemar_exact
-from di2_trl.recipes.reproduce import ReproduceConfig, load_config
+from di2_trl.study.config import ReproduceConfig, load_config
 from tests.test_reproduce import TASKS
 
 
@@ -68,7 +68,7 @@ def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
     for needle in ("2 fine-tuning seeds", "| method | seed 0 | seed 1 | pooled |", "95 % CI", "Science goals",
                    "[seed 1](seed1/RESULTS.md)", "RGB-D-RF"):
         assert needle in text, needle
-    from di2_trl.evaluation.study_report import publish
+    from di2_trl.study.report import publish
 
     pub = publish(out, tmp_path / "pub" / "RESULTS.md")
     assert "](results/seed1/RESULTS.md)" in pub.read_text()
@@ -87,7 +87,7 @@ def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
 
 
 def test_seed_phases_and_config_errors():
-    from di2_trl.recipes.reproduce_phases import study_phases
+    from di2_trl.study.phases import study_phases
 
     cfg = load_config("small", ["seeds=2", "methods=[rgb,di2]"])
     phases = study_phases(cfg)
@@ -115,8 +115,8 @@ def test_seed_phases_run_one_by_one_as_ray_runs_them(tmp_path):
     scheduler writes before each report: the seeds' studies and the pooled report come out."""
     from di2_trl.data.synthetic import make_synthetic_dataset
     from di2_trl.recipes.common import run_stage
-    from di2_trl.recipes.reproduce_phases import REPORT, run_phase, study_phases
-    from di2_trl.recipes.reproduce_ray import write_timing
+    from di2_trl.study.phases import REPORT, run_phase, study_phases
+    from di2_trl.study.ray_backend import write_timing
     from tests.test_recipes import tiny_run
 
     data = make_synthetic_dataset(tmp_path / "syn", episodes_per_task=3, tasks=1, size=16)
@@ -138,7 +138,7 @@ def test_seed_phases_run_one_by_one_as_ray_runs_them(tmp_path):
 
 def test_a_study_may_grow_by_methods_only(tmp_path):
     from di2_trl.config import load_yaml
-    from di2_trl.recipes.reproduce import check_study_dir
+    from di2_trl.study.config import check_study_dir
 
     def cfg(*over: str) -> ReproduceConfig:
         return load_config("small", [f"out_dir={tmp_path}", *over])
@@ -156,7 +156,7 @@ def test_a_study_may_grow_by_methods_only(tmp_path):
     # an analysis written before the study grew is redone when its checkpoints are no longer the study's
     from pathlib import Path
 
-    from di2_trl.recipes.reproduce import _done
+    from di2_trl.study.runs import _done
 
     done = tmp_path / "action_error.json"
     done.write_text(json.dumps({"checkpoints": ["t/di2"], "summary": {}}))

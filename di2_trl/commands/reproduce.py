@@ -1,4 +1,4 @@
-"""``di2 reproduce --scale small|paper [key=value ...]``: the paper's study (``recipes/reproduce.py``)."""
+"""``di2 reproduce --scale small|paper [key=value ...]``: the paper's study (:mod:`di2_trl.study`)."""
 
 from __future__ import annotations
 
@@ -40,9 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from di2_trl.evaluation.study_report import publish
-    from di2_trl.recipes.reproduce import load_config
-    from di2_trl.recipes.reproduce import run as run_study
+    from di2_trl.study.config import load_config
+    from di2_trl.study.report import publish
+    from di2_trl.study.reproduce import run as run_study
 
     overrides = list(args.overrides) + ([f"seeds={args.seeds}"] if args.seeds is not None else [])
     cfg = load_config(args.scale, overrides)
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
     if args.plan:
-        from di2_trl.recipes.reproduce_plan import RATES, load_rates, make_plan, plan_markdown, write_plan
+        from di2_trl.study.plan import RATES, load_rates, make_plan, plan_markdown, write_plan
 
         plan = make_plan(cfg, load_rates(args.rates or RATES), args.probe_budget)
         print(plan_markdown(plan))
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "ray":
         import sys
 
-        from di2_trl.recipes.reproduce_ray import PhaseFailedError, run_ray
+        from di2_trl.study.ray_backend import PhaseFailedError, run_ray
 
         try:
             path = run_ray(cfg, address=args.address, probe_budget=args.probe_budget, max_retries=args.max_retries,

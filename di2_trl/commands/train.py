@@ -1,8 +1,10 @@
-"""``di2 train STAGE --config FILE [--resume] [--trust-code] [key=value ...]``: run one training recipe."""
+"""``di2 train STAGE --config FILE [--resume] [--trust-code] [key=value ...]``: run one training recipe;
+``--preset small|paper|quickstart``: the stage's training as that study (or the quickstart) runs it."""
 
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 HELP = ("train the shared ViT (encoder), a stage (pretrain, warmup, align, codebook, finetune), a baseline, "
         "or the whole pipeline")
@@ -25,6 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in out_dir")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="small, paper (the study's scales) or quickstart: start from the config that preset "
+                        "trains this stage with (its YAML but for what the preset states); the overrides apply "
+                        "over it. With --print-config: exactly what the study runs")
     p.add_argument("--trust-code", action="store_true",
                    help="import the components that the init_from checkpoint's config names by import path "
                         "(pkg.mod:Obj); without it they are refused. Paths in your own config/overrides need no flag")
@@ -34,8 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _split(args: argparse.Namespace) -> None:
-    """Move --resume / --overwrite / --print-config / --trust-code / --config FILE / --help given among the
-    overrides to their attributes."""
+    """Move --resume / --overwrite / --print-config / --trust-code / --config FILE / --preset NAME / --help given
+    among the overrides to their attributes."""
     rest, items = [], list(args.overrides)
     while items:
         item = items.pop(0)
@@ -49,12 +55,13 @@ def _split(args: argparse.Namespace) -> None:
             args.trust_code = True
         elif item in ("-h", "--help"):  # after STAGE argparse passes it on: show that stage's config keys
             args.stage_help = True
-        elif item == "--config":
+        elif item in ("--config", "--preset"):
             if not items:
-                raise ValueError("--config needs a file")
-            args.config = items.pop(0)
-        elif item.startswith("--config="):
-            args.config = item.split("=", 1)[1]
+                raise ValueError(f"{item} needs a value")
+            setattr(args, item[2:], items.pop(0))
+        elif item.startswith(("--config=", "--preset=")):
+            name, value = item[2:].split("=", 1)
+            setattr(args, name, value)
         elif item.startswith("-"):
             raise ValueError(f"unknown option {item!r} (overrides are key=value)")
         else:
@@ -69,12 +76,15 @@ def run(args: argparse.Namespace) -> int:
 
     _split(args)
     if getattr(args, "stage_help", False):
-        print(f"usage: di2 train {args.stage} [--config FILE] [--resume] [--overwrite] [--print-config] "
-              "[--trust-code] [key=value ...]\n\n"
+        print(f"usage: di2 train {args.stage} [--config FILE | --preset NAME] [--resume] [--overwrite] "
+              "[--print-config] [--trust-code] [key=value ...]\n\n"
               "The options are those of `di2 train --help`. Every key of the config below (from --config, "
-              "or recipes/configs/<stage>.yaml, with the overrides given) can be overridden as key=value, "
-              "a nested one by its dotted path (train.steps=100, 'window.random_shift={front: 4}').\n")
+              "--preset's study or recipes/configs/<stage>.yaml, with the overrides given) can be overridden as "
+              "key=value, a nested one by its dotted path (train.steps=100, 'window.random_shift={front: 4}').\n")
         args.print_config = True
+    if getattr(args, "preset", None) and (args.stage in ("pipeline", "encoder", "pretrain") or args.config):
+        raise ValueError(f"--preset {args.preset}: a preset gives the config of a stage it trains (warmup, align, "
+                         "codebook, finetune, baseline or a baseline's name), without --config")
     if args.stage == "pipeline":
         from di2_trl.recipes import pipeline
         from di2_trl.recipes.common import CONFIG_DIR
@@ -103,13 +113,30 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.policies import BASELINE_VARIANTS
     from di2_trl.recipes.common import load_run_config, run_stage
 
-    if args.stage in BASELINE_VARIANTS:
-        stage, over = "baseline", [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]
+    if getattr(args, "preset", None):
+        cfg = _preset_config(args)
+    elif args.stage in BASELINE_VARIANTS:
+        over = [f"variant={args.stage}", f"out_dir=runs/baselines/{args.stage}", *args.overrides]
+        cfg = load_run_config(args.config, over, stage="baseline")
     else:
-        stage, over = args.stage, list(args.overrides)
-    cfg = load_run_config(args.config, over, stage=stage)
+        cfg = load_run_config(args.config, list(args.overrides), stage=args.stage)
     if args.print_config:
         print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
         return 0
     print(run_stage(cfg, resume=args.resume, overwrite=args.overwrite, trust_code=args.trust_code))
     return 0
+
+
+def _preset_config(args: argparse.Namespace) -> Any:
+    """The RunConfig preset ``args.preset`` trains ``args.stage`` with (the variant: ``variant=`` among the
+    overrides, else the stage's YAML's), the overrides over it."""
+    from di2_trl.policies import BASELINE_VARIANTS
+    from di2_trl.recipes.common import load_run_config
+    from di2_trl.study.presets import check_preset, stage_config
+
+    check_preset(args.preset)
+    stage = "baseline" if args.stage in BASELINE_VARIANTS else args.stage
+    named = [o.split("=", 1)[1] for o in args.overrides if o.startswith("variant=")]
+    variant = args.stage if args.stage in BASELINE_VARIANTS else named[-1] if named else \
+        load_run_config(None, stage=stage).variant
+    return stage_config(args.preset, stage, variant).with_overrides(args.overrides, source=f"--preset {args.preset}")

@@ -27,6 +27,7 @@ from di2_trl.evaluation.analysis_replay import (
 )
 from di2_trl.io import atomic_write_json, atomic_write_text
 from di2_trl.media import save_figure
+from di2_trl.policies import VARIANTS
 
 _ACT = [keys.POSE, keys.GRIPPER_LOGIT]
 
@@ -36,12 +37,15 @@ def continuous_action(td: Any) -> torch.Tensor:
 
 
 def error_label(variant: str, kind: str) -> str:
-    """The name of a model's error curve: ``kind`` "pred" (its RGB-only path) or "bypass" (codebook bypassed)."""
+    """The name of a model's error curve: ``kind`` "pred" (its RGB-only path) or "bypass" (codebook bypassed),
+    from the variant's parts (:data:`di2_trl.policies.VARIANTS`): its completion module and its codebook."""
+    spec = VARIANTS.get(variant)
+    module = "MLP" if spec is not None and spec.components.get("dcm") == "mlp" else "DCM"
     if kind == "bypass":
-        return f"{variant}: {'MLP' if variant == 'di2_mlp' else 'DCM'} alone (codebook bypassed)"
-    return {"di2": "di2: DCM + DAC", "di2_mlp": "di2_mlp: MLP + DAC", "di2_no_dac": "di2_no_dac: DCM alone",
-            "di2_mlp_no_dac": "di2_mlp_no_dac: MLP alone"}.get(
-        variant, variant)
+        return f"{variant}: {module} alone (codebook bypassed)"
+    if spec is None or not spec.completion:
+        return variant
+    return f"{variant}: {module} {'+ DAC' if spec.codebook else 'alone'}"
 
 
 def action_error(checkpoints: Sequence[str | Path], dataset: str | Path, out_dir: str | Path, *,

@@ -11,22 +11,12 @@ from di2_trl.evaluation.stats import Rate, paired
 from di2_trl.evaluation.summary import nonfinite_episodes
 from di2_trl.io import atomic_write_text
 from di2_trl.media import save_figure
+from di2_trl.policies import VARIANTS
 
-PAPER_NAMES: dict[str, str] = {
-    "rgb": "RGB-RF",
-    "rgbd": "RGB-D-RF",
-    "data_aug": "Data Aug",
-    "mm_prompt": "MM Prompt",
-    "cmkd": "CMKD",
-    "crd": "CRD",
-    "di2_gt": "Ours* (real depth)",
-    "di2": "DI²",
-    "di2_mlp_no_dac": "DI² w/o DCM, w/o DAC (MLP)",
-    "di2_no_dac": "DI² w/o DAC (DCM only)",
-    "di2_mlp": "DI² MLP + DAC (not in the paper)",
-}
+# the methods' names and Table III's rows are facts of their VARIANTS entries (di2_trl.policies)
+PAPER_NAMES: dict[str, str] = {v: spec.label for v, spec in VARIANTS.items()}
 METHOD_ORDER = list(PAPER_NAMES)
-ABLATION = ("di2_mlp_no_dac", "di2_no_dac", "di2", "di2_mlp")  # Table III, then the extra row
+ABLATION = tuple(v for v, spec in VARIANTS.items() if "III" in spec.tables)  # Table III's rows (and our extra one)
 SUITE_ORDER = ("object", "spatial", "long", "goal")
 
 

@@ -13,4 +13,5 @@ train:
   ckpt_every: 250
   val_every: 250
   val_batches: 4
-  optim: {name: adamw, lr: 1.0e-4, weight_decay: 0.1, schedule: constant, warmup_steps: 50}
+  # lr 1e-3: what the small study ran (docs/RESULTS.md) and the quickstart runs; the paper scale states 1e-4
+  optim: {name: adamw, lr: 1.0e-3, weight_decay: 0.1, schedule: constant, warmup_steps: 50}

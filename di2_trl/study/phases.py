@@ -1,14 +1,16 @@
-"""The study of ``recipes/reproduce.py`` as a graph of phases: what each one does, what it needs first and
-how much work it is. ``di2 reproduce --plan`` prices the work with the measured rates
-(``recipes/reproduce_plan.py``); ``--backend ray`` runs the phases as Ray tasks (``recipes/reproduce_ray.py``).
+"""The study as its one sequence of phases: what each one does, what it needs first and how much work it is.
+The local run does them in this order (:mod:`di2_trl.study.reproduce`), ``--backend ray`` runs the same phases
+as Ray tasks (:mod:`di2_trl.study.ray_backend`) and ``di2 reproduce --plan`` prices them with the measured rates
+(:mod:`di2_trl.study.plan`).
 
 Phases (``name``: what it writes under ``out_dir``):
 - ``data/<suite>/<task>``: the task's demonstrations (``data/tasks/<suite>/<task>``; the episodes are a pure
-  function of seed, task and attempt, so they are those of the one-machine run);
-- ``data/combine``: the study's training dataset (:func:`recipes.reproduce.data_dir`);
+  function of seed, task and attempt);
+- ``data/combine``: the study's training dataset (:func:`di2_trl.study.config.data_dir`);
 - ``data/cache``: its frozen-ViT feature cache, built once before the trainings that read it;
 - ``train/<variant>/<stage>`` and ``train/di2/baselines/<variant>``: each training run of each pipeline,
-  after the run whose checkpoint it starts from (and cmkd / crd after their teacher, DI²'s warm-up); a stage
+  after the run whose checkpoint it starts from (and a distillation baseline after its teacher, DI²'s
+  warm-up); a stage
   that another variant trains alike is not a phase of its own (DI²'s warm-up and align serve the DCM alone);
 - ``eval/<modality>/<variant>``: each evaluation of the tables, after the training of its checkpoint;
 - ``analysis/actions``, ``analysis/features``, ``analysis/noise``: the analyses, after their checkpoints;
@@ -21,7 +23,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from di2_trl.recipes import reproduce as study
+from di2_trl.study import runs as jobs
+from di2_trl.study.config import ABLATIONS, DEPTH_INPUT, ReproduceConfig, data_dir, seed_config, seed_configs
 
 COLLECT, COMBINE, CACHE, TRAIN, EVAL = "collect", "combine", "cache", "train", "eval"
 OFFLINE, REPORT = "offline", "report"
@@ -51,14 +54,14 @@ class Phase:
     args: dict[str, Any] = dataclasses.field(default_factory=dict)  # what run_phase needs (JSON-able)
 
 
-def _task_steps(cfg: study.ReproduceConfig, tasks: list[str], trials: int) -> int:
+def _task_steps(cfg: ReproduceConfig, tasks: list[str], trials: int) -> int:
     """Env steps of ``trials`` episodes of each task, each to the step limit it is evaluated with."""
     from di2_trl import envs
 
     return sum(trials * (cfg.max_steps or envs.get_task(t).max_steps) for t in tasks)
 
 
-def _eval_work(cfg: study.ReproduceConfig, tasks: list[str], trials: int, runs: int = 1) -> Work:
+def _eval_work(cfg: ReproduceConfig, tasks: list[str], trials: int, runs: int = 1) -> Work:
     return Work(EVAL, runs * _task_steps(cfg, tasks, trials), "eval", runs=runs, episodes=runs * len(tasks) * trials)
 
 
@@ -68,7 +71,7 @@ def _train_work(run: Any) -> Work:
     return Work(TRAIN, t.steps * t.batch_size, key, steps=t.steps)
 
 
-def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phase]:
+def study_phases(cfg: ReproduceConfig, probe_budget: int = 0) -> list[Phase]:
     """Every phase of the study ``cfg`` (with a budget probe of ``probe_budget``× the steps), each after the
     phases it needs; reads only the initial checkpoint's header, runs nothing. With several seeds, each seed's
     phases are named ``seed<k>/…`` (and carry ``args["seed"]``), after the one dataset, and the pooled
@@ -76,7 +79,7 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
     from di2_trl.recipes.common import resolve_checkpoint
 
     init = resolve_checkpoint(cfg.init_from)
-    data = study.data_dir(cfg)
+    data = data_dir(cfg)
     phases = [Phase(f"data/{t}", COLLECT, (), (Work(COLLECT, cfg.demos, "collect", episodes=cfg.demos),),
                     {"task": t}) for t in cfg.tasks]
     phases.append(Phase("data/combine", COMBINE, tuple(p.name for p in phases)))
@@ -85,7 +88,7 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
     if cfg.seeds == 1:
         return phases + _seed_phases(cfg, data, init, probe_budget, "")
     reports = []
-    for k, sub in enumerate(study.seed_configs(cfg)):
+    for k, sub in enumerate(seed_configs(cfg)):
         prefix = f"seed{sub.seed}/"
         phases += [dataclasses.replace(p, args={**p.args, "seed": sub.seed})
                    for p in _seed_phases(sub, data, init, probe_budget if k == 0 else 0, prefix)]
@@ -94,7 +97,7 @@ def study_phases(cfg: study.ReproduceConfig, probe_budget: int = 0) -> list[Phas
     return phases
 
 
-def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budget: int, prefix: str) -> list[Phase]:
+def _seed_phases(cfg: ReproduceConfig, data: Path, init: Path, probe_budget: int, prefix: str) -> list[Phase]:
     """One seed's trainings, evaluations, analyses, budget probe and report, named ``prefix + …``."""
     from di2_trl.recipes import pipeline
 
@@ -102,7 +105,7 @@ def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budge
     ckpts: dict[str, Path] = {}
     made_by: dict[str, str] = {}
     trained_by: dict[Path, str] = {}  # run directory → the phase that trains it
-    for pcfg in study.pipeline_configs(cfg, data, init):
+    for pcfg in jobs.pipeline_configs(cfg, data, init):
         runs = pipeline.stage_runs(pcfg)
         out_of = {r.name: r.out for r in runs}
         for run in (r for r in runs if not r.reused):  # a reused run is the phase of the pipeline that trains it
@@ -110,15 +113,15 @@ def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budge
             after = tuple(trained_by[out_of[a]] for a in run.after) or ("data/cache",)
             trained_by[run.out] = name
             phases.append(Phase(name, TRAIN, after, (_train_work(run),), {"variant": pcfg.variant, "run": run.name}))
-            variant = _produces(pcfg, run)
+            variant = jobs.produces(pcfg, run)
             if variant:
                 ckpts[variant], made_by[variant] = run.model, name
-    for name, modality, ck, label in study.eval_plan(ckpts):
+    for name, modality, ck, label in jobs.eval_plan(ckpts):
         variant = next(v for v, p in ckpts.items() if p == ck)
         phases.append(Phase(f"{prefix}eval/{name}", EVAL, (made_by[variant],),
                             (_eval_work(cfg, cfg.tasks, cfg.trials),),
                             {"name": name, "modality": modality, "variant": variant, "label": label}))
-    compared = [v for v in ("di2", *study.ABLATIONS) if v in ckpts]
+    compared = [v for v in ("di2", *ABLATIONS) if v in ckpts]
     if len(compared) > 1:  # the action errors compare DI² with its ablations
         replay = Work(OFFLINE, cfg.analysis_episodes * len(compared), episodes=cfg.analysis_episodes)
         phases.append(Phase(f"{prefix}analysis/actions", OFFLINE, tuple(made_by[v] for v in compared), (replay,)))
@@ -127,111 +130,86 @@ def _seed_phases(cfg: study.ReproduceConfig, data: Path, init: Path, probe_budge
     phases.append(Phase(f"{prefix}analysis/features", OFFLINE, (made_by["di2"],),
                         (Work(OFFLINE, cfg.analysis_episodes, episodes=cfg.analysis_episodes),)))
     if cfg.noise_tasks:
-        depth = [v for v in study.DEPTH_INPUT if v in ckpts]
+        depth = [v for v in DEPTH_INPUT if v in ckpts]
         noise_tasks = cfg.tasks[: cfg.noise_tasks]
         noise_runs = len(cfg.noise_severities) * (len(depth) + 1) + 1  # + DI² on RGB, once
         phases.append(Phase(f"{prefix}analysis/noise", EVAL, tuple(made_by[v] for v in (*depth, "di2")),
                             (_eval_work(cfg, noise_tasks, cfg.noise_trials, noise_runs),)))
     if probe_budget:
-        probe = cfg.replace(out_dir=str(Path(cfg.out_dir) / f"probe_budget{probe_budget}x"),
-                            warmup_steps=cfg.warmup_steps * probe_budget, align_steps=cfg.align_steps * probe_budget,
-                            codebook_steps=cfg.codebook_steps * probe_budget,
-                            finetune_steps=cfg.finetune_steps * probe_budget)
-        runs = pipeline.stage_runs(study.pipeline_configs(probe, data, init, ("di2",), ("rgb",))[0])
-        work = (*(_train_work(r) for r in runs), _eval_work(cfg, cfg.tasks, cfg.trials, 2))
-        phases.append(Phase(f"{prefix}probe_budget{probe_budget}x", TRAIN, ("data/cache",), work,
+        probe = jobs.trainings(jobs.probe_config(cfg, probe_budget), data, init, jobs.PROBE_METHODS[:1],
+                               jobs.PROBE_METHODS[1:])
+        priced = (*(_train_work(r) for _, r in probe), _eval_work(cfg, cfg.tasks, cfg.trials, len(jobs.PROBE_METHODS)))
+        phases.append(Phase(f"{prefix}probe_budget{probe_budget}x", TRAIN, ("data/cache",), priced,
                             {"factor": probe_budget}))
     phases.append(Phase(prefix + REPORT, REPORT, ("data/cache", *(p.name for p in phases)),
                         args={"probe_budget": probe_budget}))
     return phases
 
 
-def _trainings(cfg: study.ReproduceConfig, data: Path, init: Path) -> list[tuple[Any, Any]]:
-    """(pipeline config, training run) of every training of the study, in the order the local run trains."""
-    from di2_trl.recipes import pipeline
-
-    return [(p, run) for p in study.pipeline_configs(cfg, data, init) for run in pipeline.stage_runs(p)]
-
-
-def _produces(pcfg: Any, run: Any) -> str:
-    """The method whose final checkpoint ``run`` writes ("" for an intermediate stage)."""
-    if run.name == "finetune":
-        return str(pcfg.variant)
-    return run.name.removeprefix("baselines/") if run.name.startswith("baselines/") else ""
+def phase_training(cfg: ReproduceConfig, phase: Phase) -> Any:
+    """The training run (:class:`~di2_trl.recipes.pipeline.StageRun`) that ``phase``, a training of study
+    ``cfg``, does: its config is exactly what the study trains."""
+    if phase.kind != TRAIN or "run" not in phase.args:
+        raise ValueError(f"phase {phase.name!r} is not a training run of a pipeline")
+    data = data_dir(cfg)  # a seed's study trains on the study's one dataset
+    return _training(seed_config(cfg, phase.args["seed"]) if "seed" in phase.args else cfg, phase, data)
 
 
-def checkpoints(cfg: study.ReproduceConfig, data: Path | None = None) -> dict[str, Path]:
-    """{method: final checkpoint} of the study's trainings (where they are or will be) on ``data`` (default:
-    the study's dataset)."""
+def _training(cfg: ReproduceConfig, phase: Phase, data: Path) -> Any:
     from di2_trl.recipes.common import resolve_checkpoint
 
-    runs = _trainings(cfg, data or study.data_dir(cfg), resolve_checkpoint(cfg.init_from))
-    return {_produces(p, r): r.model for p, r in runs if _produces(p, r)}
+    a = phase.args
+    return next(r for p, r in jobs.trainings(cfg, data, resolve_checkpoint(cfg.init_from))
+                if p.variant == a["variant"] and r.name == a["run"])
 
 
-def task_data_dir(cfg: study.ReproduceConfig, task: str) -> Path:
-    return Path(cfg.out_dir) / "data" / "tasks" / task
-
-
-def run_phase(cfg: study.ReproduceConfig, phase: Phase, *, progress: bool = False) -> None:
+def run_phase(cfg: ReproduceConfig, phase: Phase, *, progress: bool = False) -> None:
     """Do ``phase`` (each kind resumes what an interrupted attempt left: collection, training and evaluation
     continue, the analyses and the combined dataset are written once)."""
     from di2_trl.train.loop import progress_bars
 
     with progress_bars(progress):
-        _run_phase(cfg, phase, progress)
+        do_phase(cfg, phase, progress)
 
 
-def _run_phase(cfg: study.ReproduceConfig, phase: Phase, progress: bool) -> None:
+def do_phase(cfg: ReproduceConfig, phase: Phase, progress: bool) -> Path | None:
+    """:func:`run_phase` inside the caller's progress bars; a report phase returns its ``RESULTS.md``."""
     from di2_trl.recipes import pipeline
     from di2_trl.recipes.common import resolve_checkpoint
 
-    data, kind, name = study.data_dir(cfg), phase.kind, phase.name
+    data, kind, name = data_dir(cfg), phase.kind, phase.name
     if "seed" in phase.args:  # a seed's phase: that seed's study, on the one dataset
-        cfg = next(s for s in study.seed_configs(cfg) if s.seed == phase.args["seed"])
+        cfg = seed_config(cfg, phase.args["seed"])
         name = name.split("/", 1)[1]
     elif kind == REPORT and cfg.seeds > 1:
-        study.write_seeds_report(cfg, data)
-        return
+        return jobs.write_seeds_report(cfg, data)
     if kind == COLLECT:
-        from di2_trl.data.collect import CollectConfig, collect
-
-        task = phase.args["task"]
-        ccfg = CollectConfig(suite=task.split("/", 1)[0], tasks=[task], demos=cfg.demos, size=study.study_size(cfg),
-                             seed=cfg.seed)
-        collect(ccfg, task_data_dir(cfg, task), workers=cfg.workers, progress=progress)
+        jobs.collect_task(cfg, phase.args["task"], progress)
     elif kind == COMBINE:
-        from di2_trl.data.combine import combine_datasets
-        from di2_trl.data.manifest import MANIFEST
-
-        if not (data / MANIFEST).is_file():
-            combine_datasets([task_data_dir(cfg, t) for t in cfg.tasks], data)
+        jobs.combine_tasks(cfg)
     elif kind == CACHE:
         from di2_trl.recipes.common import DistInfo, stage_data, stage_model
 
-        first = pipeline.stage_runs(study.pipeline_configs(cfg, data, resolve_checkpoint(cfg.init_from))[0])[0]
+        first = pipeline.stage_runs(jobs.pipeline_configs(cfg, data, resolve_checkpoint(cfg.init_from))[0])[0]
         stage_data(first.config, stage_model(first.config).chains, DistInfo())  # builds the cache on first use
     elif kind == TRAIN and "factor" in phase.args:
-        study.budget_probe(cfg, int(phase.args["factor"]), progress=progress, data=data)
+        jobs.budget_probe(cfg, int(phase.args["factor"]), progress=progress, data=data)
     elif kind == TRAIN:
-        a = phase.args
-        run = next(r for p, r in _trainings(cfg, data, resolve_checkpoint(cfg.init_from))
-                   if p.variant == a["variant"] and r.name == a["run"])
-        pipeline.run_one(run, resume=True)
+        pipeline.run_one(_training(cfg, phase, data), resume=True)
     elif kind == EVAL and name == "analysis/noise":
-        study.analysis_noise(cfg, checkpoints(cfg, data), progress)
+        jobs.analysis_noise(cfg, jobs.checkpoints(cfg, data), progress)
     elif kind == EVAL and name == "analysis/closed_loop":
-        study.analysis_closed_loop(cfg, checkpoints(cfg, data), progress)
+        jobs.analysis_closed_loop(cfg, jobs.checkpoints(cfg, data), progress)
     elif kind == EVAL:
         a = phase.args
-        study.evaluate_one(cfg, a["name"], a["modality"], checkpoints(cfg, data)[a["variant"]], a["label"], progress)
+        jobs.evaluate_one(cfg, a["name"], a["modality"], jobs.checkpoints(cfg, data)[a["variant"]], a["label"],
+                          progress)
     elif name == "analysis/actions":
-        study.analysis_actions(cfg, checkpoints(cfg, data), data, progress)
+        jobs.analysis_actions(cfg, jobs.checkpoints(cfg, data), data, progress)
     elif name == "analysis/features":
-        study.analysis_features(cfg, checkpoints(cfg, data), data, progress)
+        jobs.analysis_features(cfg, jobs.checkpoints(cfg, data), data, progress)
     elif kind == REPORT:
-        ckpts = checkpoints(cfg, data)
-        results = study.evaluate_all(cfg, ckpts, progress)  # complete: read back, nothing runs
-        study.write_report(cfg, results, study.analyses(cfg, ckpts, data, progress))
+        return jobs.report(cfg, data, progress)
     else:
         raise ValueError(f"phase {phase.name!r}: unknown kind {kind!r}")
+    return None

@@ -7,10 +7,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from di2_trl.evaluation.report import PAPER_NAMES, rate_cell
+from di2_trl.evaluation.report import rate_cell
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, paired, pooled_paired
-from di2_trl.evaluation.study_report import ALPHA, _claims_md, _lookup, _tables, claims_from
+from di2_trl.study.report import ALPHA, _claims_md, _lookup, _tables, claims_from, label, rows
 
 # (claim key in claims.json, what is measured, the goal); _goal says whether it is met
 GOALS: tuple[tuple[str, str, str], ...] = (
@@ -92,8 +92,7 @@ def _seed_table(per_seed: Sequence[dict[str, EvalResults]], seeds: Sequence[int]
             continue
         overall = [r.overall() for r in got]  # type: ignore[union-attr]
         pooled = Rate(sum(o.successes for o in overall), sum(o.trials for o in overall))
-        name = "Ours* (DI² with real depth)" if v == "ours*" else PAPER_NAMES.get(v, v)
-        lines.append(f"| {name} | " + " | ".join(rate_cell(o) for o in overall) + f" | {rate_cell(pooled)} |")
+        lines.append(f"| {label(v)} | " + " | ".join(rate_cell(o) for o in overall) + f" | {rate_cell(pooled)} |")
     return lines
 
 
@@ -144,12 +143,12 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
         "",
         "RGB-only input:",
         "",
-        *_seed_table([t["rgb"] for t in tables], seeds, ["rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd",
-                                                         "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2"]),
+        *_seed_table([t["rgb"] for t in tables], seeds, [*(v for v in rows("II") if v != "di2"),
+                                                         *(v for v in rows("III") if v != "di2"), "di2"]),
         "",
         "RGB-D input:",
         "",
-        *_seed_table([t["rgbd"] for t in tables], seeds, ["rgbd", "data_aug", "mm_prompt", "ours*"]),
+        *_seed_table([t["rgbd"] for t in tables], seeds, rows("I")),
         "",
     ]
     head = cl["di2_beats_rgb_rf"]

@@ -1,8 +1,8 @@
-"""The study's verdicts and its ``RESULTS.md`` (``recipes/reproduce.py`` runs the study, this reports it):
+"""The study's verdicts and its ``RESULTS.md`` (:mod:`di2_trl.study.reproduce` runs the study, this reports it):
 every number here is read from the files the study wrote.
 
-The paper's numbers (LIBERO, 50 trials per task, METHOD.md) stand beside ours for reference only:
-the suites, the policy and the budgets differ, so only the direction of each claim is comparable.
+The paper's numbers (LIBERO, 50 trials per task; each method's ``VariantSpec.paper``) stand beside ours for
+reference only: the suites, the policy and the budgets differ, so only the direction of each claim is comparable.
 """
 
 from __future__ import annotations
@@ -13,27 +13,39 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from di2_trl.evaluation.analysis_actions import error_label
 from di2_trl.evaluation.report import PAPER_NAMES, rate_cell, suites_of
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, mcnemar_exact, paired
 from di2_trl.io import atomic_write_text
+from di2_trl.policies import VARIANTS
 
 ALPHA = 0.05
-# success %, LIBERO; per suite where the paper gives it (object, spatial, long, goal)
-PAPER_RGB = {"rgb": (57.95, {"object": 86.2, "spatial": 69.6, "long": 24.2, "goal": 51.8}),
-             "rgbd": (15.65, {}), "data_aug": (54.50, {}), "mm_prompt": (48.90, {}), "crd": (47.60, {}),
-             "cmkd": (50.60, {}), "di2": (63.15, {"object": 78.6, "spatial": 71.2, "long": 36.4, "goal": 66.4})}
-PAPER_RGBD = {"rgbd": 61.25, "data_aug": 58.45, "mm_prompt": 58.75, "ours*": 63.95}
-# Table III: w/o DCM & w/o DAC (the release's MLP in place of the DCM), DCM only, DCM + DAC; then MLP + DAC,
-# a row of ours that the paper does not have (None: no paper number)
-PAPER_ABLATION: dict[str, tuple[float | None, str]] = {
-    "di2_mlp_no_dac": (36.95, "w/o DCM, w/o DAC"), "di2_no_dac": (60.20, "DCM only"), "di2": (63.15, "DCM + DAC"),
-    "di2_mlp": (None, "not in the paper (MLP + DAC)")}
+OURS_STAR = "ours*"  # the RGB-D table's key of DI² with real depth
+
+
+def label(method: str) -> str:
+    """A table's name of ``method`` (``"ours*"``: DI² with real depth), from its VARIANTS entry."""
+    return VARIANTS["di2"].rgbd_label if method == OURS_STAR else PAPER_NAMES.get(method, method)
+
+
+def rows(table: str) -> list[str]:
+    """The methods of one of the paper's tables (``"I"``, ``"II"``, ``"III"``) in its order; Table I's DI² is
+    ``"ours*"``; Table III's rows follow :data:`ABLATION_STEPS` (each against the one before it), then the extra
+    rows."""
+    members = [v for v, spec in VARIANTS.items() if table in spec.tables]
+    if table == "I":
+        return [v for v in members if v != "di2"] + [OURS_STAR]
+    if table == "III":
+        chain = [ABLATION_STEPS[0][2], *(a for _, a, _ in ABLATION_STEPS)]
+        ordered = [key.split(":", 1)[1] for key in chain]
+        return ordered + [v for v in members if v not in ordered]
+    return members
 
 
 def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict[str, EvalResults]]:
     rgb = {r.variant: r for r in results if r.modality == "rgb" and r.depth_noise == 0}
-    rgbd = {("ours*" if r.variant == "di2" else r.variant): r
+    rgbd = {(OURS_STAR if r.variant == "di2" else r.variant): r
             for r in results if r.modality == "rgbd" and r.depth_noise == 0}
     return rgb, rgbd
 
@@ -117,17 +129,20 @@ def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, An
     verdicts = {a["verdict"] for a in against.values()}
     verdict = (NOT_MEASURED if not against else "holds" if verdicts == {"holds"} else
                "does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed")
+    named = [PAPER_NAMES[v] for v in DISTILLATION_AND_DROPOUT]
     missing = [PAPER_NAMES[v] for v in DISTILLATION_AND_DROPOUT if v not in against]
     if against and missing:  # a verdict on some baselines is not one on the four
         verdict = f"{verdict} against {', '.join(PAPER_NAMES[v] for v in against)} ({', '.join(missing)} not run)"
     out["di2_beats_distillation_and_dropout"] = {
-        "claim": "DI² (RGB only) beats CMKD, CRD, Data Aug and MM Prompt", "per_baseline": against,
+        "claim": f"DI² (RGB only) beats {', '.join(named[:-1])} and {named[-1]}", "per_baseline": against,
         "verdict": verdict,
     }
     return out
 
 
-DISTILLATION_AND_DROPOUT = ("cmkd", "crd", "data_aug", "mm_prompt")
+# the claim's baselines: the distillation ones (a depth teacher), then the modality-dropout ones
+DISTILLATION_AND_DROPOUT = (*(v for v, spec in VARIANTS.items() if spec.teacher),
+                            *(v for v, spec in VARIANTS.items() if spec.dropout))
 
 # Table III's rows in order, each against the one before it: the DCM in the MLP's place, then the codebook
 ABLATION_STEPS: tuple[tuple[str, str, str], ...] = (
@@ -166,7 +181,7 @@ def _action_claim(actions: dict[str, Any],
     """DI² (DCM + DAC) against its no-codebook ablation, episode by episode (the same held-out demonstrations;
     closed loop: rollouts from the same initial states): mean error and a two-sided sign test over them."""
     per = actions.get("per_step", {})
-    with_cb, without = per.get("di2: DCM + DAC"), per.get("di2_no_dac: DCM alone")
+    with_cb, without = per.get(error_label("di2", "pred")), per.get(error_label("di2_no_dac", "pred"))
     res: dict[str, Any] = {"claim": claim, "unit": unit}
     if not with_cb or not without or len(with_cb) != len(without):
         return {**res, "verdict": NOT_MEASURED}
@@ -190,7 +205,8 @@ def _table_rgb(rgb: dict[str, EvalResults], suites: list[str], rows: Sequence[st
             continue
         r = rgb[v]
         per = r.per_suite()
-        pav, psu = PAPER_RGB.get(v, (None, {}))
+        paper = VARIANTS[v].paper
+        pav, psu = paper.rgb, paper.rgb_suites
         cells = [PAPER_NAMES.get(v, v), *(rate_cell(per.get(s)) for s in suites), rate_cell(r.overall()),
                  "–" if pav is None else f"{pav:.2f}", *(f"{psu[s]:.1f}" if s in psu else "–" for s in suites)]
         lines.append("| " + " | ".join(cells) + " |")
@@ -269,23 +285,24 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         "",
         "## Table II — RGB-only input",
         "",
-        *_table_rgb(rgb, suites, ["rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd", "di2"]),
+        *_table_rgb(rgb, suites, rows("II")),
         "",
         "## Table I — RGB-D input",
         "",
         "| method | " + " | ".join(suites) + " | all trials | paper avg |",
         "|---|" + "---|" * (len(suites) + 2),
     ]
-    for v in ("rgbd", "data_aug", "mm_prompt", "ours*"):
+    for v in rows("I"):
         if v in rgbd:
             per = rgbd[v].per_suite()
-            name = "Ours* (DI² with real depth)" if v == "ours*" else PAPER_NAMES[v]
-            L.append(f"| {name} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
-                     + f" | {rate_cell(rgbd[v].overall())} | {PAPER_RGBD[v]:.2f} |")
+            paper = VARIANTS["di2" if v == OURS_STAR else v].paper.rgbd
+            L.append(f"| {label(v)} | " + " | ".join(rate_cell(per.get(s)) for s in suites)
+                     + f" | {rate_cell(rgbd[v].overall())} | {'–' if paper is None else f'{paper:.2f}'} |")
     L += ["", "## Table III — ablation (RGB-only input)", "",
           "| ours | " + " | ".join(suites) + " | all trials | paper row | paper avg |",
           "|---|" + "---|" * (len(suites) + 3)]
-    for v, (pav, prow) in PAPER_ABLATION.items():
+    for v in rows("III"):
+        pav, prow = VARIANTS[v].paper.ablation, VARIANTS[v].paper.ablation_row
         if v in rgb:
             per = rgb[v].per_suite()
             L.append(f"| {PAPER_NAMES[v]} | " + " | ".join(rate_cell(per.get(s)) for s in suites)

@@ -1,4 +1,4 @@
-"""``di2 reproduce --backend ray [--address ADDR]``: the study's phases (:mod:`recipes.reproduce_phases`) as
+"""``di2 reproduce --backend ray [--address ADDR]``: the study's phases (:mod:`di2_trl.study.phases`) as
 Ray tasks over one shared output directory.
 
 - A phase is submitted once the phases it needs are recorded as done; Ray places it where its CPUs are free
@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from di2_trl.io import atomic_write_json, read_json
-from di2_trl.recipes import reproduce as study
-from di2_trl.recipes.reproduce_phases import COMBINE, REPORT, Phase, run_phase, study_phases
+from di2_trl.study.config import ReproduceConfig, check_study_dir, seed_config
+from di2_trl.study.phases import COMBINE, REPORT, Phase, run_phase, study_phases
 
 RECORDS = "phases"
 RECORD_FORMAT = "di2-phase/1"
@@ -53,7 +53,7 @@ def _attempts(out_dir: str | Path, name: str) -> dict[str, Any]:
 
 def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str) -> float:
     """One attempt at phase ``name`` (a Ray task); records it done and returns its seconds."""
-    cfg = study.ReproduceConfig.from_dict(cfg_dict, source=f"ray phase {name}")
+    cfg = ReproduceConfig.from_dict(cfg_dict, source=f"ray phase {name}")
     if not Path(cfg.out_dir).is_absolute():
         if not Path(cwd).is_dir():
             raise FileNotFoundError(f"phase {name!r}: out_dir {cfg.out_dir!r} is relative and the driver's directory "
@@ -116,11 +116,11 @@ def check_reachable(address: str, timeout: float = 10.0) -> None:
                               f"`ray start --head --port={port}`, or check the address)") from err
 
 
-def _cpus(cfg: study.ReproduceConfig, phase: Phase) -> int:
+def _cpus(cfg: ReproduceConfig, phase: Phase) -> int:
     return 1 if phase.kind in (COMBINE, REPORT) else max(1, cfg.workers)
 
 
-def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float, report: Phase | None = None) -> None:
+def write_timing(cfg: ReproduceConfig, phases: list[Phase], wall_s: float, report: Phase | None = None) -> None:
     """``timing.json`` of a Ray study before its ``report`` phase: the seconds of the phases' tasks summed per
     group (they overlap on a cluster) and the driver's wall time summed over runs. A seed's report
     (``seed<k>/report``) gets its seed's ``timing.json``, from that seed's phases."""
@@ -128,7 +128,7 @@ def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float,
     if seed is None:
         mine, path, wall = [p for p in phases if "seed" not in p.args], Path(cfg.out_dir) / "timing.json", wall_s
     else:
-        sub = next(s for s in study.seed_configs(cfg) if s.seed == seed)
+        sub = seed_config(cfg, seed)
         mine, path, wall = [p for p in phases if p.args.get("seed") == seed], Path(sub.out_dir) / "timing.json", 0.0
     old = read_json(path, "timing") if path.is_file() else {}
     groups: dict[str, float] = {}
@@ -146,7 +146,7 @@ def write_timing(cfg: study.ReproduceConfig, phases: list[Phase], wall_s: float,
                                      + ("wall" if seed is None else "the seed's task seconds")})
 
 
-def run_ray(cfg: study.ReproduceConfig, *, address: str | None = None, probe_budget: int = 0, max_retries: int = 2,
+def run_ray(cfg: ReproduceConfig, *, address: str | None = None, probe_budget: int = 0, max_retries: int = 2,
             log: Callable[[str], None] = lambda s: None, **init_kw: Any) -> Path:
     """Run (or continue) the study with every phase a Ray task; returns the path of ``RESULTS.md``.
     ``init_kw`` go to ``ray.init`` when this call starts Ray (e.g. ``num_cpus``)."""
@@ -154,7 +154,7 @@ def run_ray(cfg: study.ReproduceConfig, *, address: str | None = None, probe_bud
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")
     ray = import_ray()
     t0 = time.perf_counter()
-    out = study.check_study_dir(cfg)
+    out = check_study_dir(cfg)
     phases = study_phases(cfg, probe_budget)
     done = {p.name for p in phases if is_done(out, p.name)}
     log(f"ray: {len(phases)} phases, {len(done)} already done (records in {out / RECORDS})")
@@ -167,7 +167,7 @@ def run_ray(cfg: study.ReproduceConfig, *, address: str | None = None, probe_bud
     return out / "RESULTS.md"
 
 
-def _schedule(ray: Any, cfg: study.ReproduceConfig, phases: list[Phase], done: set[str], probe_budget: int,
+def _schedule(ray: Any, cfg: ReproduceConfig, phases: list[Phase], done: set[str], probe_budget: int,
               max_retries: int, t0: float, log: Callable[[str], None]) -> None:
     remote = ray.remote(execute)
     cwd, cfg_dict = os.getcwd(), cfg.to_dict()

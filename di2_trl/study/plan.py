@@ -2,7 +2,7 @@
 evaluate, training steps per stage and method, and core-hours (GPU-hours where a GPU rate is measured) from
 the measured rates in ``docs/rates.json`` (the figures of docs/BENCHMARKS.md, with their commands).
 
-Each phase of :mod:`recipes.reproduce_phases` is priced on its own: collection = demonstrations × the mean
+Each phase of :mod:`di2_trl.study.phases` is priced on its own: collection = demonstrations × the mean
 expert episode length / the collection rate; the feature cache = the same frames / the cache-build rate;
 training = steps × batch / the stage's windows per second; evaluation = episodes × their task's step limit
 (an upper bound: a successful episode ends earlier) / the evaluation rate + its start-up. The analyses'
@@ -18,11 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
-from di2_trl.recipes import reproduce as study
-from di2_trl.recipes.reproduce_phases import CACHE, COLLECT, EVAL, TRAIN, Phase, Work, study_phases
+from di2_trl.study.config import ReproduceConfig
+from di2_trl.study.phases import CACHE, COLLECT, EVAL, TRAIN, Phase, Work, study_phases
 
 RATES_FORMAT = "di2-rates/1"
-RATES = Path(__file__).resolve().parents[1] / "docs" / "rates.json"
+RATES = Path(__file__).resolve().parents[2] / "docs" / "rates.json"
 PLAN_JSON, PLAN_MD = "plan.json", "plan.md"
 
 
@@ -101,7 +101,7 @@ def _sum(xs: list[float | None]) -> float | None:
     return sum(have) if have else None
 
 
-def make_plan(cfg: study.ReproduceConfig, rates: dict[str, Any], probe_budget: int = 0) -> dict[str, Any]:
+def make_plan(cfg: ReproduceConfig, rates: dict[str, Any], probe_budget: int = 0) -> dict[str, Any]:
     """The plan of study ``cfg``: each phase with its work and price, the totals and the rates used."""
     phases = study_phases(cfg, probe_budget)
     rows = []

@@ -1,0 +1,196 @@
+"""The study's config (:class:`ReproduceConfig`), its scales (``small``, ``paper``) and the methods it runs,
+each read from its VARIANTS entry (:data:`di2_trl.policies.VARIANTS`): the bottom of :mod:`di2_trl.study`."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Literal
+
+from di2_trl.config import Config, load_yaml, save_yaml
+from di2_trl.policies import BASELINE_VARIANTS, VARIANTS
+
+# one task per suite for `small`: chosen so that every skill family appears (pick-place into a
+# container, relational pick-place, the drawer, a two-stage task)
+SMALL_TASKS = (
+    "object/red_can_in_basket",
+    "spatial/bowl_behind_plate",
+    "goal/open_drawer",
+    "goal/red_cube_in_bowl",
+    "long/open_drawer_push_can",
+)
+BASELINES = BASELINE_VARIANTS  # the one list: di2_trl.policies
+# Table III's rows besides DI² (no DCM & no DAC, DCM only), then MLP + DAC (an extra row, not in the paper)
+ABLATIONS = tuple(v for v, spec in VARIANTS.items() if "III" in spec.tables and v != "di2")
+# the baselines of Table I (RGB-D input), besides DI² with real depth (Ours*)
+DEPTH_INPUT = tuple(v for v in BASELINES if "I" in VARIANTS[v].tables)
+OURS_STAR = VARIANTS["di2"].rgbd_label
+METHODS = ("di2", *ABLATIONS, *BASELINES)  # every method a study can run
+SCALES = ("small", "paper")
+
+
+@dataclasses.dataclass
+class ReproduceConfig(Config):
+    scale: Literal["small", "paper"] = "small"
+    out_dir: str = "runs/reproduce"
+    tasks: list[str] = dataclasses.field(default_factory=lambda: list(SMALL_TASKS))
+    demos: int = 20  # per task
+    trials: int = 20  # evaluation initial states per task (the first N of the fixed 50)
+    size: int = 0  # image size; 0 = the pre-trained policy's
+    init_from: str = "shipped"
+    workers: int = 2
+    envs_per_worker: int = 4  # evaluation: environments stepped together in each worker (a batched policy call)
+    # evaluation backend (di2_trl.evaluation.runner.EvalConfig.backend): parallel_env batches the policy over
+    # every worker's envs in this process; process gives each worker its own policy over its envs (the small
+    # preset's choice; see preset())
+    eval_backend: Literal["parallel_env", "process"] = "parallel_env"
+    # the stages' training (recipes/configs/<stage>.yaml, the one source of every other hyperparameter): these
+    # override the YAMLs' step budgets, batch and learning rates
+    batch_size: int = 16
+    warmup_steps: int = 600
+    align_steps: int = 600
+    codebook_steps: int = 300
+    finetune_steps: int = 600
+    lr: float = 3e-4  # warm-up, codebook and fine-tune (and the baselines, on the warm-up's training)
+    align_lr: float | None = None  # None: align.yaml's
+    codebook_codes: int = 512  # the DAC's N (paper and release); the pre-trained RGB policy has no codebook
+    # the release's joint RGB + depth random shift for every method ({front: 3, wrist: 1} is its 10 / 4 px at
+    # 224² scaled to 64 px); the ViT then runs on images every step (use_cache=false: ~4x slower). {}: none
+    random_shift: dict[str, int] = dataclasses.field(default_factory=dict)
+    seed: int = 0
+    max_steps: int | None = None  # evaluation step limit; None: each task's own
+    videos: int = 2  # rollouts written as MP4 for DI² and RGB-RF (RGB only)
+    analysis_episodes: int = 10  # held-out demonstrations replayed by the analyses
+    closed_loop_trials: int = 2  # per task: RGB-only rollouts of the closed-loop action error (first N states)
+    noise_tasks: int = 2  # the first N tasks go into the depth-noise sweep
+    noise_trials: int = 10
+    noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
+    seeds: int = 1  # fine-tuning seeds: seed, seed+1, ... (> 1: one seed<k>/ study each, pooled at the top)
+    methods: list[str] = dataclasses.field(default_factory=list)  # the methods trained and evaluated; [] = all
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from di2_trl import envs
+        if not self.tasks:
+            raise ValueError("reproduce: tasks is empty")
+        for t in self.tasks:
+            envs.get_task(t)  # an unknown name lists the valid ones
+            if t.split("/", 1)[0] == "base":
+                raise ValueError(f"reproduce: {t} is a pre-training (base) task; choose target-suite tasks")
+        for name in ("demos", "trials", "workers", "envs_per_worker", "batch_size", "warmup_steps", "align_steps",
+                     "codebook_steps", "finetune_steps", "noise_trials", "closed_loop_trials"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"reproduce: {name} must be >= 1, got {getattr(self, name)}")
+        if self.trials > 50 or self.noise_trials > 50 or self.closed_loop_trials > 50:
+            raise ValueError("reproduce: trials must be <= 50 (the fixed evaluation initial states)")
+        if self.seeds < 1:
+            raise ValueError(f"reproduce: seeds must be >= 1, got {self.seeds}")
+        if self.noise_tasks < 0:
+            raise ValueError(f"reproduce: noise_tasks must be >= 0 (0: no depth-noise sweep), got {self.noise_tasks}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"reproduce: methods {self.methods} (unknown or repeated: {bad or 'repeated'}); "
+                             f"choose among {list(METHODS)}")
+        if self.methods and "di2" not in self.methods:
+            raise ValueError(f"reproduce: methods {self.methods} lacks di2, the method under study "
+                             "(its pipeline also trains the baselines' teacher)")
+
+
+def preset(scale: str) -> dict[str, Any]:
+    """The fields a scale sets (the rest: :class:`ReproduceConfig`'s defaults, then the stages' YAMLs); the
+    command line can still override each of them."""
+    if scale == "small":
+        # on CPU each worker's own policy beats one batched policy (1.2-1.3x, the same episodes; BENCHMARKS.md);
+        # "paper" keeps parallel_env: one batched policy on one GPU
+        return {"scale": "small", "eval_backend": "process"}
+    if scale == "paper":
+        from di2_trl import envs
+        tasks = [t for s in ("spatial", "object", "goal", "long") for t in envs.list_tasks(s)]
+        return {"scale": "paper", "tasks": tasks, "demos": 50, "trials": 50, "out_dir": "runs/reproduce_paper",
+                "warmup_steps": 20000, "align_steps": 20000, "codebook_steps": 5000, "finetune_steps": 20000,
+                "batch_size": 32, "lr": 1e-4, "align_lr": 1e-4, "noise_tasks": 40, "noise_trials": 20,
+                "noise_severities": [0.0, 0.5, 1.0, 2.0, 4.0], "videos": 8, "analysis_episodes": 50}
+    raise ValueError(f"scale must be 'small' or 'paper', got {scale!r}")
+
+
+def load_config(scale: str, overrides: list[str]) -> ReproduceConfig:
+    return ReproduceConfig.from_dict(preset(scale), source=f"--scale {scale}").with_overrides(overrides)
+
+
+def study_methods(cfg: ReproduceConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(DI² and the ablations, the baselines) that the study trains: all of them, or ``cfg.methods``'."""
+    chosen = set(cfg.methods or METHODS)
+    return (tuple(v for v in ("di2", *ABLATIONS) if v in chosen), tuple(b for b in BASELINES if b in chosen))
+
+
+def seed_configs(cfg: ReproduceConfig) -> list[ReproduceConfig]:
+    """The study of each fine-tuning seed: ``cfg`` itself for one seed, else one per seed under
+    ``<out_dir>/seed<k>`` (its training, evaluations, analyses and report; the data stays at the top)."""
+    if cfg.seeds == 1:
+        return [cfg]
+    return [cfg.replace(seed=k, seeds=1, out_dir=str(Path(cfg.out_dir) / f"seed{k}"))
+            for k in range(cfg.seed, cfg.seed + cfg.seeds)]
+
+
+def seed_config(cfg: ReproduceConfig, seed: int) -> ReproduceConfig:
+    return next(s for s in seed_configs(cfg) if s.seed == seed)
+
+
+def by_suite(tasks: list[str]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for t in tasks:
+        out.setdefault(t.split("/", 1)[0], []).append(t)
+    return out
+
+
+def data_dir(cfg: ReproduceConfig) -> Path:
+    """The study's training dataset: the one suite's, or all suites' combined."""
+    suites = list(by_suite(cfg.tasks))
+    return Path(cfg.out_dir) / "data" / (suites[0] if len(suites) == 1 else "all")
+
+
+def task_data_dir(cfg: ReproduceConfig, task: str) -> Path:
+    """One task's demonstrations, combined into :func:`data_dir`."""
+    return Path(cfg.out_dir) / "data" / "tasks" / task
+
+
+def study_size(cfg: ReproduceConfig) -> int:
+    """The study's image size: ``cfg.size``, else the pre-trained policy's."""
+    from di2_trl.recipes import pipeline
+    from di2_trl.recipes.common import resolve_checkpoint
+
+    return cfg.size or pipeline.init_policy_shape(resolve_checkpoint(cfg.init_from))[0]
+
+
+def _resolved(cfg: ReproduceConfig) -> ReproduceConfig:
+    """``cfg`` with its YAML-given values filled in: a study written when the config stated them is the same
+    study (a ``reproduce.yaml`` with ``align_lr: 0.001`` and one with ``align_lr: null``)."""
+    from di2_trl.recipes.common import load_run_config
+
+    if cfg.align_lr is not None:
+        return cfg
+    return cfg.replace(align_lr=load_run_config(None, stage="align").train.optim.lr)
+
+
+def check_study_dir(cfg: ReproduceConfig) -> Path:
+    """``out_dir``, with the study's ``reproduce.yaml`` (written on the first run; another config is refused,
+    except more ``methods``: a study may grow, what it ran stays valid)."""
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "reproduce.yaml"
+    if cfg_path.is_file():
+        prev = load_yaml(ReproduceConfig, cfg_path)
+        if _resolved(prev) == _resolved(cfg):
+            return out
+        if not _grows(_resolved(prev), _resolved(cfg)):
+            raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
+                             "rerun with the same settings to resume (or with more methods), or choose another "
+                             "out_dir")
+    save_yaml(cfg, cfg_path)
+    return out
+
+
+def _grows(prev: ReproduceConfig, cfg: ReproduceConfig) -> bool:
+    """``cfg`` is ``prev`` with methods added."""
+    every = set(METHODS)
+    return prev.replace(methods=cfg.methods) == cfg and set(prev.methods or every) < set(cfg.methods or every)
