@@ -97,7 +97,7 @@ NOT_MEASURED = "not measured"
 def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, Any]) -> dict[str, Any]:
     """The claims from ``cmp("rgb:di2", "rgb:rgb")`` (A against B: ``difference``, ``p``, ``only_a``, ``only_b``,
     ``n``; None where a method was not run) and the action-error analyses: one study's paired tests, or those
-    pooled over seeds (:mod:`di2_trl.evaluation.seeds_report`)."""
+    pooled over seeds (:mod:`di2_trl.study.seeds_report`)."""
     out: dict[str, Any] = {"alpha": ALPHA}
     c = cmp("rgb:di2", "rgb:rgb")
     out["di2_beats_rgb_rf"] = {"claim": "DI² with RGB only beats RGB-RF", **(c or {}),
