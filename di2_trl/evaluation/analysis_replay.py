@@ -18,9 +18,9 @@ from di2_trl.checkpoint import load_checkpoint
 from di2_trl.data.manifest import MANIFEST
 from di2_trl.evaluation.loading import check_checkpoint
 from di2_trl.io import sha256_file
-from di2_trl.policies import PolicyChains
+from di2_trl.policies import VARIANTS, PolicyChains
 
-COMPLETION_VARIANTS = ("di2", "di2_no_dac", "di2_mlp_no_dac", "di2_mlp")
+COMPLETION_VARIANTS = tuple(v for v, spec in VARIANTS.items() if spec.completion)  # a depth-completion module
 BYPASS_VARIANT = "di2_no_dac"  # its deployment chain is "DCM alone": the DI² chain without the codebook
 _HISTORY = [keys.HISTORY_FEATURES, keys.HISTORY_LEN]
 
@@ -78,7 +78,7 @@ def codebook_bypass_chain(chains: PolicyChains) -> TensorDictSequential | None:
     not copied), so it needs nothing private of the policy builder."""
     if not (chains.spec.codebook and chains.spec.completion):
         return None
-    from di2_trl.policies import VARIANTS, build_policy, component_choice
+    from di2_trl.policies import build_policy, component_choice
 
     cfg = chains.cfg
     # di2_mlp: the variant, not the config, says MLP; the twin must build the same DCM
