@@ -10,8 +10,8 @@ Phases (``name``: what it writes under ``out_dir``):
 - ``data/cache``: its frozen-ViT feature cache, built once before the trainings that read it;
 - ``train/<variant>/<stage>`` and ``train/di2/baselines/<variant>``: each training run of each pipeline,
   after the run whose checkpoint it starts from (and a distillation baseline after its teacher, DI²'s
-  warm-up); a stage
-  that another variant trains alike is not a phase of its own (DI²'s warm-up and align serve the DCM alone);
+  warm-up); a stage that another variant trains alike is not a phase of its own (DI²'s warm-up and align
+  serve the DCM alone);
 - ``eval/<modality>/<variant>``: each evaluation of the tables, after the training of its checkpoint;
 - ``analysis/actions``, ``analysis/features``, ``analysis/noise``: the analyses, after their checkpoints;
 - ``probe_budget<K>x`` (with a budget probe), then ``report``, after everything.
