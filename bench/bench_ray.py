@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--variant", default="di2")
     args = ap.parse_args()
 
-    from di2_trl.distributed_ray import ray_session
+    from di2_trl.evaluation.ray_backend import ray_session
 
     torch.set_num_threads(1)
     torch.manual_seed(0)

@@ -129,7 +129,8 @@ def test_noisy_demonstrations_keep_the_expert_action_as_label(tmp_path: Path) ->
 def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """All tasks of a round run in the same ParallelEnv (its envs switch task envs between episodes),
     and the stored arrays do not depend on how the episodes were spread over workers and envs."""
-    from di2_trl.envs import episodes, parallel
+    from di2_trl.envs import parallel
+    from di2_trl.evaluation import driver
 
     starts = []
 
@@ -138,7 +139,7 @@ def test_several_tasks_share_one_set_of_workers(tmp_path: Path, monkeypatch: pyt
             starts.append(args[0])
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(episodes, "SleepyParallelEnv", Counting)  # the rollout driver's workers
+    monkeypatch.setattr(driver, "SleepyParallelEnv", Counting)  # the rollout driver's workers
     cfg = CollectConfig(suite="goal", tasks=[TASK, "open_drawer", "close_drawer"], demos=1, seed=3, size=16)
     two = collect(cfg, tmp_path / "two", workers=2, envs_per_worker=3, progress=False)  # 2 x 3 envs
     assert starts == [2]

@@ -1,4 +1,4 @@
-"""The shared rollout driver (``envs.episodes.run_episodes``): every item once, tagged with its index,
+"""The shared rollout driver (``di2_trl.evaluation.driver.run_episodes``): every item once, tagged with its index,
 whatever the split over envs; and collection's per-episode expert noise."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from tensordict import TensorDict
 
 from di2_trl import keys
 from di2_trl.data.collect import EpisodeNoiseExpert, _noise_gen
-from di2_trl.envs.episodes import run_episodes
 from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv
+from di2_trl.evaluation.driver import run_episodes
 
 ENV = {"height": 16, "width": 16, "max_steps": 3}
 

@@ -1,4 +1,4 @@
-"""The Ray backend (di2_trl.distributed_ray) on a local instance (127.0.0.1, 2 CPUs): the same episodes
+"""The Ray backend (di2_trl.evaluation.ray_backend) on a local instance (127.0.0.1, 2 CPUs): the same episodes
 and the same stored data as the local backends, a worker killed mid-episode has its episodes rerun
 (nothing lost, nothing twice), a worker that keeps dying ends the run naming it, and the bad inputs
 (no Ray, an address where no cluster answers) are refused before anything is written."""
@@ -27,8 +27,8 @@ from di2_trl.policies import build_policy
 
 ray = pytest.importorskip("ray")
 
-from di2_trl import distributed_ray  # noqa: E402
-from di2_trl.distributed_ray import WorkerDiedError, ray_session  # noqa: E402
+from di2_trl.evaluation import ray_backend  # noqa: E402
+from di2_trl.evaluation.ray_backend import WorkerDiedError, ray_session  # noqa: E402
 
 TASKS = ["spatial/bowl_behind_plate", "goal/open_drawer", "object/red_can_in_basket"]
 COLLECT = CollectConfig(suite="goal", tasks=["red_cube_on_plate", "open_drawer"], demos=1, seed=3, size=16)
@@ -126,7 +126,7 @@ def test_a_worker_that_keeps_dying_ends_the_run_naming_it_and_nothing_is_finalis
                                                                                    monkeypatch):
     import functools
 
-    monkeypatch.setattr(distributed_ray, "RETRIES", 1)
+    monkeypatch.setattr(ray_backend, "RETRIES", 1)
     seed = _attempt_seed(1, 0)  # the first attempt of the second task: the second actor's first episode
     env_fn = functools.partial(_dying_env, seed, str(tmp_path / "died"), False, "exit")
     out = tmp_path / "ray"

@@ -32,7 +32,7 @@ from di2_trl import keys
 from di2_trl.config import Config, save_yaml
 from di2_trl.data import manifest as mf
 from di2_trl.data.storage import CHUNKS_DIR, chunk_name, episode_to_steps, finalize, read_chunk_info, write_chunk
-from di2_trl.distributed_ray import ray_session
+from di2_trl.evaluation.ray_backend import ray_session
 from di2_trl.io import atomic_write_json, read_json
 from di2_trl.resources import check_disk, check_memory, exclusive_dir, remove_stale_temporaries
 
@@ -164,7 +164,7 @@ def collect(
     processes steps up to ``envs_per_worker`` envs (an ``envs.VectorEnv``), so that one message to a
     worker carries several env steps; the stored data do not depend on either number.
     ``backend="ray"``: ``ray_workers`` Ray actors (default: one per CPU of the cluster at ``ray_address``,
-    or of a local instance) instead of ``workers`` x ``envs_per_worker`` (see :mod:`di2_trl.distributed_ray`).
+    or of a local instance) instead of ``workers`` x ``envs_per_worker`` (see :mod:`di2_trl.evaluation.ray_backend`).
     ``env_fn(task, env_cfg, init_seeds=..., expert=True, strings=False)`` replaces ``envs.make_env``."""
     if workers < 1 or envs_per_worker < 1:
         raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
@@ -318,13 +318,13 @@ def _run_attempts(
     backend: Literal["parallel_env", "ray"] = "parallel_env",
 ) -> None:
     """Roll out the ``(task index, attempt)`` episodes of ``plan`` through the shared rollout driver
-    (:func:`envs.episodes.run_episodes`, which evaluation uses too): ``min(workers, len(plan))``
+    (:func:`di2_trl.evaluation.driver.run_episodes`, which evaluation uses too): ``min(workers, len(plan))``
     ParallelEnv workers of up to ``envs_per_worker`` envs each, every env running a contiguous share of
     the plan and switching task envs as it goes; each finished episode is written as a chunk as soon as
     the driver yields it."""
     from torchrl.envs import InitTracker
 
-    from di2_trl.envs.episodes import run_episodes
+    from di2_trl.evaluation.driver import run_episodes
 
     seeds = [episode_seed(cfg.seed, tasks[ti], k, specs[ti].eval_seeds) for ti, k in plan]
     items = [(tasks[ti], seed) for (ti, _), seed in zip(plan, seeds, strict=True)]

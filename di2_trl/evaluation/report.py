@@ -6,9 +6,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from di2_trl.evaluation.results import EvalResults
+from di2_trl.evaluation.results import EvalResults, nonfinite_episodes
 from di2_trl.evaluation.stats import Rate, paired
-from di2_trl.evaluation.summary import nonfinite_episodes
 from di2_trl.io import atomic_write_text
 from di2_trl.media import save_figure
 

@@ -270,6 +270,11 @@ class EvalResults:
         return res
 
 
+def nonfinite_episodes(res: EvalResults) -> list[str]:
+    """``task #index`` of the episodes that ended on a NaN/inf action of the policy."""
+    return [f"{ep.task} #{ep.init_index}" for ep in res.episodes if ep.failure == NONFINITE_ACTION]
+
+
 def _counts_text(counts: dict[str, tuple[Any, Any]] | None) -> str:
     if counts is None:
         return "(not an object)"

@@ -1,6 +1,6 @@
 """Evaluation rollouts: the task envs as the policy sees them, the deployed policy, and
 :func:`collect_episodes`, which runs them through the shared rollout driver
-(:func:`envs.episodes.run_episodes`: a TorchRL ``Collector`` over one env or a ``ParallelEnv`` of
+(:func:`di2_trl.evaluation.driver.run_episodes`: a TorchRL ``Collector`` over one env or a ``ParallelEnv`` of
 workers, the driver demonstration collection uses too).
 
 Each worker env (a :class:`TaskQueueEnv`) takes a share of the ``(task, initial state)`` episodes and
@@ -28,8 +28,8 @@ from torchrl.envs import (
 )
 
 from di2_trl import keys
-from di2_trl.envs.episodes import run_episodes, traj_task  # noqa: F401 - traj_task: re-exported
 from di2_trl.envs.queue import EpisodeQueueEnv
+from di2_trl.evaluation.driver import run_episodes, traj_task  # noqa: F401 - traj_task: re-exported
 
 # what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
 _KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
@@ -107,13 +107,6 @@ def _task_env(env_cfg: dict[str, Any], modality: str, depth_noise: float, noise_
     return make_task_env(task, env_cfg, init_seeds, modality, depth_noise, noise_seed)
 
 
-def make_queue_env(queue: Sequence[tuple[str, int]], env_cfg: dict[str, Any], modality: str, depth_noise: float,
-                   noise_seed: int, primer_spec: Any) -> EnvBase:
-    """A :class:`TaskQueueEnv` with the policy's history primer, for collectors that build envs in workers."""
-    env = TaskQueueEnv(queue, env_cfg, modality, depth_noise, noise_seed, threads=1)
-    return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer(primer_spec, default_value=0.0)))
-
-
 def collect_episodes(
     items: Sequence[tuple[str, int]],
     chains_primer: Any,
@@ -131,7 +124,7 @@ def collect_episodes(
 ) -> Iterator[TensorDictBase]:
     """Yield one complete trajectory per ``(task, init_seed)`` in ``items`` (in completion order, each
     exactly once); the trajectory's ``task_name`` and ``init_seed`` say which it is. The episodes run
-    through the shared rollout driver, :func:`envs.episodes.run_episodes` (the one demonstration
+    through the shared rollout driver, :func:`di2_trl.evaluation.driver.run_episodes` (the one demonstration
     collection uses too). Each worker steps up to ``envs_per_worker`` envs (a ``VectorEnv``; the ray
     backend one), so the policy runs on batches of ``workers * envs_per_worker`` here (``parallel_env``) or
     of ``envs_per_worker`` in each worker (``process``)."""

@@ -22,8 +22,8 @@ import torch
 from tqdm import tqdm
 
 from di2_trl.config import Config
-from di2_trl.distributed_ray import ray_session
 from di2_trl.evaluation.loading import load_for_eval, make_env_config
+from di2_trl.evaluation.ray_backend import ray_session
 from di2_trl.evaluation.results import (
     DIVERGED,
     NONFINITE_ACTION,
@@ -61,7 +61,7 @@ class EvalConfig(Config):
     workers: int = 1  # env processes; 1 = in-process
     # parallel_env: one collector over a (sleepy) ParallelEnv of `workers` envs, the policy batched in
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
-    # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.distributed_ray)
+    # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.evaluation.ray_backend)
     backend: Literal["process", "parallel_env", "ray"] = "parallel_env"
     # parallel_env and process: envs per worker (a VectorEnv), so the policy runs on larger batches
     envs_per_worker: int = 1

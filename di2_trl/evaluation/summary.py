@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from di2_trl.evaluation.results import DIVERGED, FAILURES, NONFINITE_ACTION, EvalResults
+from di2_trl.evaluation.results import DIVERGED, FAILURES, EvalResults, nonfinite_episodes
 from di2_trl.evaluation.stats import Rate
 
 
@@ -43,11 +43,6 @@ def results_markdown(res: EvalResults) -> str:
     lines += failures_markdown(res)
     lines += ["", "Success % with the Wilson score 95% interval (exact at 0 % and 100 %).", ""]
     return "\n".join(lines)
-
-
-def nonfinite_episodes(res: EvalResults) -> list[str]:
-    """``task #index`` of the episodes that ended on a NaN/inf action of the policy."""
-    return [f"{ep.task} #{ep.init_index}" for ep in res.episodes if ep.failure == NONFINITE_ACTION]
 
 
 def failures_markdown(res: EvalResults) -> list[str]:

@@ -72,7 +72,7 @@ def run_episodes(
     backend — ``workers`` collector processes, each with its own policy from ``policy_factory`` over its
     own env, or with ``envs_per_worker`` > 1 over its ``VectorEnv`` of that many (the policy batched in the
     worker, which then never waits for the others); ``"ray"``: one env per worker over ``workers`` Ray actors
-    (:mod:`di2_trl.distributed_ray`: the Ray connection this process holds, else a local instance; a
+    (:mod:`di2_trl.evaluation.ray_backend`: the Ray connection this process holds, else a local instance; a
     worker that dies has its unfinished episodes rerun; ``policy_factory`` defaults to copies of
     ``policy``). ``num_threads``: torch threads of this process when it drives worker processes
     (``ParallelEnv``'s default otherwise)."""
@@ -103,7 +103,7 @@ def run_episodes(
     env: EnvBase | None = None
     collector: Any = None
     if backend == "ray":
-        from di2_trl.distributed_ray import ray_trajectories
+        from di2_trl.evaluation.ray_backend import ray_trajectories
 
         factory = policy_factory or functools.partial(_same, policy)
         trajs: Iterator[TensorDictBase] = ray_trajectories(shares, env_fn, factory, frames_per_batch=steps_per_batch,

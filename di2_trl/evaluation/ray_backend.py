@@ -1,4 +1,4 @@
-"""The Ray backend of the rollout driver (:func:`di2_trl.envs.episodes.run_episodes`): TorchRL's
+"""The Ray backend of the rollout driver (:func:`di2_trl.evaluation.driver.run_episodes`): TorchRL's
 ``RayCollector`` runs one ``Collector`` per Ray actor, each over a queue env of its share of the episodes
 with its own copy of the policy, and yields complete trajectories as they finish.
 
