@@ -59,8 +59,9 @@ class EnvConfig(Config):
         "rot_scale": "(0, 10]",
         "max_steps": "[0, 100000]",
     }
-    height: int = 128
-    width: int = 128
+    # the shipped pre-trained policy's and the study's datasets' size (a policy fed other sizes sees resized frames)
+    height: int = 64
+    width: int = 64
     cameras: tuple[str, ...] = CAMERA_NAMES
     render: bool = True  # False: physics only (expert evaluation); images are zeros
     use_meshes: bool = False  # draw the real Panda meshes (slow on the CPU rasteriser)
@@ -104,7 +105,12 @@ class TabletopEnv(EnvBase):
     stepped). With ``"raise"`` (the default, and what data collection uses: the scripted expert never emits
     one, so one is a bug to report) a NaN/inf action raises ``ValueError``; evaluation uses ``"fail"``, so
     that a policy's NaN fails its episode instead of the whole evaluation. ``success`` is never set in an
-    episode that diverged or received a non-finite action."""
+    episode that diverged or received a non-finite action.
+
+    ``init_seeds``: the initial states of the coming resets, in order; once they are used up a reset raises,
+    unless ``repeat_init_seeds``, with which they start again from the first (an evaluation env that a stock
+    ``rollout``, ``check_env_specs`` or collector resets any number of times; each step carries its
+    ``init_seed``)."""
 
     def __init__(
         self,
@@ -116,6 +122,7 @@ class TabletopEnv(EnvBase):
         expert: bool = False,
         strings: bool = True,
         nonfinite_action: str = "raise",
+        repeat_init_seeds: bool = False,
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         if nonfinite_action not in NONFINITE_ACTION_MODES:
@@ -144,6 +151,9 @@ class TabletopEnv(EnvBase):
         for s in self._init_queue or ():
             if s < 0:
                 raise ValueError(f"init seeds must be >= 0, got {s}")
+        if repeat_init_seeds and not self._init_queue:
+            raise ValueError("repeat_init_seeds needs a non-empty list of init_seeds")
+        self._init_cycle = list(self._init_queue) if repeat_init_seeds and self._init_queue else None
         self._rng = np.random.default_rng(seed)
         self._expert = TaskExpert(self.task) if expert else None
         self._expert_act = np.zeros(keys.ACTION_DIM, np.float32)
@@ -217,6 +227,8 @@ class TabletopEnv(EnvBase):
 
     def _next_init_seed(self) -> int:
         if self._init_queue is not None:
+            if not self._init_queue and self._init_cycle is not None:
+                self._init_queue = list(self._init_cycle)
             if not self._init_queue:
                 raise ValueError(f"{self.task.name}: the queue of init_seeds is exhausted")
             return self._init_queue.pop(0)
@@ -399,10 +411,11 @@ def make_env(
     expert: bool = False,
     strings: bool = True,
     nonfinite_action: str = "raise",
+    repeat_init_seeds: bool = False,
 ) -> TabletopEnv:
-    """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`); ``nonfinite_action``: see
-    :class:`TabletopEnv`."""
+    """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`); ``init_seeds``,
+    ``repeat_init_seeds``, ``nonfinite_action``: see :class:`TabletopEnv`."""
     return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings,
-                       nonfinite_action=nonfinite_action)
+                       nonfinite_action=nonfinite_action, repeat_init_seeds=repeat_init_seeds)
 
 

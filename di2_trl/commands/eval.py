@@ -8,7 +8,8 @@ HELP = "evaluate a checkpoint on a suite's fixed evaluation initial states (reru
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("checkpoint", help="checkpoint directory (checkpoint.json + weights.safetensors)")
+    p.add_argument("checkpoint", help="'shipped' (the packaged pre-trained RGB policy), a checkpoint directory "
+                                      "(checkpoint.json + weights.safetensors) or a run directory (its final model/)")
     p.add_argument("--suite", required=True, help="task suite (see `di2 tasks`)")
     p.add_argument("--task", action="append", default=[], help="task of the suite (repeatable; default: all)")
     p.add_argument("--modality", choices=["rgb", "rgbd"], default="rgb",

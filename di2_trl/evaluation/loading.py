@@ -38,6 +38,14 @@ class LoadedPolicy:
         return self.chains.variant
 
 
+def resolve_checkpoint(spec: str | Path) -> Path:
+    """The checkpoint directory ``spec`` names, as ``init_from`` reads it: ``"shipped"`` (the packaged
+    pre-trained RGB policy), a checkpoint directory, or a run directory (its final ``model/``)."""
+    from di2_trl.recipes.weights import resolve_checkpoint as resolve
+
+    return resolve(str(spec), what="checkpoint")
+
+
 def check_checkpoint(path: str | Path, modality: str, variant: str | None = None) -> dict[str, Any]:
     """Validate the header (format version, variant) and the modality without building the model."""
     path = Path(path)
@@ -54,8 +62,12 @@ def check_checkpoint(path: str | Path, modality: str, variant: str | None = None
 
 def load_for_eval(path: str | Path, modality: str, variant: str | None = None, *,
                   trust_code: bool = False) -> LoadedPolicy:
-    """``trust_code``: import the components the checkpoint's config names by import path (refused otherwise)."""
-    path = Path(path)
+    """The deployment chain of ``modality`` of the checkpoint ``path`` names (``"shipped"``, a checkpoint
+    directory or a run directory: see :func:`resolve_checkpoint`) and the env config it was trained in.
+    ``trust_code``: import the components the checkpoint's config names by import path (refused otherwise)."""
+    if modality not in MODALITIES:
+        raise ValueError(f"modality must be one of {list(MODALITIES)}, got {modality!r}")
+    path = resolve_checkpoint(path)
     header = check_checkpoint(path, modality, variant)
     # an image-fed model: a checkpoint trained on the feature cache gets the same seeded frozen ViT
     chains = load_checkpoint(path, from_cache=False, trust_code=trust_code)

@@ -75,13 +75,15 @@ def video_token_keys(chain: TensorDictSequential, cams: Sequence[str]) -> list[t
 
 
 def make_task_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int], modality: str,
-                  depth_noise: float, noise_seed: int) -> EnvBase:
+                  depth_noise: float, noise_seed: int, *, repeat_init_seeds: bool = False) -> EnvBase:
     """The env of one task as the policy sees it: no depth for ``rgb``, noisy depth if asked; a NaN/inf
-    action ends the episode (``nonfinite_action``) rather than raising."""
+    action ends the episode (``nonfinite_action``) rather than raising. ``repeat_init_seeds``: the initial
+    states start again from the first once used up (see :class:`~envs.env.TabletopEnv`)."""
     from di2_trl import envs
     cfg = envs.EnvConfig.from_dict(env_cfg, source="eval env config")
     # a NaN/inf action from the policy fails its episode (failure "non-finite action") instead of the evaluation
-    env = envs.make_env(task, cfg, init_seeds=list(init_seeds), nonfinite_action="fail")
+    env = envs.make_env(task, cfg, init_seeds=list(init_seeds), nonfinite_action="fail",
+                        repeat_init_seeds=repeat_init_seeds)
     depth_keys = [keys.depth(c) for c in cfg.cameras]
     if modality == "rgb":
         # the policy cannot see what the env does not output (the emptied "depth" entry goes too)

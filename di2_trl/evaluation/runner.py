@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from di2_trl.config import Config
-from di2_trl.evaluation.loading import load_for_eval, make_env_config
+from di2_trl.evaluation.loading import load_for_eval, make_env_config, resolve_checkpoint
 from di2_trl.evaluation.ray_backend import ray_session
 from di2_trl.evaluation.results import (
     DIVERGED,
@@ -206,10 +206,12 @@ def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
 
 def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
              cfg: EvalConfig | None = None) -> EvalResults:
-    """Evaluate ``checkpoint`` on ``tasks`` (full ``suite/task`` names); see the module docstring."""
+    """Evaluate ``checkpoint`` (``"shipped"``, a checkpoint directory or a run directory: its final ``model/``)
+    on ``tasks`` (full ``suite/task`` names); see the module docstring."""
     from di2_trl import envs
     cfg = cfg or EvalConfig()
-    ckpt, out = Path(checkpoint), Path(out_dir)
+    out = Path(out_dir)
+    ckpt = resolve_checkpoint(checkpoint)  # "shipped", a checkpoint or a run directory
     tasks = resolve_tasks(tasks)
     specs = {t: envs.get_task(t) for t in tasks}
     device = resolve_device(cfg.device)  # CUDA that is not there: refused before anything is written
