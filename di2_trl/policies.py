@@ -96,6 +96,15 @@ VARIANTS: dict[str, VariantSpec] = {
 # the one list of the training stages and of the variants each trains (recipes, CLI and configs import these)
 STAGES: tuple[str, ...] = ("pretrain", "warmup", "align", "codebook", "finetune", "baseline")
 DI2_STAGES: tuple[str, ...] = ("warmup", "align", "codebook", "finetune")  # the stages of a DI² variant
+# the paper's names of its two reference fine-tunings (RGB-RF, RGB-D-RF), taken wherever a variant is named
+VARIANT_ALIASES: dict[str, str] = {"rgb_rf": "rgb", "rgbd_rf": "rgbd"}
+
+
+def canonical_variant(name: str) -> str:
+    """``name``, or the variant an alias of :data:`VARIANT_ALIASES` stands for (``rgb_rf`` -> ``rgb``)."""
+    return VARIANT_ALIASES.get(name, name)
+
+
 DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt")
 BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
 # the depth tokens a stage's training chain fuses when not the variant's own: warm-up trains the fusion on
@@ -292,8 +301,10 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
 
     ``cfg.components`` given as import paths (``pkg.mod:Obj``) are imported only with ``trust_code=True``;
     otherwise :class:`UntrustedCodeError` lists them all before anything is imported or built."""
+    variant = canonical_variant(variant)
     if variant not in VARIANTS:
-        raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)}")
+        raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)} "
+                       f"(aliases: {', '.join(f'{a} = {v}' for a, v in VARIANT_ALIASES.items())})")
     cfg = cfg or ModelConfig()
     check_trusted(cfg, trust_code)
     spec = VARIANTS[variant]
@@ -533,7 +544,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "STAGE_TRAIN_DEPTH", "REGISTRY",
+    "VARIANTS", "VARIANT_ALIASES", "canonical_variant",
+    "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "STAGE_TRAIN_DEPTH", "REGISTRY",
     "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "stage_parameters", "stage_frozen_parts",

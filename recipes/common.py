@@ -33,6 +33,7 @@ from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stag
     VARIANTS,
     PolicyChains,
     build_policy,
+    canonical_variant,
     decayed_parameters,
     set_trainable,
     stage_frozen_parts,
@@ -119,6 +120,7 @@ class RunConfig(Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self.variant = canonical_variant(self.variant)  # the paper's rgb_rf / rgbd_rf
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' is not one of {sorted(VARIANTS)}")
         if self.stage in DI2_STAGES and self.variant not in DI2_VARIANTS:

@@ -159,6 +159,9 @@ def test_eval_takes_shipped_and_a_run_directory(tiny_di2, tmp_path, capsys):
     assert main(["eval", "shipped", *args, "--out", str(tmp_path / "shipped")]) == 0
     res = EvalResults.load(tmp_path / "shipped")
     assert Path(res.checkpoint) == SHIPPED_DIR and res.variant == "rgb" and len(res.episodes) == 1
+    from di2_trl.evaluation.report import PRETRAINED, label_of
+
+    assert res.meta["stage"] == "pretrain" and label_of(res) == PRETRAINED  # not "RGB-RF" in reports
     res = evaluate(tiny_di2, [TASK], tmp_path / "run", EvalConfig(trials=1, max_steps=2, progress=False))
     assert Path(res.checkpoint) == tiny_di2 / "model" and res.variant == "di2"
     assert main(["eval", str(tmp_path / "nothing"), *args, "--out", str(tmp_path / "x")]) == 2

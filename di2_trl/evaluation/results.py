@@ -151,6 +151,13 @@ class EvalResults:
     label: str = ""  # how the method is named in reports; defaults to the variant's paper name
     episodes: list[Episode] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
+    # the file it was loaded from (not saved): how reports name a run
+    source: str = field(default="", compare=False)
+
+    @property
+    def name(self) -> str:
+        """The run as reports name it: the file it was read from, else its checkpoint."""
+        return self.source or self.checkpoint
 
     def per_task(self) -> dict[str, Rate]:
         groups: dict[str, list[bool]] = defaultdict(list)
@@ -247,7 +254,7 @@ class EvalResults:
             episodes.append(ep)
         res = cls(variant=data["variant"], modality=data["modality"], checkpoint=data["checkpoint"],
                   depth_noise=float(noise), label=data.get("label", ""), episodes=episodes,
-                  meta=data.get("meta", {}))
+                  meta=data.get("meta", {}), source=str(path.parent))
         # the summaries are derived data: one that disagrees with the episodes was edited or damaged
         counts = {"tasks": {t: (r.successes, r.trials) for t, r in res.per_task().items()},
                   "suites": {s: (r.successes, r.trials) for s, r in res.per_suite().items()}}

@@ -300,6 +300,8 @@ def _write_results(out: Path, loaded: Any, cfg: EvalConfig, tasks: list[str], do
             "max_steps": cfg.max_steps,
             "seed": cfg.seed,
             "weights_sha256": loaded.header.get("weights_sha256", ""),
+            # the training stage that wrote the checkpoint: a "pretrain" one is the pre-trained policy in reports
+            "stage": (loaded.header.get("extra") or {}).get("stage", ""),
             "exploration": "deterministic",
             "mean_steps": (sum(e.steps for e in eps) / len(eps)) if eps else None,
         },
