@@ -127,6 +127,15 @@ VARIANTS: dict[str, VariantSpec] = {
                            paper=PaperNumbers(ablation_row="not in the paper (MLP + DAC)")),
 }
 
+# the paper's names of its two reference fine-tunings (RGB-RF, RGB-D-RF), taken wherever a variant is named
+VARIANT_ALIASES: dict[str, str] = {"rgb_rf": "rgb", "rgbd_rf": "rgbd"}
+
+
+def canonical_variant(name: str) -> str:
+    """``name``, or the variant an alias of :data:`VARIANT_ALIASES` stands for (``rgb_rf`` -> ``rgb``)."""
+    return VARIANT_ALIASES.get(name, name)
+
+
 # the variants each family of stages trains (di2_trl.stages.STAGES: a stage's ``family``)
 DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt")
 BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
@@ -328,8 +337,10 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
 
     ``cfg.components`` given as import paths (``pkg.mod:Obj``) are imported only with ``trust_code=True``;
     otherwise :class:`UntrustedCodeError` lists them all before anything is imported or built."""
+    variant = canonical_variant(variant)
     if variant not in VARIANTS:
-        raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)}")
+        raise KeyError(f"unknown policy variant '{variant}'; variants: {sorted(VARIANTS)} "
+                       f"(aliases: {', '.join(f'{a} = {v}' for a, v in VARIANT_ALIASES.items())})")
     cfg = cfg or ModelConfig()
     check_trusted(cfg, trust_code)
     spec = VARIANTS[variant]
@@ -545,7 +556,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 
 __all__ = [
-    "VARIANTS", "VARIANTS_OF", "STAGES", "DI2_STAGES", "DI2_VARIANTS", "BASELINE_VARIANTS", "REGISTRY",
+    "VARIANTS", "VARIANTS_OF", "VARIANT_ALIASES", "canonical_variant", "STAGES", "DI2_STAGES", "DI2_VARIANTS",
+    "BASELINE_VARIANTS", "REGISTRY",
     "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "stage_parameters", "stage_frozen_parts",

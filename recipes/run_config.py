@@ -11,7 +11,7 @@ from di2_trl.config import Config, ConfigError, load_yaml
 from di2_trl.data.windows import WindowConfig
 from di2_trl.modules.config import ModelConfig
 from di2_trl.objectives import LossConfig
-from di2_trl.policies import VARIANTS, VARIANTS_OF
+from di2_trl.policies import VARIANTS, VARIANTS_OF, canonical_variant
 from di2_trl.stages import get_stage, stage_names
 from di2_trl.train import TrainConfig
 
@@ -44,6 +44,7 @@ class RunConfig(Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self.variant = canonical_variant(self.variant)  # the paper's rgb_rf / rgbd_rf
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' is not one of {sorted(VARIANTS)}")
         family = get_stage(self.stage).family

@@ -22,8 +22,8 @@ import torch
 from tqdm import tqdm
 
 from di2_trl.config import Config
-from di2_trl.distributed_ray import ray_session
-from di2_trl.evaluation.loading import load_for_eval, make_env_config
+from di2_trl.evaluation.loading import load_for_eval, make_env_config, resolve_checkpoint
+from di2_trl.evaluation.ray_backend import ray_session
 from di2_trl.evaluation.results import (
     DIVERGED,
     NONFINITE_ACTION,
@@ -61,7 +61,7 @@ class EvalConfig(Config):
     workers: int = 1  # env processes; 1 = in-process
     # parallel_env: one collector over a (sleepy) ParallelEnv of `workers` envs, the policy batched in
     # this process; process: `workers` collector processes (TorchRL's process backend), each with its own
-    # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.distributed_ray)
+    # env and policy copy; ray: `ray_workers` Ray actors of the same kind (di2_trl.evaluation.ray_backend)
     backend: Literal["process", "parallel_env", "ray"] = "parallel_env"
     # parallel_env and process: envs per worker (a VectorEnv), so the policy runs on larger batches
     envs_per_worker: int = 1
@@ -206,10 +206,12 @@ def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
 
 def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
              cfg: EvalConfig | None = None) -> EvalResults:
-    """Evaluate ``checkpoint`` on ``tasks`` (full ``suite/task`` names); see the module docstring."""
+    """Evaluate ``checkpoint`` (``"shipped"``, a checkpoint directory or a run directory: its final ``model/``)
+    on ``tasks`` (full ``suite/task`` names); see the module docstring."""
     from di2_trl import envs
     cfg = cfg or EvalConfig()
-    ckpt, out = Path(checkpoint), Path(out_dir)
+    out = Path(out_dir)
+    ckpt = resolve_checkpoint(checkpoint)  # "shipped", a checkpoint or a run directory
     tasks = resolve_tasks(tasks)
     specs = {t: envs.get_task(t) for t in tasks}
     device = resolve_device(cfg.device)  # CUDA that is not there: refused before anything is written
@@ -298,6 +300,8 @@ def _write_results(out: Path, loaded: Any, cfg: EvalConfig, tasks: list[str], do
             "max_steps": cfg.max_steps,
             "seed": cfg.seed,
             "weights_sha256": loaded.header.get("weights_sha256", ""),
+            # the training stage that wrote the checkpoint: a "pretrain" one is the pre-trained policy in reports
+            "stage": (loaded.header.get("extra") or {}).get("stage", ""),
             "exploration": "deterministic",
             "mean_steps": (sum(e.steps for e in eps) / len(eps)) if eps else None,
         },
