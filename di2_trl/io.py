@@ -13,10 +13,46 @@ from pathlib import Path
 from typing import Any
 
 
+def _umask() -> int:
+    # Linux shows the umask in /proc without changing it; elsewhere os.umask can only be read by setting it (a
+    # thread creating a file in between would get 022 for that instant), so /proc first
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _chmod_like_open(fd_or_path: int | str | Path, directory: bool = False) -> None:
+    """Give a mkstemp/mkdtemp result (0600/0700) the mode a plain ``open``/``mkdir`` would: 0666/0777 less the umask,
+    so collaborators and cluster workers read what the umask lets them."""
+    mode = (0o777 if directory else 0o666) & ~_umask()
+    if isinstance(fd_or_path, int):
+        os.fchmod(fd_or_path, mode)
+    else:
+        os.chmod(fd_or_path, mode)
+
+
+def make_temp_file(directory: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """``tempfile.mkstemp`` in ``directory`` with the umask's mode instead of 0600."""
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=directory)
+    try:
+        _chmod_like_open(fd)
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd, tmp
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = make_temp_file(path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -58,13 +94,15 @@ def read_json(path: str | Path, what: str = "file") -> Any:
 
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Build a directory under a temporary name and rename it into place only on success."""
+    """Build a directory under a temporary name and rename it into place only on success (mode: 0777 less the
+    umask, like ``mkdir``)."""
     path = Path(path)
     if path.exists():
         raise FileExistsError(f"refusing to overwrite existing directory: {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
+        _chmod_like_open(tmp, directory=True)
         yield tmp
         os.replace(tmp, path)
     except BaseException:

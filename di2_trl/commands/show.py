@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from di2_trl.media import depth_bgr, write_mp4, write_png
+from di2_trl.media import depth_bgr, depth_colorbar, put_label, write_mp4, write_png
 
 HELP = "write the initial camera frames (PNG) and an MP4 of the expert solving a task"
 
@@ -21,14 +21,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-video", action="store_true", help="only the PNGs")
 
 
-def side_by_side(td, cams) -> np.ndarray:
-    """RGB beside depth per camera, cameras stacked horizontally: [H, 2*W*len(cams), 3] BGR."""
+def side_by_side(td, cams, depth_range: tuple[float, float], min_size: int = 160) -> np.ndarray:
+    """A video frame: per camera RGB beside depth (upscaled to at least ``min_size`` px, labelled), cameras side by
+    side, then a metre colour bar for the fixed ``depth_range``: [S, 2*S*len(cams) + bar, 3] BGR."""
+    import cv2  # noqa: PLC0415
+
+    lo, hi = depth_range
     tiles = []
     for c in cams:
         rgb = td["rgb", c].numpy().transpose(1, 2, 0)
-        dep = td["depth", c].numpy()[0]
-        tiles += [rgb[..., ::-1], depth_bgr(dep)]
-    return np.concatenate(tiles, axis=1)
+        pair = np.concatenate([rgb[..., ::-1], depth_bgr(td["depth", c].numpy()[0], lo, hi)], axis=1)
+        scale = max(1, -(-min_size // pair.shape[0]))
+        pair = cv2.resize(pair, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        put_label(pair, c, (4, 14))
+        tiles.append(pair)
+    body = np.concatenate(tiles, axis=1)
+    return np.concatenate([body, depth_colorbar(body.shape[0], lo, hi)], axis=1)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,20 +55,23 @@ def run(args: argparse.Namespace) -> int:
     td = env.reset()
     stem = task.name.replace("/", "__")
     written = []
+    depth_range = (cfg.depth_near, cfg.depth_far)
     for c in cfg.cameras:
         rgb = td["rgb", c].numpy().transpose(1, 2, 0)
         dep = td["depth", c].numpy()[0]
-        path = write_png(np.concatenate([rgb[..., ::-1], depth_bgr(dep)], axis=1), out / f"{stem}__{c}.png")
+        # native pixels, depth over the env's fixed clip range (the video carries the metre colour bar)
+        path = write_png(np.concatenate([rgb[..., ::-1], depth_bgr(dep, *depth_range)], axis=1),
+                         out / f"{stem}__{c}.png")
         written.append(str(path))
     success = None
     steps = 0
     if not args.no_video:
-        frames = [side_by_side(td, cfg.cameras)]
+        frames = [side_by_side(td, cfg.cameras, depth_range)]
         for _ in tqdm(range(env.max_steps), desc=task.name, leave=False):
             td["action"] = td["expert_action"]
             td = env.step(td)["next"]
             steps += 1
-            frames.append(side_by_side(td, cfg.cameras))
+            frames.append(side_by_side(td, cfg.cameras, depth_range))
             if td["done"].item():
                 break
         written.append(str(write_mp4(frames, out / f"{stem}__expert.mp4", fps=args.fps)))

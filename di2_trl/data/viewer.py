@@ -1,5 +1,6 @@
-"""Looking at data: each camera's RGB beside a colormapped depth image, the actions plotted below
-with a cursor at the current step; as an MP4 of an episode or a PNG of one frame."""
+"""Looking at data: each camera's RGB beside a colormapped depth image (the camera's fixed near..far range, with a
+metre colour bar), the actions plotted below with a cursor at the current step; as an MP4 of an episode or a PNG of
+one frame."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from di2_trl import keys
 from di2_trl.data.storage import Dataset
-from di2_trl.media import depth_bgr, write_mp4, write_png
+from di2_trl.media import DEPTH_RANGE_M, depth_bgr, depth_colorbar, put_label, write_mp4, write_png
 
 _ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
 
@@ -23,11 +24,10 @@ def _tile(
         rgb = td_step[f"rgb/{cam}"]  # [H, W, 3] uint8 RGB
         d = td_step[f"depth/{cam}"]  # [H, W] metres, 0 = missing
         near, far = near_far[cam]
-        valid = d > 0
-        cmap = depth_bgr(d, None if valid.any() else near, None if valid.any() else far)
-        pair = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), cmap], axis=1)
+        pair = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), depth_bgr(d, near, far)], axis=1)
         pair = cv2.resize(pair, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        cv2.putText(pair, cam, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        pair = np.concatenate([pair, depth_colorbar(pair.shape[0], near, far)], axis=1)
+        put_label(pair, cam, (4, 14))
         rows.append(pair)
     return np.concatenate(rows, axis=0)
 
@@ -63,7 +63,9 @@ def episode_frames(ds: Dataset, episode: int, *, scale: int | None = None) -> li
     cams = ds.cameras
     h = int(td.get(keys.rgb(cams[0])).shape[-2])
     scale = scale if scale is not None else max(1, 256 // h)
-    near_far = {c: (float(v.get("near", 0.0)), float(v.get("far", 5.0))) for c, v in ds.manifest["cameras"].items()}
+    # each camera's depth clip range from the manifest: one colour = one distance over the whole dataset
+    near_far = {c: (float(v.get("near", DEPTH_RANGE_M[0])), float(v.get("far", DEPTH_RANGE_M[1])))
+                for c, v in ds.manifest["cameras"].items()}
     arrays = {}
     for cam in cams:
         arrays[f"rgb/{cam}"] = td.get(keys.rgb(cam)).permute(0, 2, 3, 1).numpy()

@@ -1,5 +1,6 @@
 """Rollout videos: per camera RGB | depth (when the policy saw it) | the depth tokens it fused, shown as
-an image through a PCA of the tokens (3 components → RGB, one cell per token), with the outcome marked."""
+an image through a PCA of the tokens (3 components → RGB, one cell per token), with the outcome marked. Depth is
+coloured over the env's fixed clip range (a metre scale along the bottom of each depth cell); labels are outlined."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ import numpy as np
 import torch
 
 from di2_trl import keys
-from di2_trl.media import depth_bgr, write_mp4
+from di2_trl.media import depth_bgr, depth_scale_strip, put_label, wrap_text, write_mp4
+
+_TITLE_SCALE = 0.4
 
 
 def tokens_pca_images(tokens: Sequence[torch.Tensor], size: int) -> list[np.ndarray]:
@@ -51,15 +54,17 @@ def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: 
     size = h * scale
     has_depth = keys.depth(cams[0]) in traj.keys(True)
     pcas = tokens_pca_images([traj.get(k) for k in token_keys], size) if token_keys else []
-    # depth colour range fixed over the episode (5th-95th percentile of valid depth), clipped to near/far
-    ranges = {}
-    for c in cams if has_depth else ():
-        d = traj.get(keys.depth(c)).float()
-        v = d[d > 0]
-        lo, hi = (torch.quantile(v[:: max(1, v.numel() // 100_000)], torch.tensor([0.05, 0.95])).tolist()
-                  if v.numel() else depth_range)
-        ranges[c] = (max(lo, depth_range[0]), min(hi, depth_range[1]))
+    # one colour = one distance in every frame and every video: the env's clip range, with its scale drawn in the cell
+    lo, hi = depth_range
     colour = (60, 180, 60) if episode.success else (40, 40, 220)
+    reason = getattr(episode, "failure", "")
+    outcome = "  SUCCESS" if episode.success else "  FAIL" + (f" ({reason})" if reason else "")
+    width = size * (1 + has_depth + bool(pcas))
+    # the title wraps (22 px a line) rather than run off a narrow (RGB-only) frame; every frame gets as many lines
+    # as the longest title, so that all frames of the video have one size
+    titles = [wrap_text(f"{episode.task}  #{episode.init_index}  step {t + 1}/{n}" + (outcome if t == n - 1 else ""),
+                        width - 14, _TITLE_SCALE) for t in range(n)]
+    n_lines = max(len(x) for x in titles)
     frames = []
     for t in range(n):
         rows = []
@@ -67,22 +72,23 @@ def rollout_frames(traj: Any, episode: Any, *, cams: Sequence[str], token_keys: 
             rgb = traj.get(keys.rgb(c))[t].permute(1, 2, 0).numpy()
             cells = [cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
             if has_depth:
-                cells.append(depth_bgr(traj.get(keys.depth(c))[t, 0].numpy(), *ranges[c]))
+                cells.append(depth_bgr(traj.get(keys.depth(c))[t, 0].numpy(), lo, hi))
             cells = [cv2.resize(x, (size, size), interpolation=cv2.INTER_NEAREST) for x in cells]
+            if has_depth:
+                depth_scale_strip(cells[1], lo, hi)
             if pcas:
                 cells.append(pcas[ci][t])
             row = np.concatenate(cells, axis=1)
-            cv2.putText(row, c, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            put_label(row, c, (4, 14))
             rows.append(row)
         body = np.concatenate(rows, axis=0)
-        banner = np.full((22, body.shape[1], 3), 30, np.uint8)
         last = t == n - 1
-        text = f"{episode.task}  #{episode.init_index}  step {t + 1}/{n}"
+        lines = titles[t]
+        banner = np.full((22 * n_lines, body.shape[1], 3), 30, np.uint8)
         if last:
-            reason = getattr(episode, "failure", "")
-            text += "  SUCCESS" if episode.success else "  FAIL" + (f" ({reason})" if reason else "")
             banner[:] = colour
-        cv2.putText(banner, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        for i, line in enumerate(lines):
+            put_label(banner, line, (4, 15 + 22 * i), _TITLE_SCALE)
         frame = np.concatenate([banner, body], axis=0)
         if last:
             cv2.rectangle(frame, (0, 0), (frame.shape[1] - 1, frame.shape[0] - 1), colour, 3)
