@@ -8,12 +8,18 @@ file of concatenated compressed blobs, ``chunk`` frames a blob, and an offsets t
 stays in ``data/``. Both codecs are lossless: a frame read back is byte-identical to the one written.
 Readers go through :meth:`FrameStore.get` (random rows: only the chunks they touch are inflated; a
 small cache keeps the last ones for the consecutive frames of a window).
+
+Stock readers: ``TensorDict.load_memmap(DIR/"data")`` (and so TorchRL's storages) read the raw layout only. In a
+compressed dataset ``data/meta.json`` lists the image groups (``rgb``, ``depth``) as entries that make such a load
+fail with :data:`STOCK_LOAD_MESSAGE` (it would otherwise return the steps without their images, silently); the
+project's reader (:func:`di2_trl.data.storage.open_dataset`) maps ``data/`` from the manifest instead.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import threading
 import warnings
 import zlib
@@ -53,6 +59,31 @@ def _codec(name: str) -> tuple[Any, Any, type[Exception]]:
 
         return cctx.compress, decompress, zstandard.ZstdError
     raise DatasetError(f"unknown frame codec {name!r}; known: {sorted(LEVELS)}")
+
+
+# no path in it: it is stored in the dataset, which can be moved
+STOCK_LOAD_MESSAGE = (
+    "this di2 dataset stores its images compressed ({codec}, in frames/ beside data/), which TensorDict.load_memmap "
+    "and TorchRL's storages cannot read. Convert it to the raw layout, which they read: "
+    "`di2 convert DATASET_DIR --out NEW_DIR --layout raw` (DATASET_DIR: the directory holding this data/); "
+    "or open it with di2_trl.data.storage.open_dataset(DATASET_DIR)"
+)
+
+
+def mark_stock_unreadable(data_dir: Path, codec: str, groups: Sequence[str]) -> None:
+    """Turn each image group of ``data_dir/meta.json`` (an empty nested TensorDict once its columns moved to
+    ``frames/``) into an entry whose dtype is :data:`STOCK_LOAD_MESSAGE`: a stock ``load_memmap`` of ``data_dir``
+    fails on it with that message (tensordict looks the dtype name up and raises a KeyError naming it)."""
+    meta_path = data_dir / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    message = STOCK_LOAD_MESSAGE.format(codec=codec)
+    for group in groups:
+        if not isinstance(meta.get(group), dict) or meta[group].get("type") is None:
+            raise ValueError(f"{meta_path}: {group!r} is not an (emptied) nested TensorDict entry")
+        # no file data/<group>.memmap and an empty shape: tensordict builds the tensor from the dtype name
+        meta[group] = {"device": "cpu", "shape": [0], "dtype": message, "is_nested": False}
+        shutil.rmtree(data_dir / group)
+    atomic_write_text(meta_path, json.dumps(meta))
 
 
 def is_frame_key(key: Any) -> bool:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
 from di2_trl import keys
 from di2_trl.data import manifest as mf
@@ -36,6 +36,7 @@ from di2_trl.data.frames import (
     FrameStore,
     FrameWriter,
     is_frame_key,
+    mark_stock_unreadable,
 )
 from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
 from di2_trl.resources import memmap_allocated, memmap_like_allocated
@@ -170,6 +171,9 @@ def write_dataset(
             table.append({**info, "index": i, "start": start, "length": s.shape[0]})
             start = end
         del data
+        data = TensorDict.load_memmap(tmp, allow_pickle=False)  # before a stock load is made to fail, below
+        if frame_keys:
+            mark_stock_unreadable(tmp, layout, sorted({k[0] for k in frame_keys}))
     with atomic_dir(root / mf.FINAL_DIR) as tmp:
         fin = memmap_like_allocated(ref_final[0].expand(len(episodes)), tmp)
         for i, (_, f, _) in enumerate(episodes):
@@ -183,7 +187,6 @@ def write_dataset(
                 for s, _, _ in episodes:
                     w.append(s.get(k))
                 frames[f"{FRAMES_DIR}:{mf.key_name(k)}"] = w.close()
-    data = TensorDict.load_memmap(root / mf.DATA_DIR, allow_pickle=False)
     fin = TensorDict.load_memmap(root / mf.FINAL_DIR, allow_pickle=False)
     arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin) | frames
     man = {
@@ -326,14 +329,18 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
     stamp = _file_stamp(root, arrays)
     full = verify == "full" or (verify == "auto" and not _verified(root, stamp))
     mf.check_arrays(root, arrays, checksums=full)
+    frame_entries = {k.split(":", 1)[1]: v for k, v in arrays.items() if k.startswith(FRAMES_DIR + ":")}
     tds = {}
     for sub in (mf.DATA_DIR, mf.FINAL_DIR):
+        if sub == mf.DATA_DIR and frame_entries:
+            # a stock load of a compressed dataset's data/ fails on purpose (frames.STOCK_LOAD_MESSAGE)
+            tds[sub] = _map_from_manifest(root, sub, arrays, man["num_steps"])
+            continue
         try:
             tds[sub] = TensorDict.load_memmap(root / sub, allow_pickle=False)
         except Exception as err:  # tensordict raises assorted errors on damaged metadata
             raise mf.DatasetError(f"{root / sub}: cannot be loaded ({type(err).__name__}: {err})") from err
         _check_against_manifest(root, sub, tds[sub], arrays)
-    frame_entries = {k.split(":", 1)[1]: v for k, v in arrays.items() if k.startswith(FRAMES_DIR + ":")}
     frames = None
     if frame_entries:
         if full:
@@ -348,6 +355,22 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
         with contextlib.suppress(OSError):  # a read-only dataset is verified again next time
             atomic_write_json(root / mf.VERIFIED, stamp)
     return ds
+
+
+def _map_from_manifest(root: Path, sub: str, arrays: dict[str, Any], rows: int) -> TensorDict:
+    """``root/sub`` as a TensorDict ``[rows]`` of memory maps, each array as the manifest describes it (file, dtype,
+    shape: sizes checked by :func:`manifest.check_arrays` already); read-only mappings (copy-on-write)."""
+    td = TensorDict({}, batch_size=[rows])
+    for name, e in arrays.items():
+        if not name.startswith(sub + ":"):
+            continue
+        dtype = getattr(torch, str(e.get("dtype")), None)
+        if not isinstance(dtype, torch.dtype) or not e.get("shape") or e["shape"][0] != rows:
+            raise mf.DatasetError(f"{root}: manifest entry {name!r} has dtype {e.get('dtype')!r} and shape "
+                                  f"{e.get('shape')}, not a torch dtype and [{rows}, ...]")
+        td.set(tuple(name.split(":", 1)[1].split(".")), MemoryMappedTensor.from_filename(
+            root / e["file"], dtype=dtype, shape=torch.Size(e["shape"]), mode="r"))
+    return td
 
 
 def _file_stamp(root: Path, arrays: dict[str, Any]) -> dict[str, Any]:
