@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import io
+import os
 import sys
 
 # subcommand -> module; order is the order of `di2 --help`
@@ -30,25 +32,53 @@ COMMANDS: dict[str, str] = {
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, OSError, MemoryError)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_in(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (its first word that is not an option; the top level has no option with a
+    value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``di2`` parser. With ``argv``, only the subcommand it names gets its arguments (``add_arguments`` may
+    import what its choices need, e.g. ``di2 train``'s stage names): ``di2 --help`` and ``di2 tasks`` start without
+    importing torch. Without ``argv``, every subcommand gets its arguments."""
     parser = argparse.ArgumentParser(prog="di2", description="DI²: depth information injection on TorchRL.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    wanted = _command_in(argv) if argv is not None else None
     for name, module_name in COMMANDS.items():
         if importlib.util.find_spec(module_name) is None:
             continue
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
-        module.add_arguments(p)
+        if argv is None or name == wanted:
+            module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
 
 
+def _quiet_stdout() -> None:
+    """After a closed pipe (``di2 tasks | head``): point stdout at /dev/null, so that the interpreter's last flush at
+    exit does not report the pipe again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, io.UnsupportedOperation):  # no file descriptor (a captured stdout)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe is reported here, not at exit
+        return code
+    except BrokenPipeError:
+        # the reader stopped reading (`| head`): what it wanted was written; leave as the shell's tools do
+        _quiet_stdout()
+        return 141  # 128 + SIGPIPE, the status of a tool the closed pipe ended
     except KeyboardInterrupt:
         print(f"di2 {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
 import os
+from typing import Any
 
 # EGL renders headless with the machine's Mesa; must be set before mujoco is imported
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -11,12 +13,35 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # oversubscribe the cores when envs run in parallel workers
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from di2_trl.envs.env import EnvConfig, TabletopEnv, make_env  # noqa: E402
-from di2_trl.envs.experts import ExpertPolicy  # noqa: E402
-from di2_trl.envs.parallel import SleepyParallelEnv  # noqa: E402
-from di2_trl.envs.tasks import get_task, list_suites, list_tasks  # noqa: E402
-from di2_trl.envs.tasks.spec import TaskSpec  # noqa: E402
-from di2_trl.envs.vector import VectorEnv, make_vector_env  # noqa: E402
+# the names below are imported on first use (PEP 562): `di2 tasks` and `di2 --help` read the task table without
+# paying for torch, TorchRL and MuJoCo
+_LAZY = {
+    "EnvConfig": "di2_trl.envs.env",
+    "TabletopEnv": "di2_trl.envs.env",
+    "make_env": "di2_trl.envs.env",
+    "ExpertPolicy": "di2_trl.envs.experts",
+    "SleepyParallelEnv": "di2_trl.envs.parallel",
+    "get_task": "di2_trl.envs.tasks",
+    "list_suites": "di2_trl.envs.tasks",
+    "list_tasks": "di2_trl.envs.tasks",
+    "TaskSpec": "di2_trl.envs.tasks.spec",
+    "VectorEnv": "di2_trl.envs.vector",
+    "make_vector_env": "di2_trl.envs.vector",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
+
 
 __all__ = [
     "EnvConfig",

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-
-import numpy as np
-
-from di2_trl.media import depth_bgr, depth_colorbar, put_label, write_mp4, write_png
+from typing import Any
 
 HELP = "write the initial camera frames (PNG) and an MP4 of the expert solving a task"
 
@@ -21,10 +18,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-video", action="store_true", help="only the PNGs")
 
 
-def side_by_side(td, cams, depth_range: tuple[float, float], min_size: int = 160) -> np.ndarray:
+def side_by_side(td, cams, depth_range: tuple[float, float], min_size: int = 160) -> Any:
     """A video frame: per camera RGB beside depth (upscaled to at least ``min_size`` px, labelled), cameras side by
     side, then a metre colour bar for the fixed ``depth_range``: [S, 2*S*len(cams) + bar, 3] BGR."""
-    import cv2  # noqa: PLC0415
+    import cv2  # noqa: PLC0415 - keep `di2 --help` fast
+    import numpy as np  # noqa: PLC0415
+
+    from di2_trl.media import depth_bgr, depth_colorbar, put_label  # noqa: PLC0415
 
     lo, hi = depth_range
     tiles = []
@@ -40,10 +40,12 @@ def side_by_side(td, cams, depth_range: tuple[float, float], min_size: int = 160
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np  # noqa: PLC0415
     from tqdm import tqdm  # noqa: PLC0415
 
     from di2_trl import envs  # noqa: PLC0415
     from di2_trl.io import atomic_write_json  # noqa: PLC0415
+    from di2_trl.media import depth_bgr, write_mp4, write_png  # noqa: PLC0415
 
     task = envs.get_task(args.task)
     if not 0 <= args.seed_index < len(task.eval_seeds):
