@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import re
+import typing
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
@@ -16,6 +17,7 @@ class OptimConfig(Config):
         "weight_decay": "[0, 10]",
         "warmup_steps": "[0, inf)",
         "grad_clip": "[0, inf)",
+        "min_lr_ratio": "[0, 1]",
     }
     name: Literal["adamw", "adam"] = "adamw"
     lr: float = 1e-4
@@ -25,8 +27,10 @@ class OptimConfig(Config):
     # "all" — every trainable parameter (the behaviour before)
     decay: Literal["release", "all"] = "release"
     betas: tuple[float, float] = (0.9, 0.999)
-    # the release uses a constant schedule with linear warm-up
+    # after the linear warm-up (torch.optim.lr_scheduler, di2_trl.train.loop.make_scheduler): "constant" (the
+    # release's) or "cosine", a cosine decay from lr to lr * min_lr_ratio at train.steps
     schedule: Literal["constant", "cosine"] = "constant"
+    min_lr_ratio: float = 0.0
     warmup_steps: int = 50
     grad_clip: float = 1.0
 
@@ -36,6 +40,8 @@ class OptimConfig(Config):
             raise ValueError(f"optim.lr must be > 0, got {self.lr}")
         if self.warmup_steps < 0:
             raise ValueError(f"optim.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"optim.min_lr_ratio must lie in [0, 1], got {self.min_lr_ratio}")
         if not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"optim.betas must lie in [0, 1), got {list(self.betas)}")
 
@@ -53,7 +59,8 @@ class TrainConfig(Config):
     val_every: int = 250
     val_batches: int = 4
     log_every: int = 10
-    logger: Literal["csv", "tensorboard", "none"] = "csv"
+    # TorchRL's loggers (di2_trl.train.logging); wandb and mlflow when their package is installed
+    logger: Literal["csv", "tensorboard", "wandb", "mlflow", "none"] = "csv"
     seed: int = 0
     num_threads: int = 0  # 0 leaves torch's default
     # same data, seed and thread count -> the same weights (torch.use_deterministic_algorithms, warn_only)
@@ -66,6 +73,9 @@ class TrainConfig(Config):
         super().__post_init__()
         if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
             raise ValueError(f"train.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        loggers = typing.get_args(typing.get_type_hints(TrainConfig)["logger"])
+        if self.logger not in loggers:
+            raise ValueError(f"train.logger must be one of {', '.join(loggers)}, got {self.logger!r}")
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")

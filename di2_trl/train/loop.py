@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import math
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -56,18 +55,26 @@ def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig,
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas)
 
 
-def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
-    warm, total, kind = cfg.optim.warmup_steps, cfg.steps, cfg.optim.schedule
-
-    def factor(step: int) -> float:
-        if warm and step < warm:
-            return (step + 1) / warm
-        if kind == "cosine":
-            progress = (step - warm) / max(1, total - warm)
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-        return 1.0
-
-    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LRScheduler:
+    """torch's schedulers, one ``step()`` per optimiser step: a linear warm-up from ``lr / warmup_steps`` to ``lr`` over
+    ``optim.warmup_steps`` steps (LinearLR), then ``optim.schedule``: ``constant`` (ConstantLR) or ``cosine``
+    (CosineAnnealingLR from ``lr`` down to ``lr · optim.min_lr_ratio`` at ``train.steps``), chained by SequentialLR.
+    Their state is plain numbers, saved with the training state, so a resumed run follows the same schedule."""
+    sched = torch.optim.lr_scheduler
+    warm, total, o = cfg.optim.warmup_steps, cfg.steps, cfg.optim
+    after: sched.LRScheduler
+    if o.schedule == "cosine":
+        # every parameter group starts at optim.lr (make_optimizer): one absolute floor serves them all
+        after = sched.CosineAnnealingLR(opt, T_max=max(1, total - warm), eta_min=o.lr * o.min_lr_ratio)
+    else:
+        after = sched.ConstantLR(opt, factor=1.0, total_iters=0)
+    if warm == 0:
+        return sched.SequentialLR(opt, [after], milestones=[])
+    # step k of the warm-up: lr · (k + 1) / warm, as before (LinearLR's chained form agrees to ~1e-15); a one-step
+    # warm-up is one step at lr, before the cosine starts
+    ramp = (sched.LinearLR(opt, start_factor=1.0 / warm, end_factor=1.0, total_iters=warm - 1) if warm > 1
+            else sched.ConstantLR(opt, factor=1.0, total_iters=0))
+    return sched.SequentialLR(opt, [ramp, after], milestones=[warm])
 
 
 @contextlib.contextmanager
