@@ -47,7 +47,11 @@ def put_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0
     x1, y1 = min(org[0] + w + 2, img.shape[1]), min(org[1] + base, img.shape[0])
     if x1 > x0 and y1 > y0:
         img[y0:y1, x0:x1] = (img[y0:y1, x0:x1] * 0.4).astype(img.dtype)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    # the outline is the text itself shifted by one pixel each way: a thicker stroke would also widen OpenCV's
+    # letter advance, and the outline would run past the text
+    for dx, dy in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)):
+        cv2.putText(img, text, (org[0] + dx, org[1] + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick,
+                    cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
 
 
