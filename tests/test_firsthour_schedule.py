@@ -105,3 +105,27 @@ def test_a_resumed_run_follows_the_uninterrupted_schedule(tmp_path, kind, at):
         opt2.step()
         sched2.step()
     assert rest == full[at:]
+
+
+def test_a_resume_with_more_steps_stretches_the_cosine_to_the_new_end(tmp_path):
+    cfg = _cfg(steps=20, schedule="cosine", warmup_steps=4, min_lr_ratio=0.1)
+    opt = _opt(cfg.optim.lr)
+    sched = make_scheduler(opt, cfg)
+    for _ in range(12):
+        opt.step()
+        sched.step()
+    at_resume = opt.param_groups[0]["lr"]
+    save_train_state(tmp_path, step=12, optimizer=opt, scheduler=sched, rng_per_rank=[rng_state()])
+    longer = cfg.replace(steps=40)
+    opt2 = _opt(cfg.optim.lr)
+    sched2 = make_scheduler(opt2, longer)
+    load_train_state(tmp_path, optimizer=opt2, scheduler=sched2, rank=0)
+    rest = [opt2.param_groups[0]["lr"]]
+    for _ in range(40 - 12):
+        opt2.step()
+        sched2.step()
+        rest.append(opt2.param_groups[0]["lr"])
+    assert rest[0] == at_resume
+    assert all(a >= b - 1e-18 for a, b in zip(rest, rest[1:], strict=False))  # never rises again
+    assert rest[-1] == pytest.approx(3e-5, rel=1e-9)  # the floor, at the new last step
+    assert rest[20 - 12] > 3e-5 * 1.5  # not at the floor at the old end

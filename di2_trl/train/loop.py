@@ -55,11 +55,25 @@ def make_optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig,
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas)
 
 
+class _Schedule(torch.optim.lr_scheduler.SequentialLR):
+    """SequentialLR whose loaded state keeps the cosine's horizon and floor from this run's config: a resume may
+    change ``train.steps``, and the saved ``T_max`` would run the cosine past its end (where it rises again)."""
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state_dict = {**state_dict, "_schedulers": [dict(s) for s in state_dict["_schedulers"]]}
+        for saved, mine in zip(state_dict["_schedulers"], self._schedulers, strict=True):
+            for key in ("T_max", "eta_min"):
+                if key in saved and hasattr(mine, key):
+                    saved[key] = getattr(mine, key)
+        super().load_state_dict(state_dict)
+
+
 def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LRScheduler:
     """torch's schedulers, one ``step()`` per optimiser step: a linear warm-up from ``lr / warmup_steps`` to ``lr`` over
     ``optim.warmup_steps`` steps (LinearLR), then ``optim.schedule``: ``constant`` (ConstantLR) or ``cosine``
     (CosineAnnealingLR from ``lr`` down to ``lr · optim.min_lr_ratio`` at ``train.steps``), chained by SequentialLR.
-    Their state is plain numbers, saved with the training state, so a resumed run follows the same schedule."""
+    Their state is plain numbers, saved with the training state, so a resumed run follows the same schedule (a resume
+    with more ``train.steps`` stretches the rest of the cosine to end at the floor at the new last step)."""
     sched = torch.optim.lr_scheduler
     warm, total, o = cfg.optim.warmup_steps, cfg.steps, cfg.optim
     after: sched.LRScheduler
@@ -69,12 +83,12 @@ def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.
     else:
         after = sched.ConstantLR(opt, factor=1.0, total_iters=0)
     if warm == 0:
-        return sched.SequentialLR(opt, [after], milestones=[])
+        return _Schedule(opt, [after], milestones=[])
     # step k of the warm-up: lr · (k + 1) / warm, as before (LinearLR's chained form agrees to ~1e-15); a one-step
     # warm-up is one step at lr, before the cosine starts
     ramp = (sched.LinearLR(opt, start_factor=1.0 / warm, end_factor=1.0, total_iters=warm - 1) if warm > 1
             else sched.ConstantLR(opt, factor=1.0, total_iters=0))
-    return sched.SequentialLR(opt, [ramp, after], milestones=[warm])
+    return _Schedule(opt, [ramp, after], milestones=[warm])
 
 
 @contextlib.contextmanager
