@@ -166,3 +166,13 @@ def test_the_chunk_head_trains_and_deploys_in_a_policy(tmp_path):
     lstm = save_checkpoint(tmp_path / "lstm", build_policy("rgb", CFG))
     with pytest.raises(CheckpointError, match="lstm.*chunk|chunk.*lstm"):
         load_checkpoint(lstm, cfg=chunk_cfg(4))
+
+
+def test_a_chunk_longer_than_a_step_limit_is_refused():
+    from di2_trl.evaluation.runner import check_chunk_fits
+
+    ch = build_policy("rgb", chunk_cfg(16))
+    check_chunk_fits(ch, {"goal/open_drawer": 16}, "ck")
+    with pytest.raises(ValueError, match=r"ck: head.chunk = 16 is longer than the step limit of \{'goal/x': 8\}"):
+        check_chunk_fits(ch, {"goal/open_drawer": 200, "goal/x": 8}, "ck")
+    check_chunk_fits(build_policy("rgb", CFG), {"goal/x": 1}, "ck")  # the LSTM head: one action per step

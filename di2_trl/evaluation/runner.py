@@ -204,6 +204,16 @@ def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
     return set(order[:k])
 
 
+def check_chunk_fits(chains: Any, limits: dict[str, int], source: str | Path) -> None:
+    """A chunk head predicts ``head.chunk`` actions per step: a task whose step limit is shorter could never use
+    the chunk's tail, which says the head was configured for another task family — refused, naming both."""
+    k = int(getattr(chains.modules["head"], "chunk", 1))
+    short = {t: n for t, n in limits.items() if n < k}
+    if short:
+        raise ValueError(f"{source}: head.chunk = {k} is longer than the step limit of {short}; evaluate with "
+                         "max_steps >= the chunk, or train a head with a shorter chunk")
+
+
 def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
              cfg: EvalConfig | None = None) -> EvalResults:
     """Evaluate ``checkpoint`` (``"shipped"``, a checkpoint directory or a run directory: its final ``model/``)
@@ -219,6 +229,7 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
                               source=str(ckpt))
     env_dict = env_cfg.to_dict()
+    check_chunk_fits(loaded.chains, {t: env_cfg.max_steps or specs[t].max_steps for t in tasks}, ckpt)
     fp = _fingerprint(loaded.header, ckpt, cfg, loaded.env)
     # Ray missing or its cluster unreachable: refused before anything is written
     session = ray_session(cfg.ray_address) if cfg.backend == "ray" else contextlib.nullcontext(cfg.workers)
