@@ -129,3 +129,24 @@ def test_a_resume_with_more_steps_stretches_the_cosine_to_the_new_end(tmp_path):
     assert all(a >= b - 1e-18 for a, b in zip(rest, rest[1:], strict=False))  # never rises again
     assert rest[-1] == pytest.approx(3e-5, rel=1e-9)  # the floor, at the new last step
     assert rest[20 - 12] > 3e-5 * 1.5  # not at the floor at the old end
+
+
+@pytest.mark.parametrize("kind", ["constant", "cosine"])
+def test_a_state_saved_by_the_lambda_schedule_of_before_resumes_on_the_same_schedule(tmp_path, kind):
+    cfg = _cfg(steps=30, schedule=kind, warmup_steps=8)
+    full = _lrs(cfg)
+    opt = _opt(cfg.optim.lr)
+    old = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _before(s, 8, 30, kind))
+    for _ in range(5):
+        opt.step()
+        old.step()
+    save_train_state(tmp_path, step=5, optimizer=opt, scheduler=old, rng_per_rank=[rng_state()])
+    opt2 = _opt(cfg.optim.lr)
+    sched2 = make_scheduler(opt2, cfg)
+    load_train_state(tmp_path, optimizer=opt2, scheduler=sched2, rank=0)
+    rest = []
+    for _ in range(30 - 5):
+        rest.append(opt2.param_groups[0]["lr"])
+        opt2.step()
+        sched2.step()
+    assert rest == full[5:]

@@ -15,6 +15,7 @@ import contextlib
 import contextvars
 import shutil
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +62,18 @@ class _Schedule(torch.optim.lr_scheduler.SequentialLR):
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         state_dict = {**state_dict, "_schedulers": [dict(s) for s in state_dict["_schedulers"]]}
+        steps = int(state_dict.get("last_epoch", 0))
+        if self.last_epoch == 0 and steps > 0 and [s.get("last_epoch") for s in state_dict["_schedulers"]] == [
+                s.last_epoch for s in self._schedulers]:
+            # a state saved by the LambdaLR schedule of before (no per-scheduler state; train.state merges it over
+            # this fresh one): replay the steps from this fresh schedule, which gives the same learning rates
+            for group, lr in zip(self.optimizer.param_groups, self._last_lr, strict=True):
+                group["lr"] = lr
+            with warnings.catch_warnings():  # torch's "scheduler before optimizer" check: no optimiser step here
+                warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)`")
+                for _ in range(steps):
+                    self.step()
+            return
         for saved, mine in zip(state_dict["_schedulers"], self._schedulers, strict=True):
             for key in ("T_max", "eta_min"):
                 if key in saved and hasattr(mine, key):
