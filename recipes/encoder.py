@@ -32,24 +32,12 @@ from di2_trl.modules.config import PreprocessConfig, ViTConfig
 from di2_trl.modules.depth_preprocess import RGBNormalize
 from di2_trl.modules.mae import MAEConfig, MAELoss
 from di2_trl.modules.vit import ENCODER_RECORD, ViT
+from di2_trl.recipes.train_stage import train_loop
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import OptimConfig, resolve_device
 from di2_trl.train.distributed import DistInfo
 from di2_trl.train.logging import make_logger
-from di2_trl.train.loop import (
-    RunState,
-    StepMeter,
-    clip_gradients,
-    deterministic_algorithms,
-    due,
-    finite_loss,
-    log_scalars,
-    make_optimizer,
-    make_scheduler,
-    save_step_checkpoint,
-    start_state,
-    write_summary,
-)
+from di2_trl.train.loop import RunState, make_optimizer, make_scheduler
 from di2_trl.train.rundir import own_run_dir
 
 STAGE = "encoder"
@@ -236,32 +224,11 @@ def main(cfg: EncoderConfig, resume: bool = False, overwrite: bool = False) -> P
         save_yaml(cfg, out / "run.yaml")
         run = RunState(out, optimizer, scheduler, save_model, load_model, dist, cfg.train.keep_checkpoints)
 
-        # --- the loop: sample, mask, reconstruct, step ----------------------------------------------------
-        steps, val_batches = cfg.train.steps, val.fixed(cfg.train.val_batches)
-        with deterministic_algorithms(cfg.train.deterministic):
-            start = step = start_state(run, cfg.train.seed, resume)
-            logger = make_logger(cfg.train.logger, out / "logs", STAGE)
-            meter, last = StepMeter(STAGE, steps, start, dist), float("nan")
-            loss.train()
-            for step in range(start + 1, steps + 1):
-                batch = meter.sample(train.sample)
-                total = finite_loss(loss(batch), STAGE, step - 1)
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                clip_gradients(params, cfg.train.optim.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                last = float(total.detach())
-                meter.step(last)
-                metrics = validate(loss, val_batches) if due(step, cfg.train.val_every, steps) else {}
-                if step % cfg.train.log_every == 0 or metrics:
-                    log_scalars(logger, {"loss": last, **metrics, "lr": scheduler.get_last_lr()[0]}, step)
-                if due(step, cfg.train.ckpt_every, steps):
-                    save_step_checkpoint(run, step)
-            meter.close()
-            summary = {"steps": step, "final_loss": last, "data_wait_frac": meter.data_wait_frac,
-                       **validate(loss, val_batches)}
-        write_summary(out, summary, dist)
+        # --- the loop (the stages' one loop): sample, mask, reconstruct, step; validated on fixed masks --------
+        val_batches = val.fixed(cfg.train.val_batches)
+        logger = make_logger(cfg.train.logger, out / "logs", STAGE)
+        summary, _ = train_loop(run, loss, params, train.sample, lambda: val_batches, cfg.train, STAGE, dist, logger,
+                                resume=resume, evaluate=lambda: validate(loss, val_batches))
         return save_vit(out, vit, cfg, summary, frames)
 
 

@@ -108,12 +108,16 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
 def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sample: Callable[[], TensorDictBase],
                val: Callable[[], Iterable[TensorDictBase]], cfg: TrainConfig, name: str, dist: DistInfo,
                logger: Any = None, *, resume: bool = False,
-               on_step: Callable[[int, dict[str, float]], None] | None = None) -> tuple[dict[str, Any], list[dict]]:
+               on_step: Callable[[int, dict[str, float]], None] | None = None,
+               evaluate: Callable[[], dict[str, float]] | None = None) -> tuple[dict[str, Any], list[dict]]:
     """The loop: sample, loss, backward, clip, step, log, validate, checkpoint — for ``cfg.steps`` steps from
     the resumed step (or 0). ``loss(batch)`` returns the ``loss_*`` terms (several ranks: its training forward
     runs under DDP, as :class:`~di2_trl.recipes.common.StageLoss` does); ``run`` holds the optimiser, scheduler
-    and what the step checkpoints save. Returns the summary (``summary.json``) and each step's metrics."""
+    and what the step checkpoints save; ``evaluate()``: the held-out metrics, when not the mean of ``loss`` over
+    ``val()`` (the encoder draws its masks from a fixed seed). Returns the summary (``summary.json``) and each
+    step's metrics."""
     optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
+    evaluate = evaluate or (lambda: validate(loss, val(), dist))
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
@@ -132,7 +136,7 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
             meter.step(float(total.detach()))
             metrics = {"loss": float(total.detach()), **scalars(out), "lr": scheduler.get_last_lr()[0]}
             history.append(dict(metrics))
-            held_out = validate(loss, val(), dist) if due(step, cfg.val_every, steps) else {}
+            held_out = evaluate() if due(step, cfg.val_every, steps) else {}
             metrics.update(held_out)
             if step % cfg.log_every == 0 or held_out:
                 log_scalars(logger, {**metrics, "data_wait_frac": meter.data_wait_frac}, step)
@@ -142,7 +146,7 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
                 save_step_checkpoint(run, step, history_len=len(history))
         meter.close()
         summary = {"steps": step, "final_loss": history[-1]["loss"] if history else None,
-                   "data_wait_frac": meter.data_wait_frac, **validate(loss, val(), dist)}
+                   "data_wait_frac": meter.data_wait_frac, **evaluate()}
     write_summary(run.out_dir, summary, dist)
     return summary, history
 
