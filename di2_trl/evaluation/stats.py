@@ -1,12 +1,15 @@
 """Success-rate statistics: Wilson score intervals, the exact McNemar test for paired trials, and the
-pooled analysis over fine-tuning seeds (the exact test on every pair of every seed, with a bootstrap
-interval over both seeds and initial states)."""
+pooled analysis over fine-tuning seeds under the study's crossed design (the same initial states at every
+seed): the exact test on every pair of every seed, a crossed bootstrap over seeds and initial states, a
+seed-level t-test, an equivalence test (TOST) and the McNemar test's power. scipy is not needed at run time
+(the t distribution is computed here; tests/test_study_stats.py checks every formula against scipy)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -97,46 +100,276 @@ def rate_of(successes: Iterable[bool]) -> Rate:
 
 
 def pooled_paired(per_seed: Sequence[tuple[Mapping[tuple, bool], Mapping[tuple, bool]]], *, n_boot: int = 4000,
-                  seed: int = 0) -> dict[str, float | int | list[float]]:
-    """A against B pooled over fine-tuning seeds: ``per_seed`` holds, per seed, both methods' outcomes keyed
-    by trial (``(task, init_index)``: the same initial states at every seed).
+                  seed: int = 0, margin: float | None = None, alpha: float = 0.05) -> dict[str, Any]:
+    """A against B pooled over fine-tuning seeds, under the study's crossed design: ``per_seed`` holds, per
+    seed, both methods' outcomes keyed by trial (``(task, init_index)``), the same trials for A and B and at
+    every seed (else ValueError: never an intersection silently).
 
-    - ``difference``: A's success rate minus B's over every shared trial of every seed;
-    - ``p``: the exact McNemar test on the discordant pairs of all seeds (for matched pairs, the test
-      stratified by seed and task reduces to this one);
-    - ``ci95``: a two-level percentile bootstrap — seeds drawn with replacement, then within each drawn
-      seed its trials drawn with replacement within each task — so the interval carries both the
-      seed-to-seed and the initial-state variation (with one seed, the initial states' only)."""
+    - ``difference``: A's success rate minus B's over every paired trial of every seed;
+    - ``p``: the exact McNemar test on the discordant pairs of all seeds (trial level: the pairs as
+      independent; for matched pairs the test stratified by seed and task reduces to this one);
+    - ``ci95`` / ``ci90``: percentile intervals of :func:`crossed_bootstrap` (seeds and initial states resampled
+      independently, one draw of states shared by every seed; states within each task);
+    - ``per_seed`` and ``seed_test``: each seed's difference and :func:`seed_ttest` over them;
+    - ``power``: :func:`mcnemar_power` at this n, discordance and split (the power to detect the measured
+      effect), ``pairs_for_80``: the pairs that would give 80 % (normal approximation);
+    - ``tost`` (with ``margin``): :func:`tost_paired` and its power at the measured difference."""
+    diffs = []
+    for j, (a, b) in enumerate(per_seed):
+        if set(a) != set(b):
+            raise ValueError(f"pooled_paired: at seed #{j} A holds {len(a)} trials and B {len(b)} (not the same "
+                             "initial states); pool only methods evaluated on the same trials")
+        diffs.append({k: float(bool(a[k])) - float(bool(b[k])) for k in a})
+    keys, d = _crossed_matrix(diffs, "pooled_paired")
+    only_a, only_b, n = int((d > 0).sum().item()), int((d < 0).sum().item()), d.numel()
+    boots = crossed_bootstrap(d, [k[0] for k in keys], n_boot=n_boot, seed=seed)
+    per = d.mean(1).tolist()
+    discordant = only_a + only_b
+    out: dict[str, Any] = {
+        "difference": (only_a - only_b) / n, "p": mcnemar_exact(only_a, only_b), "ci95": _quantiles(boots, 0.95),
+        "ci90": _quantiles(boots, 1.0 - 2.0 * alpha), "n": n, "only_a": only_a, "only_b": only_b,
+        "seeds": len(per_seed), "per_seed": per, "seed_test": seed_ttest(per),
+        "power": mcnemar_power(n, discordant / n, only_a / discordant, alpha) if discordant else 0.0,
+        "pairs_for_80": mcnemar_pairs_for_power(discordant / n, only_a / discordant, 0.8, alpha)
+        if discordant else math.inf,
+    }
+    if margin is not None:
+        tost = tost_paired(only_a, only_b, n, margin)
+        out["tost"] = {**tost, "power": tost_power(n, discordant / n, tost["difference"], margin, alpha)}
+    return out
+
+
+# ------------------------------------------------------------------------- distributions (no scipy at run time)
+def normal_cdf(z: float) -> float:
+    return 0.5 * math.erfc(-z / math.sqrt(2.0))
+
+
+def normal_quantile(p: float) -> float:
+    """The standard normal's ``p``-quantile (bisection on :func:`normal_cdf`: exact to ~1e-12, called rarely)."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"normal_quantile: p must be in (0, 1), got {p}")
+    lo, hi = -40.0, 40.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if normal_cdf(mid) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _beta_cf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the regularized incomplete beta (modified Lentz; Numerical Recipes' betacf)."""
+    tiny, eps = 1e-300, 1e-15
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 1000):
+        for aa in (m * (b - m) * x / ((a - 1.0 + 2 * m) * (a + 2 * m)),
+                   -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 1.0 + 2 * m))):
+            d = 1.0 + aa * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + aa / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < eps:
+            break
+    return h
+
+
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x))
+    # the fraction converges fast on the side of the mean; the other side by symmetry (keeps small tails exact)
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * _beta_cf(a, b, x) / a
+    return 1.0 - front * _beta_cf(b, a, 1.0 - x) / b
+
+
+def t_sf(t: float, df: float) -> float:
+    """P(T > t) for Student's t with ``df`` degrees of freedom."""
+    if df <= 0:
+        raise ValueError(f"t_sf: df must be > 0, got {df}")
+    if math.isinf(t):
+        return 0.0 if t > 0 else 1.0
+    half = 0.5 * betainc(df / 2.0, 0.5, df / (df + t * t))  # P(|T| > |t|) / 2
+    return half if t > 0 else 1.0 - half
+
+
+# ------------------------------------------------------------------------------ the crossed design
+def _crossed_matrix(per_seed: Sequence[Mapping[tuple, float]], what: str) -> tuple[list[tuple], torch.Tensor]:
+    """The trials' keys and the values as a [seeds, trials] matrix; every seed must hold the same trials (the
+    crossed design: the same initial states at every seed)."""
     if not per_seed:
-        raise ValueError("pooled_paired: no seed to pool")
-    diffs: list[torch.Tensor] = []  # per seed: [n trials] of (a - b) in {-1, 0, 1}
-    tasks: list[torch.Tensor] = []
-    total = PairedComparison(0, 0, 0, 0)
-    for a, b in per_seed:
-        shared = sorted(set(a) & set(b))
-        pc = paired(a, b)
-        total = PairedComparison(total.both + pc.both, total.only_a + pc.only_a, total.only_b + pc.only_b,
-                                 total.neither + pc.neither)
-        diffs.append(torch.tensor([float(bool(a[k])) - float(bool(b[k])) for k in shared]))
-        names = sorted({k[0] for k in shared})
-        tasks.append(torch.tensor([names.index(k[0]) for k in shared], dtype=torch.long))
-    if total.n == 0:
-        raise ValueError("pooled_paired: the two methods share no trial")
+        raise ValueError(f"{what}: no seed to pool")
+    keys = sorted(per_seed[0])
+    if not keys:
+        raise ValueError(f"{what}: no trial")
+    for j, values in enumerate(per_seed[1:], 1):
+        if set(values) != set(keys):
+            extra, missing = sorted(set(values) - set(keys)), sorted(set(keys) - set(values))
+            raise ValueError(f"{what}: seed #{j} holds {len(values)} trials and seed #0 {len(keys)} (only at #{j}: "
+                             f"{extra[:3]}, only at #0: {missing[:3]}); the crossed design needs the same initial "
+                             "states at every seed")
+    return keys, torch.tensor([[float(v[k]) for k in keys] for v in per_seed], dtype=torch.float64)
+
+
+def crossed_bootstrap(values: torch.Tensor, strata: Sequence[Any], *, n_boot: int = 4000,
+                      seed: int = 0) -> torch.Tensor:
+    """Bootstrap replicates of the grand mean of ``values`` [seeds, states] under the crossed design.
+
+    Each replicate draws the seeds with replacement and, independently, the initial states with replacement
+    within each stratum (task: every task keeps its number of states); the one draw of states is shared by
+    every drawn seed, as the study evaluates the same states at every seed. The replicate is the mean of
+    ``values[s, k]`` over the drawn seeds × the drawn states (a seed or state drawn twice counts twice).
+    One seed: a one-level bootstrap of the states; one state: of the seeds."""
+    s, k = values.shape
+    if len(strata) != k:
+        raise ValueError(f"crossed_bootstrap: {len(strata)} strata for {k} states")
     gen = torch.Generator().manual_seed(seed)
-    s = len(per_seed)
-    # sums[j, slot, i]: seed j's resampled sum of (a - b) for the slot-th seed drawn in bootstrap i (each draw of
-    # a seed is resampled afresh); counts are fixed, as resampling within tasks keeps every task's size
-    sums = torch.zeros(s, s, n_boot)
-    for j, (d, t) in enumerate(zip(diffs, tasks, strict=True)):
-        for task in t.unique().tolist():
-            values = d[t == task]
-            pick = torch.randint(len(values), (s, n_boot, len(values)), generator=gen)
-            sums[j] += values[pick].sum(-1)
-    sizes = torch.tensor([float(len(d)) for d in diffs])
-    chosen = torch.randint(s, (n_boot, s), generator=gen) if s > 1 else torch.zeros(n_boot, 1, dtype=torch.long)
-    slots = torch.arange(s).expand(n_boot, s)
-    num = sums[chosen, slots, torch.arange(n_boot).unsqueeze(1)].sum(1)
-    boots = num / sizes[chosen].sum(1)
-    lo, hi = torch.quantile(boots, torch.tensor([0.025, 0.975])).tolist()
-    return {"difference": total.difference, "p": total.p_value, "ci95": [lo, hi], "n": total.n,
-            "only_a": total.only_a, "only_b": total.only_b, "seeds": s}
+    seed_w = torch.ones(n_boot, 1, dtype=values.dtype) if s == 1 else torch.zeros(n_boot, s, dtype=values.dtype)
+    if s > 1:
+        seed_w.scatter_add_(1, torch.randint(s, (n_boot, s), generator=gen), torch.ones(n_boot, s, dtype=values.dtype))
+    state_w = torch.zeros(n_boot, k, dtype=values.dtype)
+    for stratum in sorted(set(strata), key=str):
+        members = torch.tensor([i for i, x in enumerate(strata) if x == stratum])
+        pick = members[torch.randint(len(members), (n_boot, len(members)), generator=gen)]
+        state_w.scatter_add_(1, pick, torch.ones(pick.shape, dtype=values.dtype))
+    return ((seed_w @ values) * state_w).sum(1) / (s * k)
+
+
+def _quantiles(boots: torch.Tensor, level: float) -> list[float]:
+    tail = (1.0 - level) / 2.0
+    return torch.quantile(boots, torch.tensor([tail, 1.0 - tail], dtype=boots.dtype)).tolist()
+
+
+def crossed_rate(per_seed: Sequence[Mapping[tuple, bool]], *, n_boot: int = 4000,
+                 seed: int = 0) -> dict[str, Any]:
+    """One method's success rate pooled over seeds (``per_seed``: its outcomes keyed by ``(task, init_index)``,
+    the same trials at every seed) with the 95 % percentile interval of :func:`crossed_bootstrap`."""
+    keys, m = _crossed_matrix(per_seed, "crossed_rate")
+    boots = crossed_bootstrap(m, [k[0] for k in keys], n_boot=n_boot, seed=seed)
+    successes = int(m.sum().item())
+    return {"successes": successes, "trials": m.numel(), "rate": successes / m.numel(),
+            "ci95": _quantiles(boots, 0.95)}
+
+
+# ------------------------------------------------------------------------------------------- the tests
+def seed_ttest(per_seed_differences: Sequence[float]) -> dict[str, Any]:
+    """The seed-level test: a two-sided one-sample t-test of the per-seed differences (A's rate minus B's at
+    each seed, over its paired trials) against 0, i.e. the paired t-test of the per-seed rates.
+
+    Why a t-test: with 3-5 seeds an exact sign or sign-flip permutation test cannot go below 2 / 2^S (0.25 at
+    3 seeds, 0.0625 at 5), so it could never reject at 0.05; each seed's difference is a mean over its many
+    trials, near normal. Fewer than 2 seeds: ``p`` None and ``note`` "needs ≥ 2 seeds"."""
+    d = [float(x) for x in per_seed_differences]
+    s = len(d)
+    if s < 2:
+        return {"test": "paired t over seeds", "seeds": s, "mean": d[0] if d else None, "t": None, "df": None,
+                "p": None, "note": "needs ≥ 2 seeds"}
+    mean = sum(d) / s
+    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (s - 1))
+    if sd == 0.0:  # every seed the same difference: no spread to test against
+        t = 0.0 if mean == 0 else math.copysign(math.inf, mean)
+    else:
+        t = mean / (sd / math.sqrt(s))
+    return {"test": "paired t over seeds", "seeds": s, "mean": mean, "t": t, "df": s - 1,
+            "p": min(1.0, 2.0 * t_sf(abs(t), s - 1))}
+
+
+def tost_paired(only_a: int, only_b: int, n: int, margin: float) -> dict[str, Any]:
+    """Equivalence of A and B within ``margin`` (a rate difference, e.g. 0.05) by two one-sided tests on the
+    n paired trials' differences (+1 A only, -1 B only, 0 concordant): one-sample t-tests of H0 Δ ≤ -margin
+    and of H0 Δ ≥ +margin; ``p`` is the larger of the two (equivalence at level α when p < α, i.e. the
+    (1 - 2α) interval inside ±margin)."""
+    if margin <= 0:
+        raise ValueError(f"tost_paired: the margin must be > 0, got {margin}")
+    if n < 2 or only_a < 0 or only_b < 0 or only_a + only_b > n:
+        raise ValueError(f"tost_paired: invalid counts (only A {only_a}, only B {only_b}, n {n})")
+    mean = (only_a - only_b) / n
+    var = ((only_a + only_b) - n * mean * mean) / (n - 1)
+    se = math.sqrt(max(var, 0.0) / n)
+    if se == 0.0:
+        p_lower = 0.0 if mean > -margin else 1.0
+        p_upper = 0.0 if mean < margin else 1.0
+    else:
+        p_lower = t_sf((mean + margin) / se, n - 1)  # H0: Δ <= -margin
+        p_upper = t_sf((margin - mean) / se, n - 1)  # H0: Δ >= +margin
+    return {"margin": margin, "difference": mean, "p_lower": p_lower, "p_upper": p_upper,
+            "p": max(p_lower, p_upper)}
+
+
+# ------------------------------------------------------------------------------------------------ power
+def _log_binom_pmf(k: int, n: int, p: float) -> float:
+    if p <= 0.0:
+        return 0.0 if k == 0 else -math.inf
+    if p >= 1.0:
+        return 0.0 if k == n else -math.inf
+    return (math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1) + k * math.log(p)
+            + (n - k) * math.log1p(-p))
+
+
+def _mcnemar_critical(d: int, alpha: float) -> int:
+    """The largest k with ``mcnemar_exact(k, d - k) < alpha`` (-1: none): a split of d discordant pairs with
+    min(k, d - k) ≤ it is significant."""
+    tail, best = 0.0, -1
+    for k in range(d // 2 + 1):
+        tail += math.exp(_log_binom_pmf(k, d, 0.5))
+        if 2.0 * tail >= alpha:
+            break
+        best = k
+    return best
+
+
+def mcnemar_power(n: int, discordance: float, favour: float, alpha: float = 0.05, *, exact: bool = True) -> float:
+    """Power of the two-sided exact McNemar test at level ``alpha`` over ``n`` pairs, when a pair is discordant
+    with probability ``discordance`` and a discordant pair favours A with probability ``favour``.
+
+    exact: the sum over the number of discordant pairs D ~ Binomial(n, discordance) of P(the split of D is
+    significant), the split Binomial(D, favour). Otherwise the normal approximation (Connor 1987):
+    Φ((|δ|√n − z_{1-α/2}√π_d) / √(π_d − δ²)), δ = π_d (2 favour − 1)."""
+    if n < 1 or not 0.0 <= discordance <= 1.0 or not 0.0 <= favour <= 1.0:
+        raise ValueError(f"mcnemar_power: invalid n {n}, discordance {discordance}, favour {favour}")
+    if not exact:
+        delta = discordance * (2.0 * favour - 1.0)
+        spread = discordance - delta * delta
+        if spread <= 0.0:
+            return 1.0 if delta != 0 else 0.0
+        z = normal_quantile(1.0 - alpha / 2.0)
+        return normal_cdf((abs(delta) * math.sqrt(n) - z * math.sqrt(discordance)) / math.sqrt(spread))
+    mean, sd = n * discordance, math.sqrt(n * discordance * (1.0 - discordance))
+    lo, hi = max(0, int(mean - 12 * sd) - 1), min(n, int(mean + 12 * sd) + 1)  # the rest weighs < 1e-30
+    power = 0.0
+    for d in range(lo, hi + 1):
+        weight = math.exp(_log_binom_pmf(d, n, discordance))
+        c = _mcnemar_critical(d, alpha)
+        if weight == 0.0 or c < 0:
+            continue
+        split = sum(math.exp(_log_binom_pmf(k, d, favour)) + math.exp(_log_binom_pmf(d - k, d, favour))
+                    for k in range(c + 1))
+        power += weight * split
+    return min(1.0, power)
+
+
+def mcnemar_pairs_for_power(discordance: float, favour: float, power: float = 0.8, alpha: float = 0.05) -> float:
+    """Pairs for ``power`` by the normal approximation of :func:`mcnemar_power` (inf when A and B tie)."""
+    delta = discordance * (2.0 * favour - 1.0)
+    if delta == 0.0:
+        return math.inf
+    za, zb = normal_quantile(1.0 - alpha / 2.0), normal_quantile(power)
+    return (za * math.sqrt(discordance) + zb * math.sqrt(max(discordance - delta * delta, 0.0))) ** 2 / delta**2
+
+
+def tost_power(n: int, discordance: float, difference: float, margin: float, alpha: float = 0.05) -> float:
+    """Power of :func:`tost_paired` (normal approximation) when the true difference is ``difference`` and a
+    pair is discordant with probability ``discordance``: P(both one-sided tests reject)."""
+    var = discordance - difference * difference
+    if var <= 0.0:
+        return 1.0 if abs(difference) < margin else 0.0
+    se = math.sqrt(var / n)
+    z = normal_quantile(1.0 - alpha)
+    return max(0.0, normal_cdf((margin - difference) / se - z) + normal_cdf((margin + difference) / se - z) - 1.0)

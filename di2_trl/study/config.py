@@ -67,6 +67,11 @@ class ReproduceConfig(Config):
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
     seeds: int = 1  # fine-tuning seeds: seed, seed+1, ... (> 1: one seed<k>/ study each, pooled at the top)
     methods: list[str] = dataclasses.field(default_factory=list)  # the methods trained and evaluated; [] = all
+    # the reports only (changing them rewrites no result): the "loses little" claims' equivalence margin (a rate
+    # difference: 0.05 = 5 points), and the initial states reported apart as the confirmatory set ("20-49":
+    # states 20 to 49 of each task, inclusive; "": none), those not looked at while the method was developed
+    equivalence_margin: float = 0.05
+    confirmatory_states: str = "20-49"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -91,9 +96,33 @@ class ReproduceConfig(Config):
         if bad or len(set(self.methods)) != len(self.methods):
             raise ValueError(f"reproduce: methods {self.methods} (unknown or repeated: {bad or 'repeated'}); "
                              f"choose among {list(METHODS)}")
+        if not 0.0 < self.equivalence_margin < 1.0:
+            raise ValueError(f"reproduce: equivalence_margin must be in (0, 1) (a rate difference: 0.05 = 5 "
+                             f"points), got {self.equivalence_margin}")
+        confirmatory_states(self)  # a malformed range is refused here, not at report time
         if self.methods and "di2" not in self.methods:
             raise ValueError(f"reproduce: methods {self.methods} lacks di2, the method under study "
                              "(its pipeline also trains the baselines' teacher)")
+
+
+REPORT_KEYS = ("equivalence_margin", "confirmatory_states")  # what only the reports read
+
+
+def confirmatory_states(cfg: ReproduceConfig) -> list[int]:
+    """The initial states of ``cfg.confirmatory_states`` (``"20-49"``: 20 … 49; ``""``: none)."""
+    spec = cfg.confirmatory_states.strip()
+    if not spec:
+        return []
+    first, sep, last = spec.partition("-")
+    try:
+        lo, hi = int(first), int(last if sep else first)
+    except ValueError:
+        raise ValueError(f"reproduce: confirmatory_states must be 'FIRST-LAST' (e.g. '20-49') or '', got "
+                         f"{cfg.confirmatory_states!r}") from None
+    if not 0 <= lo <= hi < 50:
+        raise ValueError(f"reproduce: confirmatory_states {spec!r} must lie within the 50 fixed initial states "
+                         "(0-49), first <= last")
+    return list(range(lo, hi + 1))
 
 
 def preset(scale: str) -> dict[str, Any]:
@@ -180,8 +209,13 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
     cfg_path = out / "reproduce.yaml"
     if cfg_path.is_file():
         prev = load_yaml(ReproduceConfig, cfg_path)
-        if _resolved(prev) == _resolved(cfg):
+        # the reports' keys change no result: a study reported with another margin is the same study
+        same = prev.replace(**{k: getattr(cfg, k) for k in REPORT_KEYS})
+        if _resolved(same) == _resolved(cfg):
+            if same != prev:
+                save_yaml(cfg, cfg_path)  # the yaml states the margin and states the reports used
             return out
+        prev = same
         if not _grows(_resolved(prev), _resolved(cfg)):
             raise ValueError(f"{out}: holds a study with another config (differs in: {'; '.join(prev.diff(cfg))}); "
                              "rerun with the same settings to resume (or with more methods), or choose another "

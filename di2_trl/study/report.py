@@ -7,6 +7,7 @@ reference only: the suites, the policy and the budgets differ, so only the direc
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 from collections.abc import Callable, Sequence
@@ -16,7 +17,7 @@ from typing import Any
 from di2_trl.evaluation.analysis_actions import error_label
 from di2_trl.evaluation.report import PAPER_NAMES, rate_cell, suites_of
 from di2_trl.evaluation.results import EvalResults
-from di2_trl.evaluation.stats import Rate, mcnemar_exact, paired
+from di2_trl.evaluation.stats import Rate, mcnemar_exact, pooled_paired, rate_of, tost_paired, tost_power
 from di2_trl.io import atomic_write_text
 from di2_trl.policies import VARIANTS
 
@@ -50,34 +51,109 @@ def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict
     return rgb, rgbd
 
 
-def compare(a: EvalResults, b: EvalResults) -> dict[str, Any]:
-    pc = paired(a.trials(), b.trials())
-    return {"a": a.overall().rate, "b": b.overall().rate, "difference": pc.difference, "p": pc.p_value,
-            "only_a": pc.only_a, "only_b": pc.only_b, "n": pc.n}
+def same_trials(a: EvalResults, b: EvalResults, what_a: str, what_b: str) -> None:
+    """Refuse to pair two evaluations that did not run the same trials (another trial count, other tasks or
+    states): a paired table over their intersection would silently mix them."""
+    ta, tb = set(a.trials()), set(b.trials())
+    if ta != tb:
+        raise ValueError(f"{what_a} ({a.name}: {len(ta)} trials, {a.meta.get('trials', '?')} per task) and "
+                         f"{what_b} ({b.name}: {len(tb)} trials, {b.meta.get('trials', '?')} per task) were "
+                         "evaluated on different trials; a claim pairs only methods evaluated on the same "
+                         "initial states at the same trial count (evaluate them again at one count)")
 
 
-def _verdict(diff: float, p: float) -> str:
-    if diff > 0 and p < ALPHA:
-        return "holds"
+def compare(a: EvalResults, b: EvalResults, states: Sequence[int] | None = None) -> dict[str, Any] | None:
+    """A against B over their paired trials (one seed; :func:`~di2_trl.evaluation.stats.pooled_paired`'s
+    fields, its crossed bootstrap then resampling the initial states only); ``states``: only those initial
+    states (None where none was evaluated)."""
+    same_trials(a, b, f"{a.modality}:{a.variant}", f"{b.modality}:{b.variant}")
+    ta, tb = _only(a.trials(), states), _only(b.trials(), states)
+    if not ta:
+        return None
+    out = pooled_paired([(ta, tb)])
+    return {"a": rate_of(ta.values()).rate, "b": rate_of(tb.values()).rate, **out}
+
+
+def _only(trials: dict[tuple[str, int], bool], states: Sequence[int] | None) -> dict[tuple[str, int], bool]:
+    return trials if states is None else {k: v for k, v in trials.items() if k[1] in states}
+
+
+# ------------------------------------------------------------------------------------ the verdict rule
+HOLDS, SAME_DIRECTION, NOT_SHOWN, REVERSED = "holds", "same direction, not significant", "not shown", \
+    "reversed (significant)"
+EQUIVALENCE_MARGIN = 0.05  # the default margin of the "loses little" claims (ReproduceConfig.equivalence_margin)
+
+
+def verdict(c: dict[str, Any], alpha: float = ALPHA) -> str:
+    """The rule for a claim "A beats B" (``c``: ``difference``, the trial-level ``p``, the crossed ``ci95``):
+    holds: A − B > 0, p < alpha and the CI's lower end > 0; same direction, not significant: A − B > 0
+    otherwise; reversed (significant): A − B < 0, p < alpha and the CI's upper end < 0; not shown: the rest
+    (A − B ≤ 0). A comparison without a CI (the action-error sign tests) is decided by p alone."""
+    diff, p, ci = c["difference"], c["p"], c.get("ci95")
     if diff > 0:
-        return "same direction, not significant"
-    if diff == 0:
-        return "no difference"
-    return "does not hold" if p >= ALPHA else "reversed (significant)"
+        return HOLDS if p < alpha and (ci is None or ci[0] > 0) else SAME_DIRECTION
+    if diff < 0 and p < alpha and (ci is None or ci[1] < 0):
+        return REVERSED
+    return NOT_SHOWN
+
+
+def equivalence(c: dict[str, Any], margin: float, alpha: float = ALPHA) -> dict[str, Any]:
+    """The rule for a claim "A loses little against B" (equivalence within ±``margin``): the trial-level TOST
+    (:func:`~di2_trl.evaluation.stats.tost_paired` on ``c``'s pairs) and the crossed ``ci90`` (the TOST's
+    (1 − 2α) interval); the TOST's power at the measured difference beside it. holds: TOST p < alpha and the
+    CI inside (−margin, +margin); same direction, not significant: |A − B| < margin otherwise; not shown:
+    |A − B| ≥ margin."""
+    tost = tost_paired(c["only_a"], c["only_b"], c["n"], margin)
+    tost["power"] = tost_power(c["n"], (c["only_a"] + c["only_b"]) / c["n"], tost["difference"], margin, alpha)
+    ci = c.get("ci90")
+    inside = ci is None or (-margin < ci[0] and ci[1] < margin)
+    if abs(c["difference"]) >= margin:
+        v = NOT_SHOWN
+    else:
+        v = HOLDS if tost["p"] < alpha and inside else SAME_DIRECTION
+    return {**tost, "ci90": ci, "verdict": v}
+
+
+def rule_markdown(margin: float, alpha: float = ALPHA) -> list[str]:
+    """The verdict rule, as the reports' header states it once."""
+    m = f"{100 * margin:g}"
+    return [
+        "**Verdict rule** (every claim below). Each comparison A − B pairs the trials (same seed, task and "
+        f"initial state). *A beats B* **holds** when A − B > 0, the trial-level exact McNemar p < {alpha} and the "
+        "crossed-bootstrap 95 % CI lies above 0; it is **same direction, not significant** when A − B > 0 "
+        f"otherwise; **reversed (significant)** when A − B < 0 with p < {alpha} and the CI below 0; **not shown** "
+        f"in every other case (A − B ≤ 0). *A loses little against B* (an equivalence claim, margin ±{m} points) "
+        f"**holds** when the two one-sided tests (TOST) give p < {alpha} and the crossed 90 % CI lies inside "
+        f"(−{m}, +{m}); **same direction, not significant** when |A − B| < {m} points otherwise; **not shown** "
+        f"when |A − B| ≥ {m} points. A claim of several comparisons holds when every one holds, is *partly* when "
+        "some hold, *same direction, not significant* when all point the claim's way without all holding, "
+        "*mixed* when they point both ways and *does not hold* when none points the claim's way. The "
+        "action-error claims (episodes, not paired trials) have a sign test and no bootstrap: p alone decides.",
+        "",
+        "Crossed bootstrap: seeds and initial states (within each task) resampled independently, one draw of "
+        "states shared by every seed, as every seed runs the same states. Beside each comparison, not part of the "
+        "rule: the seed-level paired t-test over the per-seed differences (\"needs ≥ 2 seeds\" with one seed) "
+        "and the exact McNemar test's power at the comparison's own n, discordance and split (the chance to "
+        "detect an effect of the measured size), with the pairs that would give 80 % (normal approximation).",
+    ]
 
 
 Compare = Callable[[str, str], "dict[str, Any] | None"]
 
 
-def claims(results: Sequence[EvalResults], analyses: dict[str, Any]) -> dict[str, Any]:
-    """The paper's claims, each with the measured effect, an exact test and a verdict (one study)."""
+def claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: float | None = None,
+           states: Sequence[int] | None = None) -> dict[str, Any]:
+    """The paper's claims, each with the measured effect, its tests and a verdict under the rule (one study);
+    ``states``: only those initial states (the confirmatory set; the action-error claims then not measured)."""
     tables = _tables(results)
 
     def cmp(a: str, b: str) -> dict[str, Any] | None:
         ra, rb = _lookup(tables, a), _lookup(tables, b)
-        return None if ra is None or rb is None else compare(ra, rb)
+        return None if ra is None or rb is None else compare(ra, rb, states)
 
-    return claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}))
+    analyses = analyses if states is None else {}
+    return claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}),
+                       EQUIVALENCE_MARGIN if margin is None else margin)
 
 
 def _tables(results: Sequence[EvalResults]) -> dict[str, dict[str, EvalResults]]:
@@ -94,28 +170,45 @@ def _lookup(tables: dict[str, dict[str, Any]], key: str) -> Any:
 NOT_MEASURED = "not measured"
 
 
-def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, Any]) -> dict[str, Any]:
+def combine(verdicts: Sequence[str], complete: bool = True) -> str:
+    """A claim of several comparisons from theirs: holds when all of them (``complete``: every one was run)
+    hold; partly when some hold; does not hold when none is in the claim's direction; same direction, not
+    significant when all are; mixed otherwise."""
+    if not verdicts:
+        return NOT_MEASURED
+    if complete and set(verdicts) == {HOLDS}:
+        return HOLDS
+    toward = [v in (HOLDS, SAME_DIRECTION) for v in verdicts]
+    if not any(toward):
+        return "does not hold"
+    if HOLDS in verdicts:
+        return "partly"
+    return SAME_DIRECTION if all(toward) else "mixed"
+
+
+def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, Any],
+                margin: float = EQUIVALENCE_MARGIN) -> dict[str, Any]:
     """The claims from ``cmp("rgb:di2", "rgb:rgb")`` (A against B: ``difference``, ``p``, ``only_a``, ``only_b``,
-    ``n``; None where a method was not run) and the action-error analyses: one study's paired tests, or those
-    pooled over seeds (:mod:`di2_trl.study.seeds_report`)."""
-    out: dict[str, Any] = {"alpha": ALPHA}
+    ``n``, where computed the crossed ``ci95`` / ``ci90``, ``seed_test`` and ``power``; None where a method was
+    not run) and the action-error analyses, each under the verdict rule (:func:`verdict`; the "loses little"
+    claim: :func:`equivalence` at ``margin``): one study's paired tests, or those pooled over seeds
+    (:mod:`di2_trl.study.seeds_report`)."""
+    out: dict[str, Any] = {"alpha": ALPHA, "equivalence_margin": margin}
     c = cmp("rgb:di2", "rgb:rgb")
     out["di2_beats_rgb_rf"] = {"claim": "DI² with RGB only beats RGB-RF", **(c or {}),
-                               "verdict": NOT_MEASURED if c is None else _verdict(c["difference"], c["p"])}
+                               "verdict": NOT_MEASURED if c is None else verdict(c)}
     drop_di2, drop_rgbd = cmp("rgbd:ours*", "rgb:di2"), cmp("rgbd:rgbd", "rgb:rgbd")
     claim = "DI² loses little when depth is removed, while RGB-D-RF collapses"
     if drop_di2 is None or drop_rgbd is None:
         out["depth_removal"] = {"claim": claim, "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
                                 "verdict": NOT_MEASURED}
     else:
-        collapse = drop_rgbd["difference"] > 0 and drop_rgbd["p"] < ALPHA
-        little = drop_di2["difference"] < drop_rgbd["difference"] and drop_di2["p"] >= ALPHA
-        out["depth_removal"] = {
-            "claim": claim, "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
-            "verdict": "holds" if collapse and little else
-            ("partly: RGB-D-RF collapses, but DI² loses significantly too" if collapse else
-             "partly: DI² loses little, but RGB-D-RF does not collapse significantly" if little else "does not hold"),
-        }
+        eq = equivalence(drop_di2, margin)
+        drop_di2 = {**drop_di2, "tost": {k: v for k, v in eq.items() if k not in ("verdict", "ci90")},
+                    "verdict": eq["verdict"]}
+        drop_rgbd = {**drop_rgbd, "verdict": verdict(drop_rgbd)}
+        out["depth_removal"] = {"claim": claim, "di2_drop": drop_di2, "rgbd_rf_drop": drop_rgbd,
+                                "verdict": combine([drop_di2["verdict"], drop_rgbd["verdict"]])}
     out["codebook_lowers_action_error"] = _action_claim(actions)
     out["codebook_lowers_closed_loop_action_error"] = _action_claim(
         closed_loop, "the codebook lowers the action error along the policy's own RGB-only "
@@ -125,17 +218,16 @@ def claims_from(cmp: Compare, actions: dict[str, Any], closed_loop: dict[str, An
     for v in DISTILLATION_AND_DROPOUT:
         c = cmp("rgb:di2", f"rgb:{v}")
         if c is not None:
-            against[v] = {**c, "verdict": _verdict(c["difference"], c["p"])}
-    verdicts = {a["verdict"] for a in against.values()}
-    verdict = (NOT_MEASURED if not against else "holds" if verdicts == {"holds"} else
-               "does not hold" if not any(a["difference"] > 0 for a in against.values()) else "mixed")
+            against[v] = {**c, "verdict": verdict(c)}
+    verdict_all = combine([a["verdict"] for a in against.values()])
     named = [PAPER_NAMES[v] for v in DISTILLATION_AND_DROPOUT]
     missing = [PAPER_NAMES[v] for v in DISTILLATION_AND_DROPOUT if v not in against]
     if against and missing:  # a verdict on some baselines is not one on the four
-        verdict = f"{verdict} against {', '.join(PAPER_NAMES[v] for v in against)} ({', '.join(missing)} not run)"
+        verdict_all = (f"{verdict_all} against {', '.join(PAPER_NAMES[v] for v in against)} "
+                       f"({', '.join(missing)} not run)")
     out["di2_beats_distillation_and_dropout"] = {
         "claim": f"DI² (RGB only) beats {', '.join(named[:-1])} and {named[-1]}", "per_baseline": against,
-        "verdict": verdict,
+        "verdict": verdict_all,
     }
     return out
 
@@ -158,21 +250,10 @@ def _ablation_claim(cmp: Compare) -> dict[str, Any]:
     for name, a, b in ABLATION_STEPS:
         c = cmp(a, b)
         if c is not None:
-            steps[name] = {**c, "verdict": _verdict(c["difference"], c["p"])}
-    verdicts = [c["verdict"] for c in steps.values()]
-    gains = [c["difference"] > 0 for c in steps.values()]
-    if not steps:
-        verdict = NOT_MEASURED
-    elif len(steps) == len(ABLATION_STEPS) and set(verdicts) == {"holds"}:
-        verdict = "holds"
-    elif not any(gains):
-        verdict = "does not hold"
-    elif "holds" in verdicts:
-        verdict = "partly"  # a step holds, another is missing, not significant or reversed
-    else:
-        verdict = "same direction, not significant" if all(gains) else "mixed"
+            steps[name] = {**c, "verdict": verdict(c)}
     return {"claim": "each component adds success (Table III: the DCM in place of the MLP, then the codebook)",
-            "steps": steps, "verdict": verdict}
+            "steps": steps,
+            "verdict": combine([c["verdict"] for c in steps.values()], len(steps) == len(ABLATION_STEPS))}
 
 
 def _action_claim(actions: dict[str, Any],
@@ -193,7 +274,7 @@ def _action_claim(actions: dict[str, Any],
     p = mcnemar_exact(lower, higher)
     return {**res, "with_codebook": mean_a, "without_codebook": mean_b,
             "reduction": 1 - mean_a / mean_b if mean_b else float("nan"), "episodes_lower": lower,
-            "episodes_higher": higher, "p": p, "verdict": _verdict(mean_b - mean_a, p)}
+            "episodes_higher": higher, "p": p, "verdict": verdict({"difference": mean_b - mean_a, "p": p})}
 
 
 # ------------------------------------------------------------------------------------ Markdown
@@ -213,12 +294,42 @@ def _table_rgb(rgb: dict[str, EvalResults], suites: list[str], rows: Sequence[st
     return lines
 
 
+def _pts(x: float) -> str:
+    return f"{100 * x:+.1f}"
+
+
+def _seed_part(c: dict[str, Any]) -> str:
+    st = c.get("seed_test")
+    if st is None:
+        return ""
+    if st.get("p") is None:
+        return f"; seed-level t-test: {st.get('note', 'needs ≥ 2 seeds')}"
+    return f"; seed-level t({st['df']}) = {st['t']:.2f}, p = {st['p']:.3g}"
+
+
+def _power_part(c: dict[str, Any]) -> str:
+    if "power" not in c:
+        return ""
+    need = c.get("pairs_for_80", math.inf)
+    return f"; power {c['power']:.2f}" + ("" if math.isinf(need) else f", ≈ {math.ceil(need)} pairs for 0.80")
+
+
 def _effect(c: dict[str, Any] | None) -> str:
     if c is None:
         return "not run"
-    ci = f"; 95 % CI [{100 * c['ci95'][0]:+.1f}, {100 * c['ci95'][1]:+.1f}]" if "ci95" in c else ""
-    return (f"{100 * c['difference']:+.1f} pts{ci} (only A {c['only_a']}, only B {c['only_b']}, n {c['n']}; "
-            f"p = {c['p']:.3g})")
+    ci = f"; 95 % CI [{_pts(c['ci95'][0])}, {_pts(c['ci95'][1])}]" if "ci95" in c else ""
+    return (f"{_pts(c['difference'])} pts{ci} (only A {c['only_a']}, only B {c['only_b']}, n {c['n']}; "
+            f"p = {c['p']:.3g}{_seed_part(c)}{_power_part(c)})")
+
+
+def _tost_part(c: dict[str, Any]) -> str:
+    t = c.get("tost")
+    if t is None:
+        return ""
+    ci = f"90 % CI [{_pts(c['ci90'][0])}, {_pts(c['ci90'][1])}], " if c.get("ci90") else ""
+    power = f", power {t['power']:.2f}" if "power" in t else ""
+    return (f"; TOST within ±{100 * t['margin']:g} pts: {ci}p = {t['p']:.3g} (lower {t['p_lower']:.3g}, upper "
+            f"{t['p_upper']:.3g}){power} → {c['verdict']}")
 
 
 def _claims_md(cl: dict[str, Any]) -> list[str]:
@@ -227,8 +338,8 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
     b = cl["di2_beats_distillation_and_dropout"]
     lines = ["| claim of the paper | measured here | verdict |", "|---|---|---|",
              f"| {a['claim']} | DI² − RGB-RF = {_effect(a if 'p' in a else None)} | **{a['verdict']}** |",
-             f"| {r['claim']} | Ours* − DI² (RGB) = {_effect(r['di2_drop'])}; RGB-D-RF with − without depth = "
-             f"{_effect(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
+             f"| {r['claim']} | Ours* − DI² (RGB) = {_effect(r['di2_drop'])}{_tost_part(r['di2_drop'] or {})}; "
+             f"RGB-D-RF with − without depth = {_effect(r['rgbd_rf_drop'])} | **{r['verdict']}** |"]
     for name in ("codebook_lowers_action_error", "codebook_lowers_closed_loop_action_error"):
         k = cl.get(name)
         if k is None:
@@ -244,11 +355,25 @@ def _claims_md(cl: dict[str, Any]) -> list[str]:
     ab = cl.get("each_component_adds_success")
     if ab is not None:
         named = {"dcm": "DI² w/o DAC − no DCM, no DAC", "dac": "DI² − DI² w/o DAC"}
-        done = "; ".join(f"{named[k]} = {_effect(c)}" for k, c in ab["steps"].items()) or "not run"
+        done = "; ".join(f"{named[k]} = {_effect(c)} → {c['verdict']}" for k, c in ab["steps"].items()) or "not run"
         lines.append(f"| {ab['claim']} | {done} | **{ab['verdict']}** |")
-    per = "; ".join(f"vs {PAPER_NAMES[v]} {_effect(c)}" for v, c in b["per_baseline"].items()) or "not run"
+    per = "; ".join(f"vs {PAPER_NAMES[v]} {_effect(c)} → {c['verdict']}" for v, c in b["per_baseline"].items()) \
+        or "not run"
     lines.append(f"| {b['claim']} | {per} | **{b['verdict']}** |")
     return lines
+
+
+def confirmatory_md(conf: dict[str, Any] | None, cfg: Any) -> list[str]:
+    """The claims again over the confirmatory initial states alone (``cfg.confirmatory_states``), or why not."""
+    spec = getattr(cfg, "confirmatory_states", "")
+    if not spec:
+        return []
+    head = [f"## Confirmatory set: initial states {spec}", ""]
+    if conf is None or conf.get("di2_beats_rgb_rf", {}).get("verdict") == NOT_MEASURED:
+        return [*head, f"Not evaluated: the study ran {cfg.trials} initial states per task (states 0–"
+                f"{cfg.trials - 1}), none of {spec}.", ""]
+    return [*head, "The same claims under the same rule, over these initial states only (the action-error "
+            "claims are not restricted to states).", "", *_claims_md(conf), ""]
 
 
 def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[str, Any], cl: dict[str, Any],
@@ -279,10 +404,15 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         "",
         "## The paper's claims",
         "",
+        *rule_markdown(cl.get("equivalence_margin", EQUIVALENCE_MARGIN)),
+        "",
         *_claims_md(cl),
         "",
-        f"Tests: exact McNemar on the paired trials (same task, same initial state), two-sided, α = {ALPHA}.",
+        f"Tests: exact McNemar on the paired trials (same task, same initial state), two-sided, α = {ALPHA}; "
+        "95 % CI: bootstrap of the initial states within each task (one seed: the crossed bootstrap's states "
+        "part).",
         "",
+        *confirmatory_md(cl.get("confirmatory"), cfg),
         "## Table II — RGB-only input",
         "",
         *_table_rgb(rgb, suites, rows("II")),

@@ -17,6 +17,7 @@ from di2_trl.study.config import (
     OURS_STAR,
     ReproduceConfig,
     by_suite,
+    confirmatory_states,
     data_dir,
     seed_configs,
     study_methods,
@@ -323,7 +324,10 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
         probes.setdefault(int(r["factor"]), r)
     ana["budget_probes"] = [probes[k] for k in sorted(probes)]
     build_report(results, out / "report.md")
-    cl = claims(results, ana)
+    cl = claims(results, ana, cfg.equivalence_margin)
+    states = confirmatory_states(cfg)
+    cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, ana, cfg.equivalence_margin, states)}
+                          if states else None)
     atomic_write_json(out / "claims.json", cl)
     mach = machine()
     atomic_write_json(out / "machine.json", mach)
@@ -355,7 +359,8 @@ def write_seeds_report(cfg: ReproduceConfig, data: Path) -> Path:
     out = Path(cfg.out_dir)
     subs = seed_configs(cfg)
     outcomes = [seed_outcomes(sub, data) for sub in subs]
-    cl = pooled_claims([r for r, _ in outcomes], [a for _, a in outcomes])
+    cl = pooled_claims([r for r, _ in outcomes], [a for _, a in outcomes], cfg.equivalence_margin,
+                       confirmatory_states(cfg))
     atomic_write_json(out / "claims.json", cl)
     mach = machine()
     atomic_write_json(out / "machine.json", mach)

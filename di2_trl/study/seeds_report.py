@@ -9,33 +9,61 @@ from typing import Any
 
 from di2_trl.evaluation.report import rate_cell
 from di2_trl.evaluation.results import EvalResults
-from di2_trl.evaluation.stats import Rate, paired, pooled_paired
-from di2_trl.study.report import ALPHA, _claims_md, _lookup, _tables, claims_from, label, rows
+from di2_trl.evaluation.stats import crossed_rate, pooled_paired
+from di2_trl.study.report import (
+    EQUIVALENCE_MARGIN,
+    HOLDS,
+    _claims_md,
+    _lookup,
+    _only,
+    _tables,
+    claims_from,
+    confirmatory_md,
+    label,
+    rows,
+    rule_markdown,
+    same_trials,
+)
 
 # (claim key in claims.json, what is measured, the goal); _goal says whether it is met
 GOALS: tuple[tuple[str, str, str], ...] = (
-    ("di2_beats_rgb_rf", "DI² − RGB-RF (RGB only)", "≥ +5 pts, pooled p < 0.05"),
+    ("di2_beats_rgb_rf", "DI² − RGB-RF (RGB only)", "≥ +5 pts and \"holds\" under the rule"),
     ("depth_removal.di2_drop", "Ours* − DI² (RGB only)", "≥ −1 pt"),
     ("depth_removal.rgbd_rf_drop", "RGB-D-RF with − without depth", "≥ +30 pts"),
     ("codebook_lowers_action_error", "action error, DCM + DAC against DCM alone", "≥ 20 % lower"),
 )
 
 
-def pooled_compare(tables: Sequence[dict[str, dict[str, EvalResults]]], a: str, b: str) -> dict[str, Any] | None:
-    """A against B (``"rgb:di2"``, ``"rgbd:ours*"``) pooled over the seeds' tables; None where a seed lacks one."""
-    pairs, rates = [], {"a": [0, 0], "b": [0, 0]}
-    for t in tables:
-        ra, rb = _lookup(t, a), _lookup(t, b)
-        if ra is None or rb is None:
-            return None
-        pairs.append((ra.trials(), rb.trials()))
-        for side, r in (("a", ra), ("b", rb)):
-            o = r.overall()
-            rates[side][0] += o.successes
-            rates[side][1] += o.trials
+def _check_seeds(runs: Sequence[EvalResults], what: str) -> None:
+    """Refuse to pool one method's evaluations whose seeds ran other trials (the crossed design needs the same
+    initial states at every seed), naming both runs."""
+    first = set(runs[0].trials())
+    for r in runs[1:]:
+        if set(r.trials()) != first:
+            raise ValueError(f"{what}: {runs[0].name} ({len(first)} trials, {runs[0].meta.get('trials', '?')} per "
+                             f"task) and {r.name} ({len(r.trials())} trials, {r.meta.get('trials', '?')} per task) "
+                             "were evaluated on different trials; seeds pool only at the same initial states")
+
+
+def pooled_compare(tables: Sequence[dict[str, dict[str, EvalResults]]], a: str, b: str,
+                   states: Sequence[int] | None = None) -> dict[str, Any] | None:
+    """A against B (``"rgb:di2"``, ``"rgbd:ours*"``) pooled over the seeds' tables under the crossed design
+    (:func:`~di2_trl.evaluation.stats.pooled_paired`), with each side's pooled rate and its crossed interval;
+    ``states``: only those initial states. None where a seed lacks one of them or no trial is left. Methods or
+    seeds evaluated on other trials (another trial count) are refused, naming both."""
+    got = [(_lookup(t, a), _lookup(t, b)) for t in tables]
+    if any(ra is None or rb is None for ra, rb in got):
+        return None
+    for ra, rb in got:
+        same_trials(ra, rb, a, b)
+    _check_seeds([ra for ra, _ in got], a)
+    _check_seeds([rb for _, rb in got], b)
+    pairs = [(_only(ra.trials(), states), _only(rb.trials(), states)) for ra, rb in got]
+    if not pairs[0][0]:
+        return None
     out = pooled_paired(pairs)
-    return {"a": Rate(*rates["a"]).rate, "b": Rate(*rates["b"]).rate, **out,
-            "per_seed": [paired(x, y).difference for x, y in pairs]}
+    rate_a, rate_b = crossed_rate([x for x, _ in pairs]), crossed_rate([y for _, y in pairs])
+    return {"a": rate_a["rate"], "b": rate_b["rate"], "a_ci95": rate_a["ci95"], "b_ci95": rate_b["ci95"], **out}
 
 
 def merge_actions(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -58,7 +86,7 @@ def _goal(cl: dict[str, Any], key: str) -> tuple[float | None, bool | None]:
     if not c or ("difference" not in c and "reduction" not in c):
         return None, None
     if key == "di2_beats_rgb_rf":
-        return c["difference"], c["difference"] >= 0.05 and c["p"] < ALPHA
+        return c["difference"], c["difference"] >= 0.05 and c["verdict"] == HOLDS
     if key == "depth_removal.di2_drop":
         return c["difference"], c["difference"] >= -0.01
     if key == "depth_removal.rgbd_rf_drop":
@@ -67,32 +95,44 @@ def _goal(cl: dict[str, Any], key: str) -> tuple[float | None, bool | None]:
 
 
 def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
-                  per_seed_analyses: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The paper's claims pooled over the seeds, with each science goal's value and whether it is met."""
+                  per_seed_analyses: Sequence[dict[str, Any]], margin: float = EQUIVALENCE_MARGIN,
+                  confirmatory: Sequence[int] = ()) -> dict[str, Any]:
+    """The paper's claims pooled over the seeds under the verdict rule (``margin``: the equivalence claims'),
+    with each science goal's value and whether it is met; ``confirmatory``: initial states whose claims are
+    reported apart too (``confirmatory`` in the result: None when none is given)."""
     if not per_seed_results:
         raise ValueError("pooled_claims: no seed")
     tables = [_tables(r) for r in per_seed_results]
     cl = claims_from(lambda a, b: pooled_compare(tables, a, b),
                      merge_actions([a.get("actions", {}) for a in per_seed_analyses]),
-                     merge_actions([a.get("closed_loop", {}) for a in per_seed_analyses]))
+                     merge_actions([a.get("closed_loop", {}) for a in per_seed_analyses]), margin)
     cl["seeds"] = len(per_seed_results)
     cl["goals"] = []
     for key, what, goal in GOALS:
         value, met = _goal(cl, key)
         cl["goals"].append({"claim": key, "measured": what, "goal": goal, "value": value, "met": met})
+    cl["confirmatory"] = None
+    if confirmatory:
+        states = list(confirmatory)
+        cl["confirmatory"] = {"states": [states[0], states[-1]], **claims_from(
+            lambda a, b: pooled_compare(tables, a, b, states), {}, {}, margin)}
     return cl
 
 
 def _seed_table(per_seed: Sequence[dict[str, EvalResults]], seeds: Sequence[int], rows: Sequence[str]) -> list[str]:
-    head = ["method", *(f"seed {s}" for s in seeds), "pooled"]
+    head = ["method", *(f"seed {s}" for s in seeds), "pooled [crossed 95 %]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in rows:
         got = [t.get(v) for t in per_seed]
         if any(r is None for r in got):
             continue
-        overall = [r.overall() for r in got]  # type: ignore[union-attr]
-        pooled = Rate(sum(o.successes for o in overall), sum(o.trials for o in overall))
-        lines.append(f"| {label(v)} | " + " | ".join(rate_cell(o) for o in overall) + f" | {rate_cell(pooled)} |")
+        _check_seeds(got, label(v))  # type: ignore[arg-type]
+        pooled = crossed_rate([r.trials() for r in got])  # type: ignore[union-attr]
+        lo, hi = pooled["ci95"]
+        cell = (f"{100 * pooled['rate']:.1f} ({pooled['successes']}/{pooled['trials']}) "
+                f"[{100 * lo:.0f}, {100 * hi:.0f}]")
+        lines.append(f"| {label(v)} | " + " | ".join(rate_cell(r.overall()) for r in got)  # type: ignore[union-attr]
+                     + f" | {cell} |")
     return lines
 
 
@@ -125,13 +165,16 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
         "",
         "## The paper's claims, pooled over seeds and initial states",
         "",
+        *rule_markdown(cl.get("equivalence_margin", EQUIVALENCE_MARGIN)),
+        "",
         *_claims_md(cl),
         "",
         "Effects: A's success rate minus B's over every paired trial (same seed, task and initial state) of every "
-        f"seed. p: exact McNemar over all discordant pairs, two-sided, α = {ALPHA}. 95 % CI: two-level bootstrap "
-        "(seeds, then initial states within each task), so it carries the seed-to-seed variation. Action error: "
-        "every seed's held-out episodes, sign test.",
+        f"seed. p: exact McNemar over all discordant pairs, two-sided, α = {cl['alpha']}. 95 % CI: the crossed "
+        "bootstrap (seeds and initial states resampled independently), so it carries the seed-to-seed and the "
+        "state-to-state variation. Action error: every seed's held-out episodes, sign test.",
         "",
+        *confirmatory_md(cl.get("confirmatory"), cfg),
         "## Science goals (the issue's; not asserted anywhere)",
         "",
         "| measured | goal | pooled | met |",
@@ -155,6 +198,8 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
     if "per_seed" in head:
         L += ["DI² − RGB-RF per seed: " + ", ".join(f"seed {s} {100 * d:+.1f} pts"
                                                    for s, d in zip(seeds, head["per_seed"], strict=True)), ""]
+    L += ["Per-seed cells: success % (successes/trials) [Wilson 95 %]; pooled: over every seed's trials, with the "
+          "crossed-bootstrap 95 % interval.", ""]
     L += ["## Wall time per phase", "", "| seed | " + " | ".join(("train", "eval", "analyses")) + " | total |",
           "|---|---|---|---|---|"]
     for s, t in zip(seeds, timings, strict=True):
