@@ -268,3 +268,25 @@ def test_reports_rebuild_from_stored_files(tmp_path: Path) -> None:
     _result("rgb", [False] * 6, seed=1).save(root / "seed1" / "eval" / "rgb" / "rgb")
     with pytest.raises(ValueError, match="different trials"):
         republish(root, tmp_path / "docs" / "RESULTS.md")
+
+
+def test_a_study_reported_with_another_margin_is_the_same_study(tmp_path: Path) -> None:
+    from di2_trl.config import load_yaml
+    from di2_trl.study.config import ReproduceConfig, check_study_dir
+
+    check_study_dir(ReproduceConfig(out_dir=str(tmp_path)))
+    check_study_dir(ReproduceConfig(out_dir=str(tmp_path), equivalence_margin=0.03, confirmatory_states="30-49"))
+    got = load_yaml(ReproduceConfig, tmp_path / "reproduce.yaml")
+    assert (got.equivalence_margin, got.confirmatory_states) == (0.03, "30-49")  # the yaml states what reported
+    with pytest.raises(ValueError, match="another config"):
+        check_study_dir(ReproduceConfig(out_dir=str(tmp_path), trials=3))
+
+
+def test_degenerate_comparisons_stay_json(tmp_path: Path) -> None:
+    # every trial a tie at every seed, or the same difference at every seed: no inf or NaN in claims.json
+    ties = stats.pooled_paired([(_trials({"t": [False] * 4}), _trials({"t": [False] * 4}))] * 2, n_boot=50)
+    assert ties["pairs_for_80"] is None and ties["power"] == 0.0
+    same = stats.pooled_paired([(_trials({"t": [True] * 4}), _trials({"t": [False] * 4}))] * 2, n_boot=50)
+    assert same["seed_test"]["t"] is None and same["seed_test"]["p"] == 0.0
+    json.dumps([ties, same], allow_nan=False)
+    assert "every seed gives the same difference" in report._effect(same)

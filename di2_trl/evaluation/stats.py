@@ -112,7 +112,7 @@ def pooled_paired(per_seed: Sequence[tuple[Mapping[tuple, bool], Mapping[tuple, 
       independently, one draw of states shared by every seed; states within each task);
     - ``per_seed`` and ``seed_test``: each seed's difference and :func:`seed_ttest` over them;
     - ``power``: :func:`mcnemar_power` at this n, discordance and split (the power to detect the measured
-      effect), ``pairs_for_80``: the pairs that would give 80 % (normal approximation);
+      effect), ``pairs_for_80``: the pairs that would give 80 % (normal approximation; None on a tie);
     - ``tost`` (with ``margin``): :func:`tost_paired` and its power at the measured difference."""
     diffs = []
     for j, (a, b) in enumerate(per_seed):
@@ -130,8 +130,9 @@ def pooled_paired(per_seed: Sequence[tuple[Mapping[tuple, bool], Mapping[tuple, 
         "ci90": _quantiles(boots, 1.0 - 2.0 * alpha), "n": n, "only_a": only_a, "only_b": only_b,
         "seeds": len(per_seed), "per_seed": per, "seed_test": seed_ttest(per),
         "power": mcnemar_power(n, discordant / n, only_a / discordant, alpha) if discordant else 0.0,
+        # None: A and B tie, no number of pairs gives power (JSON has no inf)
         "pairs_for_80": mcnemar_pairs_for_power(discordant / n, only_a / discordant, 0.8, alpha)
-        if discordant else math.inf,
+        if discordant and only_a != only_b else None,
     }
     if margin is not None:
         tost = tost_paired(only_a, only_b, n, margin)
@@ -273,10 +274,10 @@ def seed_ttest(per_seed_differences: Sequence[float]) -> dict[str, Any]:
                 "p": None, "note": "needs ≥ 2 seeds"}
     mean = sum(d) / s
     sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (s - 1))
-    if sd == 0.0:  # every seed the same difference: no spread to test against
-        t = 0.0 if mean == 0 else math.copysign(math.inf, mean)
-    else:
-        t = mean / (sd / math.sqrt(s))
+    if sd == 0.0:  # every seed the same difference: t is infinite (or 0/0), which JSON cannot hold
+        return {"test": "paired t over seeds", "seeds": s, "mean": mean, "t": None, "df": s - 1,
+                "p": 1.0 if mean == 0 else 0.0, "note": "every seed gives the same difference"}
+    t = mean / (sd / math.sqrt(s))
     return {"test": "paired t over seeds", "seeds": s, "mean": mean, "t": t, "df": s - 1,
             "p": min(1.0, 2.0 * t_sf(abs(t), s - 1))}
 

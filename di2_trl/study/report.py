@@ -304,14 +304,16 @@ def _seed_part(c: dict[str, Any]) -> str:
         return ""
     if st.get("p") is None:
         return f"; seed-level t-test: {st.get('note', 'needs ≥ 2 seeds')}"
+    if st.get("t") is None:
+        return f"; seed-level t-test: {st['note']}"
     return f"; seed-level t({st['df']}) = {st['t']:.2f}, p = {st['p']:.3g}"
 
 
 def _power_part(c: dict[str, Any]) -> str:
     if "power" not in c:
         return ""
-    need = c.get("pairs_for_80", math.inf)
-    return f"; power {c['power']:.2f}" + ("" if math.isinf(need) else f", ≈ {math.ceil(need)} pairs for 0.80")
+    need = c.get("pairs_for_80")
+    return f"; power {c['power']:.2f}" + ("" if need is None else f", ≈ {math.ceil(need)} pairs for 0.80")
 
 
 def _effect(c: dict[str, Any] | None) -> str:

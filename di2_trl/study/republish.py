@@ -8,7 +8,8 @@
 Reads, per seed ``seed<k>/``: ``reproduce.yaml``, ``eval/{rgb,rgbd}/<method>/results.json``,
 ``analysis/actions/action_error.json`` and ``analysis/closed_loop/closed_loop.json`` (where present),
 ``timing.json`` and ``machine.json`` (the machine that ran the study, not this one); at the top
-``reproduce.yaml`` and ``timing.json``.
+``reproduce.yaml``, ``timing.json`` and ``machine.json`` (else seed 0's). Each seed's ``report.md`` and figures
+are left as they are (their tables do not depend on the verdict rule).
 """
 
 from __future__ import annotations
@@ -79,7 +80,8 @@ def rebuild(results_dir: str | Path) -> Path:
     cl = pooled_claims([r for _, r, _ in loaded], [a for _, _, a in loaded], top.equivalence_margin,
                        confirmatory_states(top))
     atomic_write_json(root / "claims.json", cl)
-    machine = _need(seed_dirs[0] / "machine.json", "machine")
+    machine = _need(root / "machine.json" if (root / "machine.json").is_file() else seed_dirs[0] / "machine.json",
+                    "machine")
     text = seeds_markdown(top, [c.seed for c, _, _ in loaded], [r for _, r, _ in loaded], cl,
                           [_need(d / "timing.json", "timing") for d in seed_dirs],
                           _need(root / "timing.json", "timing"), machine)
