@@ -104,9 +104,12 @@ def republish(results_dir: str | Path, dest_md: str | Path, header: str = "") ->
     """Rebuild the reports in ``results_dir`` (the published ``docs/results``) and write ``dest_md`` from the
     top ``RESULTS.md``, its links re-rooted at ``results_dir`` and ``header`` (Markdown) under its title."""
     root, dest_md = Path(results_dir), Path(dest_md)
+    had_top = (root / "RESULTS.md").is_file()
     src = rebuild(root)
     rel = Path(root.resolve()).relative_to(dest_md.parent.resolve()).as_posix()
     text = re.sub(r"\]\((?!https?:|#)([^)]+)\)", lambda m: f"]({rel}/{m.group(1)})", src.read_text())
+    if not had_top and src == root / "RESULTS.md":
+        src.unlink()  # publish() keeps the page only at dest_md; the published files stay as they were
     if header:
         title, _, body = text.partition("\n")
         text = f"{title}\n\n{header.strip()}\n{body}"
