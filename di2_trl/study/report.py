@@ -156,6 +156,17 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: flo
                        EQUIVALENCE_MARGIN if margin is None else margin)
 
 
+def study_claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: float,
+                 confirmatory: Sequence[int]) -> dict[str, Any]:
+    """:func:`claims` over every trial, with ``confirmatory``: the same claims over those initial states alone
+    (None when no state is given)."""
+    cl = claims(results, analyses, margin)
+    states = list(confirmatory)
+    cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, analyses, margin, states)}
+                          if states else None)
+    return cl
+
+
 def _tables(results: Sequence[EvalResults]) -> dict[str, dict[str, EvalResults]]:
     rgb, rgbd = _index(results)
     return {"rgb": rgb, "rgbd": rgbd}

@@ -23,7 +23,7 @@ from di2_trl.config import load_yaml
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
 from di2_trl.study.config import ReproduceConfig, confirmatory_states
-from di2_trl.study.report import claims, results_markdown
+from di2_trl.study.report import results_markdown, study_claims
 from di2_trl.study.seeds_report import pooled_claims, seeds_markdown
 
 CLAIM_KEYS = ("di2_beats_rgb_rf", "depth_removal", "codebook_lowers_action_error",
@@ -65,10 +65,7 @@ def rebuild(results_dir: str | Path) -> Path:
         seed_dirs = [root]
     loaded = [load_seed(d) for d in seed_dirs]
     for d, (cfg, results, ana) in zip(seed_dirs, loaded, strict=True):
-        cl = claims(results, ana, cfg.equivalence_margin)
-        states = confirmatory_states(cfg)
-        cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, ana, cfg.equivalence_margin,
-                                                                             states)} if states else None)
+        cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg))
         atomic_write_json(d / "claims.json", cl)
         text = results_markdown(cfg, results, ana, cl, _need(d / "timing.json", "timing"),
                                 _need(d / "machine.json", "machine"), d)

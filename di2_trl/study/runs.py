@@ -315,7 +315,7 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
     """``report.md``, ``claims.json``, ``machine.json`` and ``RESULTS.md`` from the evaluations, the analyses
     and the budget probes (those given and those found in ``out_dir``); returns the path of ``RESULTS.md``."""
     from di2_trl.evaluation.report import build_report
-    from di2_trl.study.report import claims, results_markdown
+    from di2_trl.study.report import results_markdown, study_claims
 
     out = Path(cfg.out_dir)
     probes = dict(probes or {})
@@ -324,10 +324,7 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
         probes.setdefault(int(r["factor"]), r)
     ana["budget_probes"] = [probes[k] for k in sorted(probes)]
     build_report(results, out / "report.md")
-    cl = claims(results, ana, cfg.equivalence_margin)
-    states = confirmatory_states(cfg)
-    cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, ana, cfg.equivalence_margin, states)}
-                          if states else None)
+    cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg))
     atomic_write_json(out / "claims.json", cl)
     mach = machine()
     atomic_write_json(out / "machine.json", mach)
