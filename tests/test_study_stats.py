@@ -11,14 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats as scipy_stats  # the test extra's (pyproject): every formula here is checked against it
 import torch
 
 from di2_trl.evaluation import stats
 from di2_trl.evaluation.results import Episode, EvalResults
 from di2_trl.study import report
 from di2_trl.study.seeds_report import pooled_compare
-
-scipy_stats = pytest.importorskip("scipy.stats")
 
 
 # ------------------------------------------------------------------------------------------- distributions
