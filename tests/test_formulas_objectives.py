@@ -179,8 +179,9 @@ def test_bad_input_errors_name_the_loss_the_key_and_the_shapes():
     for key in (keys.POSE, keys.GRIPPER_LOGIT, keys.ACTION):
         with pytest.raises(KeyError, match=rf"^[\"']ActionLoss: missing input key {re.escape(repr(key))} \(run"):
             ActionLoss()(full.exclude(key))
-    with pytest.raises(ValueError, match=r"^ActionLoss: pose_loss = 'l1' is not 'huber' or 'mse'$"):
-        ActionLoss(pose_loss="l1")
+    # L1 is a pose loss since the chunk head (ACT's, OpenVLA-OFT's); anything else is refused naming the three
+    with pytest.raises(ValueError, match=r"^ActionLoss: pose_loss = 'l3' is not 'huber', 'mse' or 'l1'$"):
+        ActionLoss(pose_loss="l3")
     td = TensorDict({keys.depth_pred_tokens("front"): _tokens(0), keys.depth_tokens("front"): _tokens(1)},
                     batch_size=[2, 3])
     for key in (keys.depth_pred_tokens("front"), keys.depth_tokens("front")):
