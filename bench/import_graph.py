@@ -202,4 +202,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except BrokenPipeError:  # `| head`: the reader left, nothing more to say
+        sys.stdout = None  # type: ignore[assignment]
+        sys.exit(0)

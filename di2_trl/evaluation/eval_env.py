@@ -9,8 +9,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from di2_trl.evaluation.loading import LoadedPolicy, load_for_eval, make_env_config
 from di2_trl.evaluation.rollout import make_task_env
-
-MAX_TRIALS = 50  # a task's fixed evaluation initial states
+from di2_trl.evaluation.runner import MAX_TRIALS
 
 
 def make_eval_env(
