@@ -1,6 +1,7 @@
-"""Control-step latency of the deployment chains at batch 1 with the rolling history (default CPU size).
+"""Control-step latency of the deployment chains at batch 1 with the rolling history (default CPU size, or the
+shipped policy's with ``--shipped``), for the LSTM head and the chunk head with temporal ensembling (``--heads``).
 
-    python bench/bench_policy.py [--threads 2] [--steps 200] [--variants rgb di2]
+    python bench/bench_policy.py [--threads 2] [--steps 200] [--variants rgb di2] [--shipped] [--heads lstm chunk]
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ def frame(cfg: ModelConfig, size: int = 128) -> TensorDict:
 class Runner:
     """One variant's deployment chain, stepping with its own rolling history."""
 
-    def __init__(self, variant: str, cfg: ModelConfig) -> None:
+    def __init__(self, variant: str, cfg: ModelConfig, size: int = 128) -> None:
         self.chains = build_policy(variant, cfg)
+        self.size = size
         self.chains.deploy.eval()
         self.cfg = cfg
-        self.td = frame(cfg)
+        self.td = frame(cfg, size)
         self.times: list[float] = []
         self.cpu: list[float] = []
 
@@ -45,10 +47,9 @@ class Runner:
         c0, t0 = time.process_time(), time.perf_counter()
         out = self.chains.deploy(self.td)
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
-        # carry the rolling history to the next step, as step_mdp would
-        nxt = frame(self.cfg)
-        nxt.set(keys.HISTORY_FEATURES, out.get(("next", *keys.HISTORY_FEATURES)))
-        nxt.set(keys.HISTORY_LEN, out.get(("next", *keys.HISTORY_LEN)))
+        # carry the recurrent state (rolling window; a chunk head's chunks and age) to the next step, as step_mdp would
+        nxt = frame(self.cfg, self.size)
+        nxt.set(keys.HISTORY, out.get(("next", keys.HISTORY)))
         self.td = nxt
         if record:
             self.times.append(dt * 1e3)
@@ -89,13 +90,24 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--variants", nargs="+", default=["rgb", "di2", "di2_no_dac", "rgbd"])
     ap.add_argument("--train-batch", type=int, default=0, help="also time a training step on [B, 12] windows")
+    ap.add_argument("--shipped", action="store_true", help="the shipped policy's size (its checkpoint's config)")
+    ap.add_argument("--heads", nargs="+", default=["lstm"], choices=["lstm", "chunk"],
+                    help="chunk: the chunk head (head.chunk) with ACT's temporal ensembling")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = ModelConfig()
+    cfg, size = ModelConfig(), 128
+    if args.shipped:
+        from di2_trl.checkpoint import read_header
+        from di2_trl.recipes.weights import SHIPPED_DIR
+
+        cfg = ModelConfig.from_dict(read_header(SHIPPED_DIR)["config"], source=str(SHIPPED_DIR))
+        size = cfg.vit.image_size
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
           f"{os.getloadavg()[0]:.1f}, torch {torch.__version__}, threads {args.threads}, steps {args.steps}")
-    runners = {v: Runner(v, cfg) for v in args.variants}
+    runners = {(v if h == "lstm" else f"{v}+chunk{cfg.head.chunk}"): Runner(
+        v, cfg if h == "lstm" else cfg.replace(components={**cfg.components, "head": "chunk"}), size)
+        for v in args.variants for h in args.heads}
     # interleave the variants step by step so that they all see the same machine load
     for i in range(args.steps + 20):
         for r in runners.values():
@@ -105,7 +117,7 @@ def main() -> None:
         t = sorted(r.times)
         res[v] = statistics.median(t)
         cpu = statistics.median(r.cpu)
-        print(f"{v:12s} wall median {res[v]:6.2f} ms  min {t[0]:6.2f}  p90 {t[int(0.9 * len(t))]:6.2f}  "
+        print(f"{v:18s} wall median {res[v]:6.2f} ms  min {t[0]:6.2f}  p90 {t[int(0.9 * len(t))]:6.2f}  "
               f"| process CPU median {cpu:6.2f} ms  | params {count_parameters(r.chains.modules) / 1e6:.2f} M")
     if "rgb" in res and "di2" in res:
         print(f"di2 (DCM + DAC) overhead over rgb: {100 * (res['di2'] / res['rgb'] - 1):+.1f} % (wall median)")

@@ -52,6 +52,31 @@ def checkpoint_dir(path: str | Path) -> Path:
     return path
 
 
+# --- where a named checkpoint is --------------------------------------------------------------------
+ASSETS = Path(__file__).resolve().parent / "assets"
+SHIPPED = "shipped"  # the name (init_from, di2 eval) of the packaged pre-trained RGB policy
+SHIPPED_DIR = ASSETS / "pretrained_rgb"
+MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
+
+
+def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
+    """A checkpoint directory from ``spec``: "shipped", a checkpoint dir, or a run dir (its model/)."""
+    path = SHIPPED_DIR if spec == SHIPPED else Path(spec)
+    try:
+        checkpoint_dir(path)
+    except ValueError as err:
+        raise ValueError(f"{what} = '{spec}': {err}") from err
+    for cand in (path, path / MODEL_DIR):
+        if (cand / HEADER).is_file():
+            return cand
+    if (path / "checkpoints" / "latest.json").is_file():
+        latest = read_json(path / "checkpoints" / "latest.json", "checkpoint pointer")
+        return path / "checkpoints" / latest["path"]
+    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" * (spec == SHIPPED)
+    raise FileNotFoundError(f"{what} = '{spec}': no checkpoint at {path} (no {HEADER} there nor in {path / MODEL_DIR})"
+                            f"{hint}")
+
+
 # --- checkpoints -----------------------------------------------------------------------------------
 def save_checkpoint(path: str | Path, chains: PolicyChains, *, extra: dict[str, Any] | None = None) -> Path:
     """Write ``path/weights.safetensors`` and ``path/checkpoint.json``; return ``path``."""

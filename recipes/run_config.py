@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from di2_trl.checkpoint import SHIPPED
 from di2_trl.config import Config, ConfigError, load_yaml
 from di2_trl.data.windows import WindowConfig
 from di2_trl.modules.config import ModelConfig
@@ -15,7 +16,6 @@ from di2_trl.policies import VARIANTS, VARIANTS_OF, canonical_variant
 from di2_trl.stages import get_stage, stage_names
 from di2_trl.train import TrainConfig
 
-SHIPPED = "shipped"  # init_from value naming the packaged pre-trained RGB policy
 Stage = Literal[stage_names()]  # type: ignore[valid-type] # the stage table's names (di2_trl.stages)
 CONFIG_DIR = Path(__file__).parent / "configs"
 RUN_YAML = "run.yaml"  # the full RunConfig, beside every checkpoint

@@ -8,36 +8,22 @@ from pathlib import Path
 import torch
 import yaml
 
-import di2_trl
-from di2_trl.checkpoint import HEADER, checkpoint_dir, load_into, read_header, read_weights
-from di2_trl.io import read_json
+from di2_trl.checkpoint import (  # noqa: F401 - re-exported: where init_from's checkpoint is
+    HEADER,
+    MODEL_DIR,
+    SHIPPED,
+    SHIPPED_DIR,
+    load_into,
+    read_header,
+    read_weights,
+    resolve_checkpoint,
+)
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
-from di2_trl.recipes.run_config import SHIPPED, RunConfig
+from di2_trl.recipes.run_config import RunConfig
 
-ASSETS = Path(di2_trl.__file__).resolve().parent / "assets"
-SHIPPED_DIR = ASSETS / "pretrained_rgb"
-MODEL_DIR = "model"  # <out_dir>/model: the run's final checkpoint, what the next stage starts from
 RGB_SLOTS = "visual.slot_embed"  # the fusion's slot embeddings: rgb/<cam>... (then depth/<cam>... with depth)
 PROMPTS = "visual.prompts"  # MM Prompt's missing-modality prompts (no other variant has them)
-
-
-def resolve_checkpoint(spec: str, what: str = "init_from") -> Path:
-    """A checkpoint directory from ``spec``: "shipped", a checkpoint dir, or a run dir (its model/)."""
-    path = SHIPPED_DIR if spec == SHIPPED else Path(spec)
-    try:
-        checkpoint_dir(path)
-    except ValueError as err:
-        raise ValueError(f"{what} = '{spec}': {err}") from err
-    for cand in (path, path / MODEL_DIR):
-        if (cand / HEADER).is_file():
-            return cand
-    if (path / "checkpoints" / "latest.json").is_file():
-        latest = read_json(path / "checkpoints" / "latest.json", "checkpoint pointer")
-        return path / "checkpoints" / latest["path"]
-    hint = " (the shipped policy is missing: see di2_trl/assets/pretrained_rgb/MODEL_CARD.md)" * (spec == SHIPPED)
-    raise FileNotFoundError(f"{what} = '{spec}': no checkpoint at {path} (no {HEADER} there nor in {path / MODEL_DIR})"
-                            f"{hint}")
 
 
 def read_state(ckpt: Path) -> dict[str, torch.Tensor]:

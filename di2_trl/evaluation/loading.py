@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictSequential
 
 from di2_trl import keys
 from di2_trl.checkpoint import checkpoint_dir, load_checkpoint, read_header
+from di2_trl.checkpoint import resolve_checkpoint as resolve
 from di2_trl.policies import PolicyChains
 
 MODALITIES = ("rgb", "rgbd")
@@ -41,8 +42,6 @@ class LoadedPolicy:
 def resolve_checkpoint(spec: str | Path) -> Path:
     """The checkpoint directory ``spec`` names, as ``init_from`` reads it: ``"shipped"`` (the packaged
     pre-trained RGB policy), a checkpoint directory, or a run directory (its final ``model/``)."""
-    from di2_trl.recipes.weights import resolve_checkpoint as resolve
-
     return resolve(str(spec), what="checkpoint")
 
 

@@ -185,8 +185,8 @@ def task_data_dir(cfg: ReproduceConfig, task: str) -> Path:
 
 def study_size(cfg: ReproduceConfig) -> int:
     """The study's image size: ``cfg.size``, else the pre-trained policy's."""
+    from di2_trl.checkpoint import resolve_checkpoint
     from di2_trl.recipes import pipeline
-    from di2_trl.recipes.common import resolve_checkpoint
 
     return cfg.size or pipeline.init_policy_shape(resolve_checkpoint(cfg.init_from))[0]
 

@@ -76,7 +76,7 @@ def study_phases(cfg: ReproduceConfig, probe_budget: int = 0) -> list[Phase]:
     phases it needs; reads only the initial checkpoint's header, runs nothing. With several seeds, each seed's
     phases are named ``seed<k>/…`` (and carry ``args["seed"]``), after the one dataset, and the pooled
     ``report`` comes after every seed's."""
-    from di2_trl.recipes.common import resolve_checkpoint
+    from di2_trl.checkpoint import resolve_checkpoint
 
     init = resolve_checkpoint(cfg.init_from)
     data = data_dir(cfg)
@@ -156,7 +156,7 @@ def phase_training(cfg: ReproduceConfig, phase: Phase) -> Any:
 
 
 def _training(cfg: ReproduceConfig, phase: Phase, data: Path) -> Any:
-    from di2_trl.recipes.common import resolve_checkpoint
+    from di2_trl.checkpoint import resolve_checkpoint
 
     a = phase.args
     return next(r for p, r in jobs.trainings(cfg, data, resolve_checkpoint(cfg.init_from))
@@ -174,8 +174,8 @@ def run_phase(cfg: ReproduceConfig, phase: Phase, *, progress: bool = False) -> 
 
 def do_phase(cfg: ReproduceConfig, phase: Phase, progress: bool) -> Path | None:
     """:func:`run_phase` inside the caller's progress bars; a report phase returns its ``RESULTS.md``."""
+    from di2_trl.checkpoint import resolve_checkpoint
     from di2_trl.recipes import pipeline
-    from di2_trl.recipes.common import resolve_checkpoint
 
     data, kind, name = data_dir(cfg), phase.kind, phase.name
     if "seed" in phase.args:  # a seed's phase: that seed's study, on the one dataset

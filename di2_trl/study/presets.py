@@ -31,8 +31,8 @@ def preset_trainings(name: str) -> list[Any]:
     """Every training run (:class:`~di2_trl.recipes.pipeline.StageRun`) that preset ``name`` trains, in its
     order: a study's, those of its plan's training phases (a stage one variant takes from another is not
     trained again); nothing is run."""
+    from di2_trl.checkpoint import resolve_checkpoint
     from di2_trl.recipes import pipeline
-    from di2_trl.recipes.common import resolve_checkpoint
 
     if check_preset(name) == "quickstart":
         from di2_trl.recipes.quickstart import pipeline_config

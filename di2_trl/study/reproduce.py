@@ -61,7 +61,7 @@ def _announce(cfg: ReproduceConfig, name: str, phases: list[Phase]) -> str:
     if name == "data":
         return f"[1/5] data: {cfg.demos} demos x {len(cfg.tasks)} tasks at {study_size(cfg)}px"
     if name == "train":
-        from di2_trl.recipes.common import resolve_checkpoint
+        from di2_trl.checkpoint import resolve_checkpoint
 
         variants, baselines = study_methods(cfg)
         return (f"[2/5] training {', '.join(variants)} and {len(baselines)} baselines from "

@@ -134,7 +134,7 @@ def checkpoints(cfg: ReproduceConfig, data: Path | None = None, variants: tuple[
                 baselines: tuple[str, ...] | None = None) -> dict[str, Path]:
     """{method: final checkpoint} of the study's trainings (where they are or will be) on ``data`` (default:
     the study's dataset)."""
-    from di2_trl.recipes.common import resolve_checkpoint
+    from di2_trl.checkpoint import resolve_checkpoint
 
     runs = trainings(cfg, data or data_dir(cfg), resolve_checkpoint(cfg.init_from), variants, baselines)
     return {produces(p, r): r.model for p, r in runs if produces(p, r)}
@@ -277,8 +277,8 @@ def budget_probe(cfg: ReproduceConfig, factor: int, *, progress: bool = True,
     """DI² and RGB-RF again with ``factor`` times every step budget, on the study's data and from its
     initial policy, evaluated with RGB-only input: does the gap between them depend on the budget?
     Writes ``<out_dir>/probe_budget<factor>x/probe.json`` (resumable)."""
+    from di2_trl.checkpoint import resolve_checkpoint
     from di2_trl.evaluation.runner import evaluate
-    from di2_trl.recipes.common import resolve_checkpoint
     from di2_trl.study.report import compare
 
     probe = probe_config(cfg, factor)
