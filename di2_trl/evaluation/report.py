@@ -28,6 +28,7 @@ PAPER_NAMES: dict[str, str] = {
 METHOD_ORDER = list(PAPER_NAMES)
 ABLATION = ("di2_mlp_no_dac", "di2_no_dac", "di2", "di2_mlp")  # Table III, then the extra row
 SUITE_ORDER = ("object", "spatial", "long", "goal")
+TITLE = "# DI² evaluation report"  # the first line: how `di2 report --overwrite` knows a report of its own
 
 
 def label_of(res: EvalResults) -> str:
@@ -137,6 +138,12 @@ def bar_chart(results: Sequence[EvalResults], path: str | Path, title: str) -> P
     return save_figure(fig, path)
 
 
+def chart_paths(out_md: str | Path) -> list[Path]:
+    """The bar charts :func:`build_report` writes beside ``out_md``."""
+    out_md = Path(out_md)
+    return [out_md.with_name(f"{out_md.stem}_{name}.png") for name in ("rgbd", "rgb")]
+
+
 def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:
     """Write the report Markdown and one bar chart PNG per input modality beside it."""
     out_md = Path(out_md)
@@ -150,7 +157,7 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path) -> Path:
             raise ValueError(f"two results for the same method and input: {seen[key]} and {res.checkpoint}")
         seen[key] = res.checkpoint
     clean = [r for r in results if r.depth_noise == 0.0]
-    sections = ["# DI² evaluation report", ""]
+    sections = [TITLE, ""]
     # an interrupted `di2 eval` leaves results marked incomplete: say so rather than compare silently
     partial = [r.checkpoint for r in results if r.meta.get("complete") is False]
     if partial:
