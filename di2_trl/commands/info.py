@@ -16,10 +16,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from di2_trl.data.cache import list_caches
+    from di2_trl.data.cache import list_caches, verify_caches
     from di2_trl.data.storage import describe, open_dataset
 
     ds = open_dataset(args.dir, verify=args.verify)
+    verify_caches(ds, args.verify)  # sizes always, contents with --verify full (and once after a build)
     if args.json:
         print(json.dumps(ds.manifest, indent=2))
         return 0

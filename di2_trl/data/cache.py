@@ -5,6 +5,7 @@ encoder never reads a stale cache."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -17,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from di2_trl.data import manifest as mf
+from di2_trl.data.finite import check_finite, nonfinite_rows, where
 from di2_trl.data.storage import Dataset
 from di2_trl.data.transforms import DecodeFrames
 from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
@@ -24,6 +26,7 @@ from di2_trl.resources import check_disk, exclusive_dir, memmap_like_allocated, 
 
 CACHE_DIR = "cache"
 CACHE_INFO = "cache.json"
+VERIFIED = "verified.json"  # the last full verification of a cache and what it saw (like the dataset's)
 CACHE_VERSION = 1
 Preprocess = Callable[[TensorDictBase], TensorDictBase]
 
@@ -108,6 +111,9 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
     if n == 0:
         raise mf.DatasetError(f"{ds.root}: the dataset has no frames to cache")
     starts = list(range(0, n, batch_size))
+    ep_starts = ds.episode_bounds()[0]
+    if not ds.fully_verified:  # its open checked every value already
+        check_finite(ds.root, {mf.DATA_DIR: ds.data, mf.FINAL_DIR: ds.final}, ds.manifest["arrays"], ep_starts)
 
     def read(i: int) -> TensorDictBase:
         rows = ds.rows(slice(starts[i], min(starts[i] + batch_size, n)), in_keys)
@@ -127,6 +133,13 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
             if missing:
                 raise ValueError(f"encoder {type(encoder).__name__} did not write its out_keys {missing}")
             res = res.apply(lambda t: t.to("cpu", dtype) if t.is_floating_point() else t.cpu())
+            for k in out_keys:
+                bad = nonfinite_rows(res.get(k))
+                if bad:
+                    raise mf.DatasetError(
+                        f"{ds.root}: encoder {type(encoder).__name__} gives NaN/inf for key "
+                        f"'{mf.key_name(k)}' at {where([start + r for r in bad], ep_starts)} (as {dtype}: "
+                        "beyond its range?); no feature cache was written")
             if out is None:
                 row = res[0]
                 need = sum(t.numel() * t.element_size() for t in row.values(True, True)) * n
@@ -154,10 +167,15 @@ def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, 
 
 
 def load_feature_cache(
-    ds: Dataset, encoder: TensorDictModuleBase | str, *, preprocess: Any = None, verify: bool = False
+    ds: Dataset, encoder: TensorDictModuleBase | str, *, preprocess: Any = None, verify: bool | str = "auto"
 ) -> TensorDict:
     """The cached features ``[N]`` for ``encoder`` (or a cache key). Raises
-    :class:`FeatureCacheMissing` when there is none for this exact encoder."""
+    :class:`FeatureCacheMissing` when there is none for this exact encoder.
+
+    ``verify`` is the dataset's (:func:`di2_trl.data.storage.open_dataset`): ``"size"`` (``False``) checks
+    that every array file has its recorded size, ``"full"`` (``True``) also its sha256 and that every value
+    is finite; ``"auto"`` is full on the first use after a build, whenever the dataset was itself fully
+    verified by this open, and whenever a file changed since the last full check (``verified.json``)."""
     if isinstance(encoder, str):
         key = encoder
     else:
@@ -173,17 +191,71 @@ def load_feature_cache(
         )
     info = read_json(info_path, "feature cache info")
     if info.get("version") != CACHE_VERSION or info.get("key") != key:
-        raise mf.DatasetError(f"{info_path}: cache version/key mismatch (stale or foreign cache); delete {path}")
+        raise mf.DatasetError(f"{info_path}: cache version/key mismatch (stale or foreign cache); "
+                              f"{rebuild_hint(ds, path)}")
     if info.get("dataset") != dataset_id(ds):
-        raise mf.DatasetError(f"{info_path}: cache was built for another dataset manifest; delete {path}")
-    mf.check_arrays(path, info["arrays"], checksums=verify)
+        raise mf.DatasetError(f"{info_path}: cache was built for another dataset manifest; "
+                              f"{rebuild_hint(ds, path)}")
+    mode = {True: "full", False: "size"}.get(verify, verify) if isinstance(verify, bool) else verify
+    if mode not in ("auto", "size", "full"):
+        raise ValueError(f"verify must be 'auto', 'size' or 'full', got {verify!r}")
+    arrays = info.get("arrays")
+    if not isinstance(arrays, dict) or not arrays:
+        raise mf.DatasetError(f"{info_path}: no 'arrays' table; {rebuild_hint(ds, path)}")
+    stamp = _stamp(path, arrays)
+    full = mode == "full" or (mode == "auto" and (ds.fully_verified or not _verified(path, stamp)))
     try:
-        feats = TensorDict.load_memmap(path / "features", allow_pickle=False)
-    except Exception as err:
-        raise mf.DatasetError(f"{path / 'features'}: cannot be loaded ({type(err).__name__}: {err})") from err
-    if feats.shape[0] != ds.num_steps:
-        raise mf.DatasetError(f"{path}: cache has {feats.shape[0]} frames, dataset has {ds.num_steps}")
+        mf.check_arrays(path, arrays, checksums=full)
+        try:
+            feats = TensorDict.load_memmap(path / "features", allow_pickle=False)
+        except Exception as err:
+            raise mf.DatasetError(f"{path / 'features'}: cannot be loaded ({type(err).__name__}: {err})") from err
+        if feats.shape[0] != ds.num_steps:
+            raise mf.DatasetError(f"{path}: cache has {feats.shape[0]} frames, dataset has {ds.num_steps}")
+        if full:
+            check_finite(path, {"features": feats}, arrays, ds.episode_bounds()[0])
+    except mf.DatasetError as err:
+        raise mf.DatasetError(f"{err}; {rebuild_hint(ds, path)}") from err
+    if full:
+        with contextlib.suppress(OSError):  # a read-only cache is verified again next time
+            atomic_write_json(path / VERIFIED, stamp)
     return feats
+
+
+def rebuild_hint(ds: Dataset, path: Path) -> str:
+    return (f"rebuild the feature cache: rm -r {path}, then rerun the training (it builds the cache on first use) "
+            f"or `di2 cache {ds.root} --encoder ...`")
+
+
+def _stamp(path: Path, arrays: dict[str, Any]) -> dict[str, Any]:
+    """What a full verification vouches for: ``cache.json``'s bytes and each array file's size and mtime."""
+    files = {}
+    for e in arrays.values():
+        with contextlib.suppress(OSError, KeyError, TypeError):
+            st = (path / e["file"]).stat()
+            files[e["file"]] = [st.st_size, st.st_mtime_ns]
+    return {"info_sha256": sha256_file(path / CACHE_INFO), "files": files, "checks": ["sizes", "sha256", "finite"]}
+
+
+def _verified(path: Path, stamp: dict[str, Any]) -> bool:
+    try:
+        return read_json(path / VERIFIED, "verification record") == stamp
+    except (OSError, ValueError):
+        return False
+
+
+def verify_caches(ds: Dataset, verify: str = "full") -> list[Path]:
+    """Check every feature cache beside ``ds`` (``di2 info --verify full``); returns their directories."""
+    out = []
+    for p in sorted((ds.root / CACHE_DIR).glob("*")):
+        if (p / CACHE_INFO).is_file():
+            key = read_json(p / CACHE_INFO, "feature cache info").get("key")
+            if not isinstance(key, str) or cache_dir(ds, key) != p:
+                raise mf.DatasetError(f"{p / CACHE_INFO}: 'key' {key!r} does not name this directory; "
+                                      f"{rebuild_hint(ds, p)}")
+            load_feature_cache(ds, key, verify=verify)
+            out.append(p)
+    return out
 
 
 def list_caches(ds: Dataset) -> list[dict[str, Any]]:

@@ -28,6 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from di2_trl import keys
 from di2_trl.data import manifest as mf
 from di2_trl.data.depth_codec import DEPTH_DTYPE, decode_depth, encode_depth
+from di2_trl.data.finite import check_finite
 from di2_trl.data.frames import (
     DEFAULT_CHUNK,
     FRAMES_DIR,
@@ -246,6 +247,7 @@ class Dataset:
     data: TensorDict
     final: TensorDict
     frames: FrameStore | None = None
+    fully_verified: bool = False  # whether this open checked every sha256, frame and value
 
     @property
     def layout(self) -> str:
@@ -313,7 +315,8 @@ class Dataset:
 
 def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
     """Open and check a dataset. ``verify``: ``"size"`` (files exist with the manifest's sizes, shapes,
-    dtypes, episode table), ``"full"`` (also every sha256 and every frame, see :func:`check_frames`),
+    dtypes, episode table), ``"full"`` (also every sha256, every frame, see :func:`check_frames`, and every
+    floating-point value finite, see :func:`di2_trl.data.finite.check_finite`),
     ``"auto"`` (full once: the result is remembered in ``verified.json`` beside the manifest, and
     later opens check sizes only while the manifest and the array files are unchanged since)."""
     root = Path(root)
@@ -341,10 +344,12 @@ def open_dataset(root: str | Path, *, verify: str = "auto") -> Dataset:
                 if sha256_file(root / e["offsets"]) != e.get("offsets_sha256"):
                     raise mf.DatasetError(f"{root / e['offsets']}: fails its sha256 checksum (corrupted)")
         frames = FrameStore(root, frame_entries)
-    ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR], frames)
+    # a feature cache opened for this dataset is verified as fully (data.cache)
+    ds = Dataset(root, man, tds[mf.DATA_DIR], tds[mf.FINAL_DIR], frames, fully_verified=full)
     _check_episode_table(ds)
     if full:
         check_frames(ds)
+        check_finite(root, tds, arrays, ds.episode_bounds()[0])
         with contextlib.suppress(OSError):  # a read-only dataset is verified again next time
             atomic_write_json(root / mf.VERIFIED, stamp)
     return ds
@@ -358,7 +363,7 @@ def _file_stamp(root: Path, arrays: dict[str, Any]) -> dict[str, Any]:
             st = (root / e["file"]).stat()
             files[e["file"]] = [st.st_size, st.st_mtime_ns]
     return {"manifest_sha256": sha256_file(root / mf.MANIFEST), "files": files,
-            "checks": ["sizes", "sha256", "shapes", "episode table", "frames"]}
+            "checks": ["sizes", "sha256", "shapes", "episode table", "frames", "finite"]}
 
 
 def _verified(root: Path, stamp: dict[str, Any]) -> bool:

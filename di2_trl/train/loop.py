@@ -138,7 +138,12 @@ def validate(loss_module: torch.nn.Module, batches: Iterable[TensorDictBase], di
             sums["loss"] = sums.get("loss", 0.0) + float(total_loss(out))
             n += 1
     loss_module.train()
-    return {f"val/{k}": all_reduce_mean(v / max(1, n), dist) for k, v in sums.items()}
+    out = {f"val/{k}": all_reduce_mean(v / max(1, n), dist) for k, v in sums.items()}
+    bad = {k: v for k, v in out.items() if not math.isfinite(v)}
+    if bad:  # refused here, before a step checkpoint or the summary records it
+        raise FloatingPointError(f"non-finite validation loss {bad} (a NaN/inf in the held-out windows or the "
+                                 "model; `di2 info DATASET --verify full` checks every value of a dataset)")
+    return out
 
 
 def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> None:
