@@ -45,7 +45,7 @@ from di2_trl.modules.head import (
     head_input_module,
     pool_module,
 )
-from di2_trl.modules.hf_vision import HFVisionBackbone
+from di2_trl.modules.hf_vision import hf_component
 from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
 from di2_trl.modules.text import make_text_encoder, text_module
 from di2_trl.modules.vit import make_vit, vit_module
@@ -113,8 +113,7 @@ Factory = Callable[..., nn.Module]  # factory(cfg: ModelConfig, **args from the 
 REGISTRY: dict[str, dict[str, Factory]] = {
     "vit": {"vit": lambda c: make_vit(c.vit),
             # a Hugging Face CLIP / SigLIP / DINOv2 from a local directory: {vit: {target: hf, path: DIR}}
-            "hf": lambda c, path: HFVisionBackbone(path, image_size=c.vit.image_size, width=c.vit.width,
-                                                   freeze=c.vit.freeze, mean=c.preprocess.mean, std=c.preprocess.std)},
+            "hf": hf_component},
     "text": {
         "hashed": lambda c: make_text_encoder(c.text.replace(kind="hashed"), c.width),
         "minilm": lambda c: make_text_encoder(c.text.replace(kind="minilm"), c.width),
