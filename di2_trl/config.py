@@ -45,7 +45,7 @@ class Config:
         for field_name, interval in self.BOUNDS.items():
             value = getattr(self, field_name)
             if value is not None and not _in_interval(value, interval):
-                raise ConfigError(f"{name}.{field_name} = {value!r} is outside {interval}")
+                raise ConfigError(f"{name}.{field_name} = {value!r} is outside {interval}: out of range")
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -125,6 +125,9 @@ def save_yaml(cfg: Config, path: str | Path) -> None:
 
 
 _INTERVAL = re.compile(r"^([\[(])\s*([^,\s]+)\s*,\s*([^\])\s]+)\s*([\])])$")
+
+
+_DECIMAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")  # a finite decimal number, nothing else
 
 
 def _in_interval(value: float, interval: str) -> bool:
@@ -221,6 +224,8 @@ def _coerce(tp: Any, value: Any, source: str, key: str) -> Any:
             raise ConfigError(f"{source}: '{key}' must be an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _DECIMAL.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e30 (no dot) as a string; it is a number to the user
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
         return float(value)

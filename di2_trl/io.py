@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -13,19 +14,39 @@ from pathlib import Path
 from typing import Any
 
 
+def full_disk_error(err: OSError, path: str | Path, nbytes: int | None = None) -> OSError:
+    """``err`` itself, or for a full disk (ENOSPC, EDQUOT) an ``OSError`` of the same errno naming ``path``
+    (the system's own message names no file)."""
+    if err.errno not in (errno.ENOSPC, errno.EDQUOT) or str(path) in str(err):
+        return err
+    size = f" ({nbytes / 2**20:.2f} MiB)" if nbytes is not None else ""
+    try:
+        free = f"; {shutil.disk_usage(Path(path).parent).free / 2**20:.1f} MiB free there"
+    except OSError:
+        free = ""
+    what = "no space left on device" if err.errno == errno.ENOSPC else "disk quota exceeded"
+    return OSError(err.errno, f"{what} while writing {path}{size}{free}; free some space and rerun the command "
+                              "(it resumes)")
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise full_disk_error(err, path, len(data)) from err
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise full_disk_error(err, path, len(data)) from err
         raise
 
 

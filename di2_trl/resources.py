@@ -83,7 +83,15 @@ def allocate_files(td: TensorDictBase, where: str | Path) -> None:
 
 def memmap_like_allocated(td: TensorDictBase, prefix: str | Path) -> TensorDict:
     """``td.memmap_like(prefix)`` with its files' blocks reserved."""
-    out = td.memmap_like(prefix=prefix)
+    try:
+        out = td.memmap_like(prefix=prefix)
+    except RuntimeError as err:  # tensordict reports a full disk as "unable to write to file <F>: ... (28)"
+        text = str(err)
+        if "No space left on device" not in text and "Disk quota exceeded" not in text:
+            raise
+        code = errno.ENOSPC if "No space left" in text else errno.EDQUOT
+        raise OSError(code, f"no space left on device while writing {prefix} ({text}; "
+                            f"{free_disk_bytes(prefix) / MiB:.1f} MiB free)") from err
     allocate_files(out, prefix)
     return out
 
@@ -118,10 +126,22 @@ def exclusive_dir(directory: str | Path, what: str) -> Iterator[None]:
     """Hold ``directory/.lock`` for the block: one writer per directory. The OS drops the lock when
     the process dies (kill -9), so a crashed run never blocks the next one."""
     d = Path(directory)
+    created = [p for p in (d, *d.absolute().parents) if not p.exists()]  # made here, deepest first
     d.mkdir(parents=True, exist_ok=True)
-    with open(d / ".lock", "w") as fh:
+    lock = d / ".lock"
+    new_lock = not lock.exists()
+    with open(lock, "w") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as err:
             raise FileExistsError(f"{d}: another {what} is writing this directory") from err
-        yield
+        try:
+            yield
+        except BaseException:
+            # a run refused before it wrote anything leaves nothing behind (not even its lock or directory)
+            if new_lock and [p.name for p in d.iterdir()] == [lock.name]:
+                lock.unlink()
+                for p in created:
+                    with contextlib.suppress(OSError):  # not empty: something else is there
+                        p.rmdir()
+            raise

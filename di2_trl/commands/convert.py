@@ -19,6 +19,7 @@ def run(args: argparse.Namespace) -> int:
     from di2_trl.data.frames import DEFAULT_CHUNK
     from di2_trl.data.storage import describe
 
-    ds = combine_datasets([args.src], args.out, layout=args.layout, chunk=args.chunk or DEFAULT_CHUNK)
+    chunk = DEFAULT_CHUNK if args.chunk is None else args.chunk  # 0 is refused, not the default
+    ds = combine_datasets([args.src], args.out, layout=args.layout, chunk=chunk)
     print(describe(ds.manifest))
     return 0

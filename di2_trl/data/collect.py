@@ -178,6 +178,10 @@ def collect(
     with session as cpus:
         if backend == "ray":
             workers, envs_per_worker = ray_workers or cpus, 1
+        # a bad task, env field or a collection that cannot fit: refused before the directory is made
+        tasks, specs, env_cfg = _resolve(cfg)
+        if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+            _check_plan(out, cfg, specs, env_cfg, min(workers * envs_per_worker, len(tasks) * cfg.demos))
         if prepare_output(out, cfg):
             shutil.rmtree(out / CHUNKS_DIR, ignore_errors=True)  # killed after the manifest, before the cleanup
             return out
@@ -188,16 +192,23 @@ def collect(
                             env_fn=env_fn, backend=backend)
 
 
+def _resolve(cfg: CollectConfig) -> tuple[list[str], list[Any], Any]:
+    """The collection's task names, their specs and the env config (raising on a bad suite, task or field)."""
+    from di2_trl import envs  # the simulator is needed only here
+
+    tasks = list(cfg.tasks) or envs.list_tasks(cfg.suite)
+    tasks = [t if "/" in t else f"{cfg.suite}/{t}" for t in tasks]
+    specs = [envs.get_task(t) for t in tasks]  # raises listing the valid names
+    return tasks, specs, envs.EnvConfig(**{"height": cfg.size, "width": cfg.size, **cfg.env})
+
+
 def _collect(
     cfg: CollectConfig, out: Path, *, workers: int, envs_per_worker: int, progress: bool,
     env_fn: Callable[..., Any] | None, backend: Literal["parallel_env", "ray"],
 ) -> Path:
     from di2_trl import envs  # the simulator is needed only here
 
-    tasks = list(cfg.tasks) or envs.list_tasks(cfg.suite)
-    tasks = [t if "/" in t else f"{cfg.suite}/{t}" for t in tasks]
-    specs = [envs.get_task(t) for t in tasks]  # raises listing the valid names
-    env_cfg = envs.EnvConfig(**{"height": cfg.size, "width": cfg.size, **cfg.env})
+    tasks, specs, env_cfg = _resolve(cfg)
     chunks = out / CHUNKS_DIR
     # under the lock: a temporary here was left by a run that died mid-write
     remove_stale_temporaries(out)

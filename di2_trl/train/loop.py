@@ -26,7 +26,7 @@ from tensordict import TensorDictBase
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.io import atomic_dir, atomic_write_json, full_disk_error, read_json
 from di2_trl.train.config import TrainConfig
 from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, gather_objects
 from di2_trl.train.logging import truncate_csv_logs
@@ -151,7 +151,11 @@ def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> 
     if logger is None:
         return
     for k, v in metrics.items():
-        logger.log_scalar(k, v, step=step)
+        try:
+            logger.log_scalar(k, v, step=step)
+        except OSError as err:  # a full disk: name the log directory (the logger's write names no file)
+            where = getattr(getattr(logger, "experiment", None), "log_dir", None) or getattr(logger, "log_dir", "logs")
+            raise full_disk_error(err, Path(where) / "scalars" / f"{k}.csv") from err
 
 
 _BARS = contextvars.ContextVar("di2_training_bars", default=True)
