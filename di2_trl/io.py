@@ -25,8 +25,7 @@ def full_disk_error(err: OSError, path: str | Path, nbytes: int | None = None) -
     except OSError:
         free = ""
     what = "no space left on device" if err.errno == errno.ENOSPC else "disk quota exceeded"
-    return OSError(err.errno, f"{what} while writing {path}{size}{free}; free some space and rerun the command "
-                              "(it resumes)")
+    return OSError(err.errno, f"{what} while writing {path}{size}{free}; free some space and rerun the command")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

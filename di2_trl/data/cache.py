@@ -196,7 +196,7 @@ def load_feature_cache(
     if info.get("dataset") != dataset_id(ds):
         raise mf.DatasetError(f"{info_path}: cache was built for another dataset manifest; "
                               f"{rebuild_hint(ds, path)}")
-    mode = {True: "full", False: "size"}.get(verify, verify) if isinstance(verify, bool) else verify
+    mode = ("full" if verify else "size") if isinstance(verify, bool) else verify
     if mode not in ("auto", "size", "full"):
         raise ValueError(f"verify must be 'auto', 'size' or 'full', got {verify!r}")
     arrays = info.get("arrays")
