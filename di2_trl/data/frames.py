@@ -12,6 +12,7 @@ small cache keeps the last ones for the consecutive frames of a window).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -25,7 +26,7 @@ from typing import Any
 import torch
 
 from di2_trl.data.manifest import DatasetError, key_name
-from di2_trl.io import atomic_write_text, sha256_file
+from di2_trl.io import atomic_write_text, full_disk_error, sha256_file
 
 FRAMES_DIR = "frames"
 DEFAULT_CHUNK = 8  # frames per blob: a 12-frame window touches 2-3 blobs
@@ -91,7 +92,10 @@ class FrameWriter:
     def _flush(self, n: int) -> None:
         block = torch.cat(self._pending) if len(self._pending) > 1 else self._pending[0]
         blob = self._compress(block[:n].contiguous().numpy().tobytes())
-        self._fh.write(blob)
+        try:
+            self._fh.write(blob)
+        except OSError as err:
+            raise full_disk_error(err, self.dir / self.blob_file, len(blob)) from err
         self.offsets.append(self.offsets[-1] + len(blob))
         self._pending = [block[n:]] if block.shape[0] > n else []
 
@@ -102,8 +106,13 @@ class FrameWriter:
             raise ValueError(f"{self.dir / self.blob_file}: no frames were appended")
         if self._pending:
             self._flush(sum(f.shape[0] for f in self._pending))
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        try:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except OSError as err:
+            with contextlib.suppress(OSError):  # closing flushes again, and fails again
+                self._fh.close()
+            raise full_disk_error(err, self.dir / self.blob_file) from err
         self._fh.close()
         atomic_write_text(self.dir / self.off_file, json.dumps(self.offsets))
         dtype, shape = self._frame

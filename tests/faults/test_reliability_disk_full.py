@@ -107,3 +107,16 @@ def test_disk_fills_during_an_evaluation(small_disk, tmp_path: Path, capsys) -> 
         {k: v for k, v in want.items() if not k.startswith("results.")}
     for name in ("results.json", "results.md"):
         assert got[name].replace(str(out).encode(), b"RUN") == want[name].replace(str(ref).encode(), b"RUN")
+
+
+def test_compressed_frames_on_a_full_disk_name_their_file(small_disk) -> None:
+    from di2_trl.data.frames import FrameWriter
+
+    disk = small_disk(64)
+    fill(disk, 0)
+    writer = FrameWriter(disk, ("rgb", "front"), chunk=2, codec="zlib")
+    torch.manual_seed(0)
+    with pytest.raises(OSError, match=rf"no space left on device while writing {disk / writer.blob_file}"):
+        for _ in range(8):  # incompressible frames: more than any buffer holds
+            writer.append(torch.randint(0, 255, (2, 3, 64, 64), dtype=torch.uint8))
+        writer.close()
