@@ -11,7 +11,8 @@ HELP = "print a dataset's manifest summary"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", help="dataset directory")
     p.add_argument("--verify", choices=("auto", "size", "full"), default="auto",
-                   help="array checks: sizes only, every sha256, or full below 1 GiB (default)")
+                   help="checks of the dataset and its feature caches: sizes only, full (every sha256, frame "
+                        "and value), or auto (default: full once, then sizes while nothing changed)")
     p.add_argument("--json", action="store_true", help="print the whole manifest as JSON")
 
 
