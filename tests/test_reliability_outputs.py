@@ -84,3 +84,24 @@ def test_view_never_overwrites_a_file_it_did_not_write(dataset: Path, tmp_path: 
     assert main(["view", str(dataset), "--frame", "2", "--out", str(png), "--overwrite"]) == 0
     assert main(["view", str(dataset), "--frame", "1", "--out", str(dataset / "f.png")]) == 2
     assert "which is a dataset" in capsys.readouterr().err and not (dataset / "f.png").exists()
+
+
+def test_reproduce_publish_is_refused_over_data_or_a_foreign_file_before_the_study(dataset: Path, run: Path,
+                                                                                   tmp_path: Path, capsys) -> None:
+    notes = tmp_path / "notes.md"
+    notes.write_text("mine\n")
+    study = tmp_path / "study"
+    for target, message in ((notes, "exists and is not a published study"),
+                            (dataset / "RESULTS.md", "which is a dataset"),
+                            (run / "RESULTS.md", "which is an evaluation")):
+        assert main(["reproduce", f"out_dir={study}", "--publish", str(target)]) == 2
+        assert f"--publish {target}: " in (err := capsys.readouterr().err) and message in err, err
+    assert notes.read_text() == "mine\n" and not (dataset / "RESULTS.md").exists()
+    assert not study.exists()  # refused before the study started
+    from di2_trl.evaluation.study_report import PUBLISHED_TITLE
+    from di2_trl.outfile import check_output_file, starts_with
+
+    old = tmp_path / "RESULTS.md"
+    old.write_text(PUBLISHED_TITLE + ", 3 fine-tuning seeds\n")  # an earlier publication: replaced (documented use)
+    assert check_output_file(old, kind="published study", is_own=starts_with(PUBLISHED_TITLE.encode()),
+                             overwrite=True, flag="--publish") == old

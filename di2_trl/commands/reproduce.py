@@ -56,6 +56,13 @@ def run(args: argparse.Namespace) -> int:
         print(plan_markdown(plan))
         print("wrote " + ", ".join(map(str, write_plan(plan, cfg.out_dir))))
         return 0
+    if args.publish:  # refused before the study runs, not after it
+        from di2_trl.evaluation.study_report import PUBLISHED_TITLE
+        from di2_trl.outfile import check_output_file, starts_with
+
+        # a published study is replaced by the next publication (the documented use); anything else is refused
+        check_output_file(args.publish, kind="published study", is_own=starts_with(PUBLISHED_TITLE.encode()),
+                          overwrite=True, flag="--publish")
     if args.backend == "ray":
         import sys
 

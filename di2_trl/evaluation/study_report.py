@@ -31,6 +31,8 @@ PAPER_ABLATION: dict[str, tuple[float | None, str]] = {
     "di2_mlp": (None, "not in the paper (MLP + DAC)")}
 
 
+PUBLISHED_TITLE = "# Results: DI² on the di2-trl suites"  # how `--publish` knows a study of its own
+
 def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict[str, EvalResults]]:
     rgb = {r.variant: r for r in results if r.modality == "rgb" and r.depth_noise == 0}
     rgbd = {("ours*" if r.variant == "di2" else r.variant): r
@@ -243,7 +245,7 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
     cmd = f"di2 reproduce --scale {cfg.scale}" + "".join(
         f" --probe-budget {p['factor']}" for p in analyses.get("budget_probes") or [])
     L = [
-        "# Results: DI² on the di2-trl suites",
+        PUBLISHED_TITLE,
         "",
         f"Produced by `{cmd}` (config: `reproduce.yaml`), every number read from the files it cites. "
         f"Wall time {timing.get('total_s', 0) / 60:.1f} min over {timing.get('runs', 1)} run(s) ({phases}); "
