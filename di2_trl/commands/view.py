@@ -31,9 +31,15 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.out).suffix.lower() != want:
         raise ValueError(f"--out {args.out}: {'a frame (--frame)' if want == '.png' else 'a video'} is written "
                          f"as {want}, name the file so")
+    ds = open_dataset(args.dir, verify="size")
+    n = ds.num_episodes
+    if not 0 <= args.episode < n:  # a bad index is named before any output rule
+        raise ValueError(f"{ds.root}: episode {args.episode} out of range (dataset has {n})")
+    length = ds.manifest["episodes"][args.episode]["length"]
+    if args.frame is not None and not 0 <= args.frame < length:
+        raise ValueError(f"{ds.root}: frame {args.frame} out of range for episode {args.episode} ({length} steps)")
     own = starts_with(PNG_MAGIC) if want == ".png" else starts_with(MP4_MAGIC, offset=4)
     check_output_file(args.out, kind="PNG" if want == ".png" else "video", is_own=own, overwrite=args.overwrite)
-    ds = open_dataset(args.dir, verify="size")
     if args.frame is not None:
         path = write_frame_png(ds, args.episode, args.frame, args.out)
     else:
