@@ -56,3 +56,17 @@ def test_a_refused_training_leaves_no_directory_behind(tmp_path: Path, capsys) -
     assert main(["train", "pretrain", f"out_dir={out}", f"datasets=[{tmp_path / 'missing'}]"]) == 2
     assert "dataset directory not found" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize(("extra", "message"), [(["--suite", "gaol"], "unknown suite 'gaol'"),
+                                                (["--suite", "goal", "--trials", "0"], "trials must be in [1, 50]")])
+def test_a_refused_evaluation_writes_nothing(tmp_path: Path, capsys, extra: list[str], message: str) -> None:
+    from di2_trl.checkpoint import save_checkpoint
+    from di2_trl.modules.config import tiny_config
+    from di2_trl.policies import build_policy
+
+    ckpt = save_checkpoint(tmp_path / "ck", build_policy("rgb", tiny_config()))
+    out = tmp_path / "evals" / "run"
+    assert main(["eval", str(ckpt), *extra, "--out", str(out), "--no-progress"]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "evals").exists()

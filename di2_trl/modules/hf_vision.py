@@ -161,14 +161,13 @@ class HFVisionBackbone(FreezableEncoder):
             msg = " ".join(str(err).split())
             raise BackboneError(f"{path}: cannot load {cls_name} ({type(err).__name__}: {msg})") from err
         vc = _vision_config(self.model.config)
-        got = {"image_size": int(vc.image_size), "width": int(vc.hidden_size), "patch": int(vc.patch_size),
-               "depth": int(vc.num_hidden_layers), "heads": int(vc.num_attention_heads)}
-        fields = {"width": "hidden_size", "patch": "patch_size", "depth": "num_hidden_layers",
-                  "heads": "num_attention_heads", "image_size": "image_size"}
+        # our vit.* field -> the model config's key
+        fields = {"image_size": "image_size", "width": "hidden_size", "patch": "patch_size",
+                  "depth": "num_hidden_layers", "heads": "num_attention_heads"}
         want = {"image_size": image_size, "width": width, "patch": patch, "depth": depth, "heads": heads}
-        bad = [f"vit.{k} = {want[k]} but the model has {got[k]}" + (f" ({fields[k]})" if k in ("patch", "depth",
-                                                                                                 "heads") else "")
-               for k in want if want[k] is not None and want[k] != got[k]]
+        got = {k: int(getattr(vc, f)) for k, f in fields.items()}
+        bad = [f"vit.{k} = {want[k]} but the model has {got[k]} ({fields[k]})"
+               for k in fields if want[k] is not None and want[k] != got[k]]
         if bad:
             raise BackboneError(f"{path}: the backbone does not fit the model config: " + "; ".join(bad))
         self.path = str(path)
