@@ -20,6 +20,7 @@ ABLATION = tuple(v for v, spec in VARIANTS.items() if "III" in spec.tables)  # T
 PRETRAINED = "pre-trained RGB (zero-shot)"
 PRETRAINED_DIR = ("assets", "pretrained_rgb")  # where the shipped pre-trained policy lives (older results)
 SUITE_ORDER = ("object", "spatial", "long", "goal")
+TITLE = "# DI² evaluation report"  # the first line: how `di2 report --overwrite` knows a report of its own
 
 
 def is_pretrained(res: EvalResults) -> bool:
@@ -195,6 +196,12 @@ def check_comparable(results: Sequence[EvalResults]) -> None:
                                  "(di2 eval --max-steps, --trials)")
 
 
+def chart_paths(out_md: str | Path) -> list[Path]:
+    """The bar charts :func:`build_report` writes beside ``out_md``."""
+    out_md = Path(out_md)
+    return [out_md.with_name(f"{out_md.stem}_{name}.png") for name in ("rgbd", "rgb")]
+
+
 def build_report(results: Sequence[EvalResults], out_md: str | Path, *, reference: str | None = None) -> Path:
     """Write the report Markdown and one bar chart PNG per input modality beside it. ``reference``: the
     method (a variant or a label) the "Δ vs" columns compare with; default: DI² (Ours* with RGB-D input)."""
@@ -215,7 +222,7 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path, *, referenc
     check_comparable(results)
     out_md.parent.mkdir(parents=True, exist_ok=True)
     clean = [r for r in results if r.depth_noise == 0.0]
-    sections = ["# DI² evaluation report", ""]
+    sections = [TITLE, ""]
     # an interrupted `di2 eval` leaves results marked incomplete: say so rather than compare silently
     partial = [r.checkpoint for r in results if r.meta.get("complete") is False]
     if partial:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import math
 import shutil
 import time
 import warnings
@@ -26,7 +27,7 @@ from tensordict import TensorDictBase
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from di2_trl.io import atomic_dir, atomic_write_json, read_json
+from di2_trl.io import atomic_dir, atomic_write_json, full_disk_error, read_json
 from di2_trl.tensors import CheckpointError
 from di2_trl.train.config import TrainConfig
 from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, gather_objects
@@ -173,7 +174,12 @@ def validate(loss_module: torch.nn.Module, batches: Iterable[TensorDictBase], di
             sums["loss"] = sums.get("loss", 0.0) + float(total_loss(out))
             n += 1
     loss_module.train()
-    return {f"val/{k}": all_reduce_mean(v / max(1, n), dist) for k, v in sums.items()}
+    out = {f"val/{k}": all_reduce_mean(v / max(1, n), dist) for k, v in sums.items()}
+    bad = {k: v for k, v in out.items() if not math.isfinite(v)}
+    if bad:  # refused here, before a step checkpoint or the summary records it
+        raise FloatingPointError(f"non-finite validation loss {bad} (a NaN/inf in the held-out windows or the "
+                                 "model; `di2 info DATASET --verify full` checks every value of a dataset)")
+    return out
 
 
 def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> None:
@@ -181,7 +187,11 @@ def log_scalars(logger: Logger | None, metrics: dict[str, float], step: int) -> 
     if logger is None:
         return
     for k, v in metrics.items():
-        logger.log_scalar(k, v, step=step)
+        try:
+            logger.log_scalar(k, v, step=step)
+        except OSError as err:  # a full disk: name the log directory (the logger's write names no file)
+            where = getattr(getattr(logger, "experiment", None), "log_dir", None) or getattr(logger, "log_dir", "logs")
+            raise full_disk_error(err, Path(where) / "scalars" / f"{k}.csv") from err
 
 
 _BARS = contextvars.ContextVar("di2_training_bars", default=True)
