@@ -17,7 +17,7 @@ from di2_trl.data.storage import open_dataset
 from di2_trl.data.synthetic import make_synthetic_dataset
 from di2_trl.data.windows import WindowConfig, split_episodes
 from di2_trl.io import sha256_file
-from di2_trl.recipes.common import run_stage
+from di2_trl.recipes.train_stage import run_stage
 from tests.test_recipes import tiny_run
 
 

@@ -98,8 +98,8 @@ def test_reproduce_publish_is_refused_over_data_or_a_foreign_file_before_the_stu
         assert f"--publish {target}: " in (err := capsys.readouterr().err) and message in err, err
     assert notes.read_text() == "mine\n" and not (dataset / "RESULTS.md").exists()
     assert not study.exists()  # refused before the study started
-    from di2_trl.evaluation.study_report import PUBLISHED_TITLE
     from di2_trl.outfile import check_output_file, starts_with
+    from di2_trl.study.report import PUBLISHED_TITLE
 
     old = tmp_path / "RESULTS.md"
     old.write_text(PUBLISHED_TITLE + ", 3 fine-tuning seeds\n")  # an earlier publication: replaced (documented use)

@@ -16,7 +16,7 @@ from di2_trl.policies import build_policy
 
 ray = pytest.importorskip("ray")
 
-from di2_trl.distributed_ray import ray_session  # noqa: E402
+from di2_trl.evaluation.ray_backend import ray_session  # noqa: E402
 
 TASKS = ["goal/open_drawer", "goal/close_drawer"]
 

@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
         print("wrote " + ", ".join(map(str, write_plan(plan, cfg.out_dir))))
         return 0
     if args.publish:  # refused before the study runs, not after it
-        from di2_trl.evaluation.study_report import PUBLISHED_TITLE
         from di2_trl.outfile import check_output_file, starts_with
+        from di2_trl.study.report import PUBLISHED_TITLE
 
         # a published study is replaced by the next publication (the documented use); anything else is refused
         check_output_file(args.publish, kind="published study", is_own=starts_with(PUBLISHED_TITLE.encode()),

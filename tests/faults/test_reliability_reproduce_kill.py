@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from di2_trl.data.synthetic import make_synthetic_dataset
-from di2_trl.recipes.common import run_stage
+from di2_trl.recipes.train_stage import run_stage
 from tests.test_recipes import tiny_run
 
 REPO = Path(__file__).resolve().parents[2]
