@@ -82,11 +82,17 @@ class VariantSpec:
     prompts: bool = False
     teacher: bool = False  # depth branch used only as a distillation teacher
     rgb_only: bool = True  # the deployment chain reads no depth key
+    # a depth control of DI² (issue 31; di2_trl.data.depth_controls): the stages that read real depth read
+    # "shuffled" (another episode's of the same task) or "mean" (the training split's mean depth feature)
+    depth_control: str | None = None
+    # an RGB policy trained through the DI² stage sequence (those stages that train a part it has)
+    di2_schedule: bool = False
     # the variant's default component per slot (registry names); cfg.components overrides them
     components: Mapping[str, str] = dataclasses.field(default_factory=dict)
     label: str = ""  # the method's name in the tables (the paper's where it has one)
     rgbd_label: str = ""  # its name with RGB-D input where that is another method of the paper (Ours*)
-    # the study's tables it is a row of: "I" (RGB-D input), "II" (RGB-only input), "III" (the ablation)
+    # the study's tables it is a row of: "I" (RGB-D input), "II" (RGB-only input), "III" (the ablation), "C" (the
+    # depth controls: how much of DI²'s gain over RGB-RF each keeps)
     tables: tuple[str, ...] = ()
     paper: PaperNumbers = PaperNumbers()
 
@@ -127,6 +133,19 @@ VARIANTS: dict[str, VariantSpec] = {
                            paper=PaperNumbers(ablation_row="not in the paper (MLP + DAC)")),
 }
 
+# the depth controls (issue 31): trained exactly as DI² (its stages, steps, learning rates and data), each taking
+# one thing away. Not rows of the paper.
+VARIANTS |= {
+    "di2_shuffled_depth": dataclasses.replace(
+        VARIANTS["di2"], depth_control="shuffled", label="DI² (shuffled depth)",
+        rgbd_label="DI² (shuffled depth) with real depth", tables=("C",), paper=PaperNumbers()),
+    "di2_mean_depth": dataclasses.replace(
+        VARIANTS["di2"], depth_control="mean", label="DI² (mean depth token)",
+        rgbd_label="DI² (mean depth token) with real depth", tables=("C",), paper=PaperNumbers()),
+    "rgb_di2_schedule": VariantSpec(di2_schedule=True, label="RGB-RF on DI²'s schedule", tables=("C",)),
+}
+DEPTH_CONTROLS: tuple[str, ...] = ("di2_shuffled_depth", "di2_mean_depth", "rgb_di2_schedule")
+
 # the paper's names of its two reference fine-tunings (RGB-RF, RGB-D-RF), taken wherever a variant is named
 VARIANT_ALIASES: dict[str, str] = {"rgb_rf": "rgb", "rgbd_rf": "rgbd"}
 
@@ -137,7 +156,7 @@ def canonical_variant(name: str) -> str:
 
 
 # the variants each family of stages trains (di2_trl.stages.STAGES: a stage's ``family``)
-DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt")
+DI2_VARIANTS: tuple[str, ...] = ("di2", "di2_mlp_no_dac", "di2_no_dac", "di2_mlp", "di2_gt", *DEPTH_CONTROLS)
 BASELINE_VARIANTS: tuple[str, ...] = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
 VARIANTS_OF: dict[str, tuple[str, ...]] = {"rgb": ("rgb",), "di2": DI2_VARIANTS, "baseline": BASELINE_VARIANTS}
 STAGES: tuple[str, ...] = stage_names()  # re-exported from the stage table
@@ -493,7 +512,9 @@ def build_vit_encoder(cfg: ModelConfig | None = None, depth: bool = True,
 def stage_modules(chains: PolicyChains, stage: str) -> set[str]:
     """Names in ``chains.modules`` that ``stage`` trains (the stage table, :data:`di2_trl.stages.STAGES`)."""
     st, spec = get_stage(stage), chains.spec
-    if st.requires is not None and not getattr(spec, st.requires):
+    # DI²'s schedule for an RGB policy: a stage that trains a part it lacks is not in its sequence (stages.py);
+    # the warm-up's other parts (fusion, head) it has
+    if st.requires is not None and not getattr(spec, st.requires) and not spec.di2_schedule:
         raise ValueError(f"stage '{stage}' trains {FLAG_PARTS[st.requires]}; variant '{chains.variant}' has none")
     if any(getattr(spec, flag) for flag in st.forbids):
         raise ValueError(f"stage '{stage}' is for the baselines; '{chains.variant}' uses the DI² stages")
@@ -557,7 +578,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
 
 __all__ = [
     "VARIANTS", "VARIANTS_OF", "VARIANT_ALIASES", "canonical_variant", "STAGES", "DI2_STAGES", "DI2_VARIANTS",
-    "BASELINE_VARIANTS", "REGISTRY",
+    "BASELINE_VARIANTS", "DEPTH_CONTROLS", "REGISTRY",
     "stage_train_depth", "SLOTS", "PolicyChains", "UntrustedCodeError", "VariantSpec", "build_policy",
     "build_component", "build_vit_encoder", "check_trusted", "component_choice", "import_paths", "is_import_path",
     "register_component", "set_trainable", "stage_modules", "stage_parameters", "stage_frozen_parts",

@@ -47,6 +47,7 @@ class Stage:
 
 
 _LM_SIDE = ("text", "visual", "fusion", "head")
+RGB_PARTS = ("proj_rgb", *_LM_SIDE)  # the trainable parts of an RGB policy
 # what a stage that requires a VariantSpec flag trains, for its error message
 FLAG_PARTS = {"depth_branch": "the depth branch", "completion": "the DCM", "codebook": "the codebook"}
 
@@ -100,8 +101,13 @@ def stage_names(family: Family | None = None) -> tuple[str, ...]:
 
 
 def variant_stages(spec: Any) -> list[str]:
-    """The stages a DI² variant of ``spec`` runs, in order (a stage whose ``requires`` flag it lacks is skipped)."""
+    """The stages a DI² variant of ``spec`` runs, in order (a stage whose ``requires`` flag it lacks is skipped).
+    An RGB policy on DI²'s schedule (``spec.di2_schedule``) runs the DI² stages that train a part it has (the
+    warm-up and the fine-tuning, with their steps and learning rates); the align and codebook stages train only
+    the DCM and the codebook, with DI²'s fusion and head frozen, so for a policy without them they are no-ops."""
+    if getattr(spec, "di2_schedule", False):
+        return [n for n in stage_names("di2") if set(STAGES[n].trains) & set(RGB_PARTS)]
     return [n for n in stage_names("di2") if STAGES[n].requires is None or getattr(spec, STAGES[n].requires)]
 
 
-__all__ = ["FLAG_PARTS", "STAGES", "Stage", "get_stage", "stage_names", "variant_stages"]
+__all__ = ["FLAG_PARTS", "RGB_PARTS", "STAGES", "Stage", "get_stage", "stage_names", "variant_stages"]

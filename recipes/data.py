@@ -124,11 +124,32 @@ def make_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None, dist: Di
         wcfg = wcfg.replace(rgb_float=False, depth=VARIANTS[cfg.variant].depth_branch)
     train_eps, val_eps = split_episodes(ds, wcfg.val_fraction, wcfg.split_seed)
     extra = [FeaturesToFloat()] if features is not None else []
-    kw = {"features": features, "extra_transforms": extra, "action_chunk": action_chunk}  # k > 1: a chunk head's
+    kw = {"features": features, "extra_transforms": extra, "action_chunk": action_chunk,  # k > 1: a chunk head's
+          **depth_control_data(cfg, ds, features, train_eps)}
     tr = make_window_buffer(ds, train_eps, wcfg, **kw)
     va = make_window_buffer(ds, val_eps, wcfg, shuffle=False, **kw) if val_eps else None
     return RunData(ds, tr, va, dict(ds.manifest.get("env") or {}),
                    split_record(ds, wcfg.val_fraction, wcfg.split_seed, val_eps), list(train_eps))
+
+
+def depth_control_data(cfg: RunConfig, ds: Any, features: TensorDictBase | None,
+                       train_eps: list[int]) -> dict[str, Any]:
+    """The window buffers' depth of a depth control at a stage that reads depth (:mod:`di2_trl.data.depth_controls`):
+    ``depth_rows`` (shuffled: seeded by ``window.split_seed``, so every stage and seed pairs the same episodes) or
+    ``depth_values`` (mean: over the training split); nothing for any other variant or stage."""
+    from di2_trl.data import depth_controls
+    from di2_trl.policies import VARIANTS
+    from di2_trl.stages import get_stage
+
+    control = VARIANTS[cfg.variant].depth_control
+    if control is None or not get_stage(cfg.stage).depth_data:
+        return {}
+    if control == "shuffled":
+        return {"depth_rows": depth_controls.shuffled_rows(ds, seed=cfg.window.split_seed)}
+    if control == "mean":
+        return {"depth_values": depth_controls.mean_depth_values(ds, features, train_eps)}
+    raise ValueError(f"variant '{cfg.variant}': unknown depth control {control!r}; controls: "
+                     f"{list(depth_controls.CONTROLS)}")
 
 
 def split_record(ds: Any, val_fraction: float, split_seed: int, heldout: list[int]) -> dict[str, Any]:

@@ -43,7 +43,9 @@ def stage_train(stage: str, overrides: TrainOverrides | None = None) -> TrainCon
 @dataclasses.dataclass
 class PipelineConfig(Config):
     # di2, or an ablation: di2_mlp_no_dac (the release's MLP instead of the DCM, no codebook), di2_no_dac (DCM,
-    # no codebook), di2_mlp (MLP + codebook, not in the paper), di2_gt
+    # no codebook), di2_mlp (MLP + codebook, not in the paper), di2_gt; the depth controls di2_shuffled_depth,
+    # di2_mean_depth (DI² with its real depth shuffled or replaced by the mean) and rgb_di2_schedule (RGB-RF
+    # through DI²'s warm-up and fine-tuning)
     variant: str = "di2"
     datasets: list[str] = dataclasses.field(default_factory=list)
     window: WindowConfig = dataclasses.field(default_factory=WindowConfig)
@@ -121,7 +123,10 @@ def same_stage_training(a: str, b: str, stage: str) -> bool:
     if stage == "finetune" or stage not in stages:
         return False
     upto = stages.index(stage) + 1
-    return stages[:upto] == stages_of(b)[:upto] and dict(VARIANTS[a].components) == dict(VARIANTS[b].components)
+    sa, sb = VARIANTS[a], VARIANTS[b]
+    # a depth control reads other depth at every stage: it shares no stage with a variant that reads real depth
+    return stages[:upto] == stages_of(b)[:upto] and dict(sa.components) == dict(sb.components) and \
+        sa.depth_control == sb.depth_control and sa.di2_schedule == sb.di2_schedule
 
 
 def _finished(out: Path, steps: int) -> bool:

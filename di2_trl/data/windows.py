@@ -5,7 +5,7 @@ batches with episode-start padding marked by ``"mask"``."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -161,18 +161,28 @@ class WindowSampler(Sampler):
 
 class RowStorage(TensorStorage):
     """A read-only ``TensorStorage`` whose image columns come from a compressed :class:`FrameStore`:
-    ``get(index)`` returns the memory-mapped columns of those rows plus their decoded frames."""
+    ``get(index)`` returns the memory-mapped columns of those rows plus their decoded frames. With
+    ``depth_rows`` (``[N]``), the columns ``remapped`` (depth) of row ``i`` are read from row ``depth_rows[i]``
+    (the shuffled-depth control, :mod:`di2_trl.data.depth_controls`)."""
 
-    def __init__(self, data: TensorDictBase, frames: FrameStore, frame_keys: Sequence[Any]) -> None:
+    def __init__(self, data: TensorDictBase, frames: FrameStore | None, frame_keys: Sequence[Any],
+                 depth_rows: torch.Tensor | None = None, remapped: Sequence[Any] = ()) -> None:
         super().__init__(data)
         self.frames, self.frame_keys = frames, list(frame_keys)
+        self.depth_rows, self.remapped = depth_rows, list(remapped) if depth_rows is not None else []
 
     def get(self, index: Any) -> TensorDictBase:
         td = super().get(index)
         rows = torch.as_tensor(index).reshape(-1) if not isinstance(index, slice) else \
             torch.arange(len(self))[index]
+        moved = self.depth_rows[rows] if self.depth_rows is not None else rows
         for k in self.frame_keys:
-            td.set(k, self.frames.get(k, rows).reshape(*td.batch_size, *self.frames.shape(k)))
+            src = moved if k in self.remapped else rows
+            td.set(k, self.frames.get(k, src).reshape(*td.batch_size, *self.frames.shape(k)))  # type: ignore[union-attr]
+        for k in self.remapped:
+            if k not in self.frame_keys:
+                col = self._storage.get(k)
+                td.set(k, torch.as_tensor(col[moved]).reshape(*td.batch_size, *col.shape[1:]))
         return td
 
     def set(self, *args: Any, **kwargs: Any) -> None:
@@ -260,12 +270,16 @@ def make_window_buffer(
     augment: bool = True,
     extra_transforms: Sequence[Transform] = (),
     action_chunk: int = 1,
+    depth_rows: torch.Tensor | None = None,
+    depth_values: Mapping[Any, torch.Tensor] | None = None,
 ) -> WindowReplayBuffer:
     """A window buffer over ``episodes`` of ``ds`` (all by default). With ``features`` (a feature
     cache, [N] rows aligned with the dataset) the batches carry the cached keys; images are then
     left out unless ``images=True``. ``action_chunk`` = k > 1: each frame also carries the label of the next
     k − 1 steps (``"action_chunk"`` ``[k, 7]``, ``"action_chunk_mask"`` ``[k]``, :func:`action_chunks`) for a chunk
-    head; the label is the expert's action where the data has it, else the executed one."""
+    head; the label is the expert's action where the data has it, else the executed one. The depth controls
+    (:mod:`di2_trl.data.depth_controls`): ``depth_rows`` ``[N]``, the row each row reads its depth from;
+    ``depth_values``, a constant per depth key of the cached features (every row reads it)."""
     cfg = cfg or WindowConfig()
     episodes = list(range(ds.num_episodes)) if episodes is None else list(episodes)
     starts, lengths = ds.episode_bounds()
@@ -282,6 +296,24 @@ def make_window_buffer(
         data = TensorDict({}, data.batch_size).update(data).update(features)
     if not cfg.depth:
         data = data.exclude(*[keys.depth(cam) for cam in ds.cameras])
+    if depth_values:
+        present = set(data.keys(True, True))
+        absent = [k for k in depth_values if k not in present]
+        if absent:
+            raise ValueError(f"depth_values: the batches of dataset {ds.root} carry no {absent} (a constant depth "
+                             "input replaces cached depth features)")
+        data = TensorDict({}, data.batch_size).update(data)
+        for k, v in depth_values.items():  # one stored value, broadcast over the rows (no copy per row)
+            data.set(k, v.to(data.get(k).dtype).expand(data.batch_size[0], *v.shape))
+    remapped: list[Any] = []
+    if depth_rows is not None:
+        from di2_trl.data.depth_controls import depth_keys
+
+        if depth_rows.shape != (ds.num_steps,):
+            raise ValueError(f"depth_rows has shape {tuple(depth_rows.shape)}, dataset {ds.root} has "
+                             f"{ds.num_steps} rows")
+        present = set(data.keys(True, True)) | set(frame_keys)
+        remapped = [k for k in depth_keys(ds.cameras) if k in present]
     if action_chunk > 1:
         label = keys.EXPERT_ACTION if keys.EXPERT_ACTION in ds.data.keys() else keys.ACTION
         chunk, chunk_mask = action_chunks(torch.as_tensor(ds.data.get(label)).float(), starts, lengths, action_chunk)
@@ -310,7 +342,8 @@ def make_window_buffer(
                          "features (use_cache=false to train on images with augmentation)")
     tfs += list(extra_transforms)
     sampler = WindowSampler(index, mask, shuffle=shuffle, seed=cfg.sample_seed)
-    storage = RowStorage(data, ds.frames, frame_keys) if frame_keys else TensorStorage(data)
+    storage = (RowStorage(data, ds.frames, frame_keys, depth_rows, remapped) if frame_keys or remapped
+               else TensorStorage(data))
     return WindowReplayBuffer(
         storage=storage, sampler=sampler, batch_size=cfg.batch_size, transform=Compose(*tfs),
         prefetch=cfg.prefetch,

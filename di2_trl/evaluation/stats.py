@@ -231,16 +231,55 @@ def crossed_bootstrap(values: torch.Tensor, strata: Sequence[Any], *, n_boot: in
     s, k = values.shape
     if len(strata) != k:
         raise ValueError(f"crossed_bootstrap: {len(strata)} strata for {k} states")
+    seed_w, state_w = crossed_weights(s, strata, n_boot=n_boot, seed=seed, dtype=values.dtype)
+    return ((seed_w @ values) * state_w).sum(1) / (s * k)
+
+
+def crossed_weights(seeds: int, strata: Sequence[Any], *, n_boot: int = 4000, seed: int = 0,
+                    dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    """The draws of :func:`crossed_bootstrap`: ``[n_boot, seeds]`` and ``[n_boot, states]`` counts (how often each
+    seed and each state is drawn; states within their stratum). One seed: weight 1 (the states' draw alone)."""
+    s, k = seeds, len(strata)
     gen = torch.Generator().manual_seed(seed)
-    seed_w = torch.ones(n_boot, 1, dtype=values.dtype) if s == 1 else torch.zeros(n_boot, s, dtype=values.dtype)
+    seed_w = torch.ones(n_boot, 1, dtype=dtype) if s == 1 else torch.zeros(n_boot, s, dtype=dtype)
     if s > 1:
-        seed_w.scatter_add_(1, torch.randint(s, (n_boot, s), generator=gen), torch.ones(n_boot, s, dtype=values.dtype))
-    state_w = torch.zeros(n_boot, k, dtype=values.dtype)
+        seed_w.scatter_add_(1, torch.randint(s, (n_boot, s), generator=gen), torch.ones(n_boot, s, dtype=dtype))
+    state_w = torch.zeros(n_boot, k, dtype=dtype)
     for stratum in sorted(set(strata), key=str):
         members = torch.tensor([i for i, x in enumerate(strata) if x == stratum])
         pick = members[torch.randint(len(members), (n_boot, len(members)), generator=gen)]
-        state_w.scatter_add_(1, pick, torch.ones(pick.shape, dtype=values.dtype))
-    return ((seed_w @ values) * state_w).sum(1) / (s * k)
+        state_w.scatter_add_(1, pick, torch.ones(pick.shape, dtype=dtype))
+    return seed_w, state_w
+
+
+def crossed_share(per_seed: Sequence[tuple[Mapping[tuple, bool], Mapping[tuple, bool], Mapping[tuple, bool]]], *,
+                  n_boot: int = 4000, seed: int = 0) -> dict[str, Any]:
+    """How much of a method's gain a control keeps: ``per_seed`` holds, per seed, the outcomes of (control, method,
+    reference) keyed by trial, the same trials for all three and at every seed. ``share`` =
+    (control − reference) / (method − reference), each a success rate over every trial of every seed.
+
+    ``ci95``: the crossed bootstrap *of the ratio*: each replicate draws seeds and states once (:func:`crossed_weights`)
+    and divides the two differences' means under that one draw, so the numerator's and the denominator's shared
+    noise (the same reference trials) cancels as it does in the estimate. The interval is None (``undefined``: the
+    fraction of replicates whose denominator is ≤ 0) unless every replicate's gain is > 0: a ratio over a gain
+    whose sign the data do not fix has no bounded interval."""
+    for j, (c, m, r) in enumerate(per_seed):
+        if not set(c) == set(m) == set(r):
+            raise ValueError(f"crossed_share: at seed #{j} the control holds {len(c)} trials, the method {len(m)} and "
+                             f"the reference {len(r)} (not the same initial states); a share pairs only methods "
+                             "evaluated on the same trials")
+    num = [{k: float(bool(c[k])) - float(bool(r[k])) for k in c} for c, _, r in per_seed]
+    den = [{k: float(bool(m[k])) - float(bool(r[k])) for k in c} for c, m, r in per_seed]
+    keys, nm = _crossed_matrix(num, "crossed_share")
+    _, dm = _crossed_matrix(den, "crossed_share")
+    seed_w, state_w = crossed_weights(nm.shape[0], [k[0] for k in keys], n_boot=n_boot, seed=seed)
+    bn, bd = ((seed_w @ nm) * state_w).sum(1), ((seed_w @ dm) * state_w).sum(1)
+    kept, gain = float(nm.mean()), float(dm.mean())
+    undefined = float((bd <= 0).double().mean())
+    out: dict[str, Any] = {"kept": kept, "gain": gain, "share": kept / gain if gain != 0 else None,
+                           "ci95": _quantiles(bn / bd, 0.95) if undefined == 0.0 else None,
+                           "undefined": undefined, "n": nm.numel(), "seeds": nm.shape[0]}
+    return out
 
 
 def _quantiles(boots: torch.Tensor, level: float) -> list[float]:

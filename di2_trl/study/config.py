@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from di2_trl.config import Config, load_yaml, save_yaml
-from di2_trl.policies import BASELINE_VARIANTS, VARIANTS
+from di2_trl.policies import BASELINE_VARIANTS, DEPTH_CONTROLS, VARIANTS
 
 # one task per suite for `small`: chosen so that every skill family appears (pick-place into a
 # container, relational pick-place, the drawer, a two-stage task)
@@ -25,7 +25,8 @@ ABLATIONS = tuple(v for v, spec in VARIANTS.items() if "III" in spec.tables and 
 # the baselines of Table I (RGB-D input), besides DI² with real depth (Ours*)
 DEPTH_INPUT = tuple(v for v in BASELINES if "I" in VARIANTS[v].tables)
 OURS_STAR = VARIANTS["di2"].rgbd_label
-METHODS = ("di2", *ABLATIONS, *BASELINES)  # every method a study can run
+CONTROLS = DEPTH_CONTROLS  # trained through DI²'s stages; rows of their own section (di2_trl.study.controls_report)
+METHODS = ("di2", *ABLATIONS, *BASELINES, *CONTROLS)  # every method a study can run
 SCALES = ("small", "paper")
 
 
@@ -147,9 +148,11 @@ def load_config(scale: str, overrides: list[str]) -> ReproduceConfig:
 
 
 def study_methods(cfg: ReproduceConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(DI² and the ablations, the baselines) that the study trains: all of them, or ``cfg.methods``'."""
+    """(DI², the ablations and the depth controls: the DI² pipelines; the baselines) that the study trains: all of
+    them, or ``cfg.methods``'."""
     chosen = set(cfg.methods or METHODS)
-    return (tuple(v for v in ("di2", *ABLATIONS) if v in chosen), tuple(b for b in BASELINES if b in chosen))
+    return (tuple(v for v in ("di2", *ABLATIONS, *CONTROLS) if v in chosen),
+            tuple(b for b in BASELINES if b in chosen))
 
 
 def seed_configs(cfg: ReproduceConfig) -> list[ReproduceConfig]:

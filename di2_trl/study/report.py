@@ -20,14 +20,21 @@ from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, mcnemar_exact, pooled_paired, rate_of, tost_paired, tost_power
 from di2_trl.io import atomic_write_text
 from di2_trl.policies import VARIANTS
-
-ALPHA = 0.05
-OURS_STAR = "ours*"  # the RGB-D table's key of DI² with real depth
-
-
-def label(method: str) -> str:
-    """A table's name of ``method`` (``"ours*"``: DI² with real depth), from its VARIANTS entry."""
-    return VARIANTS["di2"].rgbd_label if method == OURS_STAR else PAPER_NAMES.get(method, method)
+from di2_trl.study.controls_report import control_claims, controls_md
+from di2_trl.study.rule import (
+    ALPHA,
+    EQUIVALENCE_MARGIN,
+    HOLDS,
+    NOT_MEASURED,
+    NOT_SHOWN,
+    OURS_STAR,
+    SAME_DIRECTION,
+    _lookup,
+    _only,
+    label,
+    same_trials,
+    verdict,
+)
 
 
 def rows(table: str) -> list[str]:
@@ -51,17 +58,6 @@ def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict
     return rgb, rgbd
 
 
-def same_trials(a: EvalResults, b: EvalResults, what_a: str, what_b: str) -> None:
-    """Refuse to pair two evaluations that did not run the same trials (another trial count, other tasks or
-    states): a paired table over their intersection would silently mix them."""
-    ta, tb = set(a.trials()), set(b.trials())
-    if ta != tb:
-        raise ValueError(f"{what_a} ({a.name}: {len(ta)} trials, {a.meta.get('trials', '?')} per task) and "
-                         f"{what_b} ({b.name}: {len(tb)} trials, {b.meta.get('trials', '?')} per task) were "
-                         "evaluated on different trials; a claim pairs only methods evaluated on the same "
-                         "initial states at the same trial count (evaluate them again at one count)")
-
-
 def compare(a: EvalResults, b: EvalResults, states: Sequence[int] | None = None) -> dict[str, Any] | None:
     """A against B over their paired trials (one seed; :func:`~di2_trl.evaluation.stats.pooled_paired`'s
     fields, its crossed bootstrap then resampling the initial states only); ``states``: only those initial
@@ -74,29 +70,7 @@ def compare(a: EvalResults, b: EvalResults, states: Sequence[int] | None = None)
     return {"a": rate_of(ta.values()).rate, "b": rate_of(tb.values()).rate, **out}
 
 
-def _only(trials: dict[tuple[str, int], bool], states: Sequence[int] | None) -> dict[tuple[str, int], bool]:
-    return trials if states is None else {k: v for k, v in trials.items() if k[1] in states}
-
-
 # ------------------------------------------------------------------------------------ the verdict rule
-HOLDS, SAME_DIRECTION, NOT_SHOWN, REVERSED = "holds", "same direction, not significant", "not shown", \
-    "reversed (significant)"
-EQUIVALENCE_MARGIN = 0.05  # the default margin of the "loses little" claims (ReproduceConfig.equivalence_margin)
-
-
-def verdict(c: dict[str, Any], alpha: float = ALPHA) -> str:
-    """The rule for a claim "A beats B" (``c``: ``difference``, the trial-level ``p``, the crossed ``ci95``):
-    holds: A − B > 0, p < alpha and the CI's lower end > 0; same direction, not significant: A − B > 0
-    otherwise; reversed (significant): A − B < 0, p < alpha and the CI's upper end < 0; not shown: the rest
-    (A − B ≤ 0). A comparison without a CI (the action-error sign tests) is decided by p alone."""
-    diff, p, ci = c["difference"], c["p"], c.get("ci95")
-    if diff > 0:
-        return HOLDS if p < alpha and (ci is None or ci[0] > 0) else SAME_DIRECTION
-    if diff < 0 and p < alpha and (ci is None or ci[1] < 0):
-        return REVERSED
-    return NOT_SHOWN
-
-
 def equivalence(c: dict[str, Any], margin: float, alpha: float = ALPHA) -> dict[str, Any]:
     """The rule for a claim "A loses little against B" (equivalence within ±``margin``): the trial-level TOST
     (:func:`~di2_trl.evaluation.stats.tost_paired` on ``c``'s pairs) and the crossed ``ci90`` (the TOST's
@@ -152,8 +126,10 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: flo
         return None if ra is None or rb is None else compare(ra, rb, states)
 
     analyses = analyses if states is None else {}
-    return claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}),
-                       EQUIVALENCE_MARGIN if margin is None else margin)
+    out = claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}),
+                      EQUIVALENCE_MARGIN if margin is None else margin)
+    out["depth_controls"] = control_claims([tables], states)
+    return out
 
 
 def study_claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: float,
@@ -170,15 +146,6 @@ def study_claims(results: Sequence[EvalResults], analyses: dict[str, Any], margi
 def _tables(results: Sequence[EvalResults]) -> dict[str, dict[str, EvalResults]]:
     rgb, rgbd = _index(results)
     return {"rgb": rgb, "rgbd": rgbd}
-
-
-def _lookup(tables: dict[str, dict[str, Any]], key: str) -> Any:
-    """``"rgb:di2"`` / ``"rgbd:ours*"``: that input's result of that method, or None."""
-    modality, method = key.split(":", 1)
-    return tables[modality].get(method)
-
-
-NOT_MEASURED = "not measured"
 
 
 def combine(verdicts: Sequence[str], complete: bool = True) -> str:
@@ -426,6 +393,7 @@ def results_markdown(cfg: Any, results: Sequence[EvalResults], analyses: dict[st
         "part).",
         "",
         *confirmatory_md(cl.get("confirmatory"), cfg),
+        *controls_md(cl.get("depth_controls")),
         "## Table II — RGB-only input",
         "",
         *_table_rgb(rgb, suites, rows("II")),

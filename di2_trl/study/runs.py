@@ -10,9 +10,11 @@ from pathlib import Path
 from typing import Any
 
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+from di2_trl.policies import VARIANTS
 from di2_trl.study.config import (
     ABLATIONS,
     BASELINES,
+    CONTROLS,
     DEPTH_INPUT,
     OURS_STAR,
     ReproduceConfig,
@@ -157,9 +159,12 @@ def train_all(cfg: ReproduceConfig, data: Path, init: Path, variants: tuple[str,
 # ------------------------------------------------------------------------------------------- evaluation
 def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
     """(run name, modality, checkpoint, label) of every evaluation of the tables (of the methods in ``ckpts``)."""
-    plan = [(f"rgb/{v}", "rgb", ckpts[v], "") for v in (*BASELINES, *ABLATIONS, "di2") if v in ckpts]
+    plan = [(f"rgb/{v}", "rgb", ckpts[v], "") for v in (*BASELINES, *ABLATIONS, "di2", *CONTROLS) if v in ckpts]
     plan += [(f"rgbd/{v}", "rgbd", ckpts[v], "") for v in DEPTH_INPUT if v in ckpts]
     plan.append(("rgbd/di2", "rgbd", ckpts["di2"], OURS_STAR))
+    # the depth controls with real depth, where they have an RGB-D chain (the RGB-D rows of their shares)
+    plan += [(f"rgbd/{v}", "rgbd", ckpts[v], VARIANTS[v].rgbd_label) for v in CONTROLS
+             if v in ckpts and VARIANTS[v].rgbd_deploy_depth is not None]
     return plan
 
 

@@ -10,6 +10,7 @@ from typing import Any
 from di2_trl.evaluation.report import rate_cell
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import crossed_rate, pooled_paired
+from di2_trl.study.controls_report import control_claims, controls_md
 from di2_trl.study.report import (
     EQUIVALENCE_MARGIN,
     HOLDS,
@@ -107,6 +108,7 @@ def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
                      merge_actions([a.get("actions", {}) for a in per_seed_analyses]),
                      merge_actions([a.get("closed_loop", {}) for a in per_seed_analyses]), margin)
     cl["seeds"] = len(per_seed_results)
+    cl["depth_controls"] = control_claims(tables)
     cl["goals"] = []
     for key, what, goal in GOALS:
         value, met = _goal(cl, key)
@@ -116,6 +118,7 @@ def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
         states = list(confirmatory)
         cl["confirmatory"] = {"states": [states[0], states[-1]], **claims_from(
             lambda a, b: pooled_compare(tables, a, b, states), {}, {}, margin)}
+        cl["confirmatory"]["depth_controls"] = control_claims(tables, states)
     return cl
 
 
@@ -175,6 +178,7 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
         "state-to-state variation. Action error: every seed's held-out episodes, sign test.",
         "",
         *confirmatory_md(cl.get("confirmatory"), cfg),
+        *controls_md(cl.get("depth_controls")),
         "## Science goals (the issue's; not asserted anywhere)",
         "",
         "| measured | goal | pooled | met |",
@@ -187,11 +191,12 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
         "RGB-only input:",
         "",
         *_seed_table([t["rgb"] for t in tables], seeds, [*(v for v in rows("II") if v != "di2"),
-                                                         *(v for v in rows("III") if v != "di2"), "di2"]),
+                                                         *(v for v in rows("III") if v != "di2"), "di2",
+                                                         *rows("C")]),
         "",
         "RGB-D input:",
         "",
-        *_seed_table([t["rgbd"] for t in tables], seeds, rows("I")),
+        *_seed_table([t["rgbd"] for t in tables], seeds, [*rows("I"), *rows("C")]),
         "",
     ]
     head = cl["di2_beats_rgb_rf"]

@@ -1,0 +1,257 @@
+"""The depth controls (issue 31): shuffled depth comes from another episode of the same task, the mean token is the
+training split's mean, RGB-RF on DI²'s schedule trains DI²'s action-loss stages, a dataset without depth is
+refused, and the share of DI²'s gain with its crossed interval."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from di2_trl import keys
+from di2_trl.data import depth_controls as dc
+from di2_trl.data.storage import open_dataset
+from di2_trl.data.synthetic import make_synthetic_dataset
+from di2_trl.data.windows import WindowConfig, make_window_buffer, split_episodes
+from di2_trl.evaluation.results import Episode, EvalResults
+from di2_trl.evaluation.stats import crossed_share, crossed_weights
+from di2_trl.policies import DEPTH_CONTROLS, VARIANTS
+from di2_trl.recipes import pipeline
+from di2_trl.recipes.data import depth_control_data, make_data
+from di2_trl.train.distributed import DistInfo
+
+from .test_recipes import tiny_run
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "d", episodes_per_task=3, tasks=2, size=8)
+
+
+def _no_depth(ds):
+    return dataclasses.replace(ds, data=ds.data.exclude(*[keys.depth(c) for c in ds.cameras]))
+
+
+# ------------------------------------------------------------------------------------------ shuffled depth
+def test_partners_are_other_episodes_of_the_same_task() -> None:
+    tasks = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    partner = dc.partner_episodes(tasks, seed=3)
+    assert (partner != torch.arange(len(tasks))).all()  # never the episode itself
+    assert (tasks[partner] == tasks).all()
+    for t in (0, 1, 2):  # a permutation of the task's episodes (each read by exactly one)
+        eps = torch.nonzero(tasks == t).flatten()
+        assert sorted(partner[eps].tolist()) == eps.tolist()
+    assert torch.equal(partner, dc.partner_episodes(tasks, seed=3))  # fixed by its seed
+
+
+def test_a_task_with_one_episode_is_refused() -> None:
+    with pytest.raises(ValueError, match="task 1 of dataset x has 1 episode"):
+        dc.partner_episodes(torch.tensor([0, 0, 1]), where="dataset x")
+
+
+def test_partner_rows_clamp_time_to_the_partner_episode() -> None:
+    # episodes: 0 (rows 0-4, L 5), 1 (rows 5-6, L 2); 0 reads 1 and 1 reads 0
+    rows = dc.partner_rows(torch.tensor([0, 5]), torch.tensor([5, 2]), torch.tensor([1, 0]))
+    assert rows.tolist() == [5, 6, 6, 6, 6, 0, 1]
+
+
+def test_shuffled_rows_come_from_another_episode_of_the_same_task(data: Path) -> None:
+    ds = open_dataset(data)
+    starts, lengths = ds.episode_bounds()
+    rows = dc.shuffled_rows(ds, seed=0)
+    ep_of = torch.repeat_interleave(torch.arange(len(starts)), lengths)
+    tasks = ds.episode_tasks()
+    assert (ep_of[rows] != ep_of).all()
+    assert (tasks[ep_of[rows]] == tasks[ep_of]).all()
+    t = torch.arange(ds.num_steps) - starts[ep_of]
+    assert torch.equal(rows - starts[ep_of[rows]], torch.minimum(t, lengths[ep_of[rows]] - 1))
+    # the window buffer's rows: RGB (and everything else) of the row itself, depth of its partner row
+    buf = make_window_buffer(ds, None, WindowConfig(window=2, stride=1, pad=0, batch_size=4), depth_rows=rows)
+    idx = torch.tensor([0, 7, 25, ds.num_steps - 1])
+    got, want, partner = buf.storage.get(idx), ds.rows(idx), ds.rows(rows[idx])
+    for cam in ds.cameras:
+        assert torch.equal(got.get(keys.rgb(cam)), want.get(keys.rgb(cam)))
+        assert torch.equal(got.get(keys.depth(cam)), partner.get(keys.depth(cam)))
+        assert not torch.equal(got.get(keys.depth(cam)), want.get(keys.depth(cam)))
+    assert torch.equal(got.get(keys.ACTION), want.get(keys.ACTION))
+
+
+def test_the_shuffled_control_reads_partner_depth_at_every_depth_stage(data: Path, tmp_path: Path) -> None:
+    ds = open_dataset(data)
+    for stage in ("warmup", "align", "codebook", "finetune"):
+        cfg = tiny_run(data, tmp_path, stage=stage, variant="di2_shuffled_depth", use_cache=False)
+        got = make_data(cfg, ds, None, DistInfo())
+        assert torch.equal(got.train.storage.depth_rows, dc.shuffled_rows(ds, cfg.window.split_seed))
+    # DI² itself reads its own depth
+    assert depth_control_data(tiny_run(data, tmp_path, stage="warmup", variant="di2"), ds, None, [0]) == {}
+
+
+# ---------------------------------------------------------------------------------------------- mean depth
+def _features(ds, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for cam in ds.cameras:
+        out[keys.vit_rgb(cam)] = torch.randn(ds.num_steps, 3, 4, generator=g).half()
+        out[keys.vit_depth(cam)] = torch.randn(ds.num_steps, 3, 4, generator=g).half()
+    return TensorDict(out, [ds.num_steps])
+
+
+def test_the_mean_token_is_constant_and_the_training_split_mean(data: Path) -> None:
+    ds = open_dataset(data)
+    feats = _features(ds)
+    train, _ = split_episodes(ds, 0.34, 0)
+    values = dc.mean_depth_values(ds, feats, train)
+    starts, lengths = ds.episode_bounds()
+    rows = torch.cat([torch.arange(int(starts[e]), int(starts[e] + lengths[e])) for e in train])
+    for cam in ds.cameras:
+        want = feats.get(keys.vit_depth(cam))[rows].double().mean(0).float()
+        torch.testing.assert_close(values[keys.vit_depth(cam)], want)
+        assert keys.vit_rgb(cam) not in values  # RGB features stay the row's own
+    buf = make_window_buffer(ds, train, WindowConfig(window=2, stride=1, pad=0, batch_size=3), features=feats,
+                             depth_values=values)
+    batch = buf.sample()
+    for cam in ds.cameras:
+        d = batch.get(keys.vit_depth(cam)).float()
+        assert torch.equal(d, values[keys.vit_depth(cam)].half().float().expand_as(d))  # every row the mean
+        assert not torch.equal(batch.get(keys.vit_rgb(cam))[0, 0], batch.get(keys.vit_rgb(cam))[1, 0])
+
+
+def test_the_mean_control_needs_the_feature_cache(data: Path) -> None:
+    ds = open_dataset(data)
+    with pytest.raises(ValueError, match=r"needs the feature cache \(use_cache=true\) of dataset"):
+        dc.mean_depth_values(ds, None, [0])
+
+
+@pytest.mark.parametrize("control", ["shuffled", "mean"])
+def test_a_dataset_without_depth_is_refused_naming_it(data: Path, control: str) -> None:
+    ds = _no_depth(open_dataset(data))
+    with pytest.raises(ValueError, match=rf"depth control '{control}': dataset {ds.root} has no depth"):
+        if control == "shuffled":
+            dc.shuffled_rows(ds)
+        else:
+            dc.mean_depth_values(ds, _features(ds), [0])
+
+
+def test_a_depth_control_run_on_a_dataset_without_depth_is_refused(data: Path, tmp_path: Path) -> None:
+    ds = _no_depth(open_dataset(data))
+    cfg = tiny_run(data, tmp_path, stage="warmup", variant="di2_shuffled_depth", use_cache=False)
+    with pytest.raises(ValueError, match="has no depth for camera"):
+        make_data(cfg, ds, None, DistInfo())
+
+
+# ------------------------------------------------------------------------------------ DI²'s schedule for RGB
+def _pipe(variant: str) -> pipeline.PipelineConfig:
+    return pipeline.PipelineConfig.from_dict({
+        "variant": variant, "datasets": ["d"], "out_dir": f"runs/{variant}",
+        "warmup": {"steps": 7, "optim": {"lr": 3e-4}}, "align": {"steps": 5, "optim": {"lr": 1e-3}},
+        "codebook": {"steps": 3}, "finetune": {"steps": 9, "optim": {"lr": 2e-4}}})
+
+
+def test_the_schedule_control_trains_di2s_action_stages_with_their_steps_and_lrs() -> None:
+    di2, ctrl = _pipe("di2"), _pipe("rgb_di2_schedule")
+    runs = {r.name: r for r in pipeline.stage_runs(ctrl)}
+    assert list(runs) == ["warmup", "finetune"]  # align and codebook train only the DCM and the codebook
+    for stage, run in runs.items():
+        assert run.config.train == di2.train_of(stage)  # the same steps, lr, warm-up, decay, batch, seed
+    assert runs["finetune"].config.init_from == str(runs["warmup"].model)  # fine-tuned from its warm-up
+    assert sum(r.config.train.steps for r in runs.values()) == 7 + 9  # DI²'s action-loss steps, no more
+    assert [r.config.train.optim.lr for r in runs.values()] == [3e-4, 2e-4]
+    assert not VARIANTS["rgb_di2_schedule"].depth_branch  # no depth slot
+
+
+def test_the_controls_share_no_stage_with_di2() -> None:
+    for v in DEPTH_CONTROLS:
+        assert not any(pipeline.same_stage_training("di2", v, s) for s in pipeline.stages_of(v))
+    assert pipeline.stages_of("di2_shuffled_depth") == pipeline.stages_of("di2_mean_depth") == \
+        pipeline.stages_of("di2")
+
+
+def test_the_schedule_control_trains_through_the_warmup_and_finetune(data: Path, tmp_path: Path) -> None:
+    from di2_trl.checkpoint import read_header
+    from di2_trl.recipes.train_stage import run_stage
+
+    pre = run_stage(tiny_run(data, tmp_path / "pre", train={"steps": 1}))
+    out = {}
+    for stage in ("warmup", "finetune"):
+        cfg = tiny_run(data, tmp_path / stage, stage=stage, variant="rgb_di2_schedule", init_from=str(pre),
+                       use_cache=False, train={"steps": 2})
+        out[stage] = run_stage(cfg)
+        pre = out[stage]
+    header = read_header(out["finetune"])
+    assert header["variant"] == "rgb_di2_schedule"
+    from di2_trl.io import read_json
+    assert read_json(out["finetune"].parent / "summary.json", "summary")["steps"] == 2
+
+
+# ------------------------------------------------------------------------------------------ the share and CI
+TASK = "goal/open_drawer"
+
+
+def _outcomes(flags: list[int]) -> dict[tuple[str, int], bool]:
+    return {(TASK, i): bool(f) for i, f in enumerate(flags)}
+
+
+def test_share_is_the_ratio_of_the_two_gains() -> None:
+    ref = _outcomes([0, 0, 0, 0, 0, 0, 0, 0, 1, 0])  # 10 %
+    di2 = _outcomes([1, 1, 1, 1, 1, 1, 1, 1, 1, 0])  # 90 %: gain 80 pts
+    ctl = _outcomes([1, 1, 1, 1, 0, 0, 0, 0, 1, 0])  # 50 %: keeps 40 pts
+    got = crossed_share([(ctl, di2, ref)], n_boot=200)
+    assert got["kept"] == pytest.approx(0.4) and got["gain"] == pytest.approx(0.8)
+    assert got["share"] == pytest.approx(0.5)
+    # the ratio under each replicate's one draw, computed by hand from the same draws
+    _, state_w = crossed_weights(1, [TASK] * 10, n_boot=200, seed=0)
+    num = torch.tensor([float(ctl[k]) - float(ref[k]) for k in sorted(ctl)], dtype=torch.float64)
+    den = torch.tensor([float(di2[k]) - float(ref[k]) for k in sorted(ctl)], dtype=torch.float64)
+    assert ((state_w @ den) > 0).all() and got["undefined"] == 0.0
+    want = torch.quantile((state_w @ num) / (state_w @ den), torch.tensor([0.025, 0.975], dtype=torch.float64))
+    assert got["ci95"] == pytest.approx(want.tolist())
+    assert got["ci95"][0] < 0.5 < got["ci95"][1]
+
+
+def test_share_is_one_or_zero_with_a_degenerate_interval_and_undefined_without_a_gain() -> None:
+    ref = _outcomes([0, 0, 0, 0])
+    di2 = _outcomes([1, 1, 1, 1])  # every replicate draws a gain of 100 pts
+    keeps_all = crossed_share([(di2, di2, ref)] * 2, n_boot=300)
+    assert keeps_all["share"] == 1.0 and keeps_all["ci95"] == pytest.approx([1.0, 1.0])  # no replicate with gain ≤ 0
+    keeps_none = crossed_share([(ref, di2, ref)] * 2, n_boot=300)
+    assert keeps_none["share"] == 0.0 and keeps_none["ci95"] == pytest.approx([0.0, 0.0])
+    # one trial of four carries DI²'s gain: a replicate without it has no gain, so the interval is undefined
+    lone = crossed_share([(di2, _outcomes([1, 0, 0, 0]), ref)], n_boot=300)
+    assert lone["ci95"] is None and 0 < lone["undefined"] < 1
+
+
+def test_share_refuses_other_trials() -> None:
+    with pytest.raises(ValueError, match="not the same initial states"):
+        crossed_share([(_outcomes([1, 0]), _outcomes([1, 0, 1]), _outcomes([0, 0]))])
+
+
+def _result(variant: str, flags: list[int], modality: str = "rgb", seed: int = 0) -> EvalResults:
+    from di2_trl import envs
+
+    seeds = list(envs.get_task(TASK).eval_seeds)
+    eps = [Episode(TASK, i, seeds[i], bool(s), 10, float(s), failure="" if s else "timeout")
+           for i, s in enumerate(flags)]
+    return EvalResults(variant, modality, f"ck/{variant}/{seed}", episodes=eps,
+                       meta={"trials": len(flags), "seed": seed}, source=f"seed{seed}/eval/{modality}/{variant}")
+
+
+def test_the_report_rows_state_the_share_and_both_verdicts() -> None:
+    from di2_trl.study.controls_report import control_claims, controls_md
+
+    ref, di2, ctl = [0] * 6 + [1] * 4 + [0] * 10, [1] * 14 + [0] * 6, [1] * 9 + [0] * 11
+    tables = [{"rgb": {"rgb": _result("rgb", ref), "di2": _result("di2", di2),
+                       "di2_shuffled_depth": _result("di2_shuffled_depth", ctl)}, "rgbd": {}}]
+    cc = control_claims(tables)
+    row = cc["di2_shuffled_depth"]["rows"]["rgb"]
+    assert row["share"] == pytest.approx((0.45 - 0.2) / (0.7 - 0.2))
+    assert row["method_beats_control"]["difference"] == pytest.approx(0.25)
+    assert cc["di2_shuffled_depth"]["rows"]["rgbd"] is None  # not evaluated with real depth: not measured
+    text = "\n".join(controls_md(cc))
+    assert "| DI² (shuffled depth) | RGB only | 45.0 | +25.0 | +50.0 | 0.50 " in text
+    assert "crossed bootstrap of the ratio" in text
+    tables[0]["rgb"]["rgb"] = _result("rgb", ref[:10])  # another trial count: refused, naming both
+    with pytest.raises(ValueError, match="evaluated on different trials"):
+        control_claims(tables)
