@@ -255,3 +255,50 @@ def test_the_report_rows_state_the_share_and_both_verdicts() -> None:
     tables[0]["rgb"]["rgb"] = _result("rgb", ref[:10])  # another trial count: refused, naming both
     with pytest.raises(ValueError, match="evaluated on different trials"):
         control_claims(tables)
+
+
+# ------------------------------------------------------------------------------------------------ power config
+def test_power_config_gives_the_headline_methods_more_trials_and_seeds() -> None:
+    from di2_trl.study.config import DEFAULT_METHODS, HEADLINE, ReproduceConfig, seed_configs, trials_of
+
+    assert set(HEADLINE) == {"rgb", "di2", *DEPTH_CONTROLS}
+    assert not set(DEPTH_CONTROLS) & set(DEFAULT_METHODS)  # the controls run when named (methods: [] = the paper's)
+    with pytest.raises(ValueError, match=r"headline methods run 50 trials × 5 seeds and \['cmkd'.*cross_group=shared"):
+        ReproduceConfig(seeds=3, headline_seeds=5, headline_trials=50)
+    every = [*DEFAULT_METHODS, *DEPTH_CONTROLS]
+    cfg = ReproduceConfig(seeds=3, headline_seeds=5, headline_trials=50, cross_group="shared", methods=every)
+    assert [trials_of(cfg, m) for m in ("rgb", "di2", "di2_mean_depth", "mm_prompt")] == [50, 50, 50, 20]
+    subs = seed_configs(cfg)
+    assert [s.seed for s in subs] == [0, 1, 2, 3, 4]
+    assert all(s.methods == every for s in subs[:3])  # every method at the first three seeds
+    assert all(set(s.methods) == set(HEADLINE) for s in subs[3:])  # the headline methods alone at the last two
+    # the headline group alone needs no cross_group: no claim crosses the groups
+    ReproduceConfig(headline_trials=50, headline_seeds=5, methods=list(HEADLINE))
+    with pytest.raises(ValueError, match="headline_trials must be 0"):
+        ReproduceConfig(trials=20, headline_trials=10, methods=list(HEADLINE))
+
+
+def test_the_plan_prices_each_method_at_its_own_trials() -> None:
+    from di2_trl.study.config import ReproduceConfig
+    from di2_trl.study.phases import EVAL, study_phases
+
+    cfg = ReproduceConfig(tasks=["goal/open_drawer"], seeds=1, headline_seeds=2, headline_trials=50,
+                          cross_group="shared", methods=["di2", "rgb", "mm_prompt", "di2_shuffled_depth"])
+    episodes = {p.name: p.work[0].episodes for p in study_phases(cfg) if p.kind == EVAL and "/eval/" in p.name}
+    assert episodes["seed0/eval/rgb/di2"] == episodes["seed1/eval/rgbd/di2_shuffled_depth"] == 50
+    assert episodes["seed0/eval/rgb/mm_prompt"] == 20
+    assert "seed1/eval/rgb/mm_prompt" not in episodes  # the second seed runs the headline methods alone
+
+
+def test_a_cross_group_claim_uses_the_shared_trials_only_when_asked() -> None:
+    from di2_trl.study.seeds_report import pooled_compare
+
+    di2 = [1] * 15 + [0] * 5 + [1] * 30
+    tables = [{"rgb": {"di2": _result("di2", di2, seed=s), "mm_prompt": _result("mm_prompt", [0] * 20, seed=s)},
+               "rgbd": {}} for s in (0, 1)]
+    tables.append({"rgb": {"di2": _result("di2", di2, seed=2)}, "rgbd": {}})  # a headline-only seed
+    with pytest.raises(ValueError, match="evaluated on different trials"):
+        pooled_compare(tables[:2], "rgb:di2", "rgb:mm_prompt")
+    got = pooled_compare(tables, "rgb:di2", "rgb:mm_prompt", shared=True)
+    assert got["shared_trials"] == 20 and got["shared_seeds"] == 2 and got["n"] == 40
+    assert got["difference"] == pytest.approx(0.75)  # the first 20 states: 15 of 20 against 0

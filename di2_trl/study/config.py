@@ -26,7 +26,10 @@ ABLATIONS = tuple(v for v, spec in VARIANTS.items() if "III" in spec.tables and 
 DEPTH_INPUT = tuple(v for v in BASELINES if "I" in VARIANTS[v].tables)
 OURS_STAR = VARIANTS["di2"].rgbd_label
 CONTROLS = DEPTH_CONTROLS  # trained through DI²'s stages; rows of their own section (di2_trl.study.controls_report)
-METHODS = ("di2", *ABLATIONS, *BASELINES, *CONTROLS)  # every method a study can run
+DEFAULT_METHODS = ("di2", *ABLATIONS, *BASELINES)  # the paper's: what ``methods: []`` runs
+METHODS = (*DEFAULT_METHODS, *CONTROLS)  # every method a study can run (the controls when named)
+# the headline pair and the depth controls: with headline_trials / headline_seeds they get more trials and seeds
+HEADLINE = ("rgb", "di2", *CONTROLS)
 SCALES = ("small", "paper")
 
 
@@ -67,12 +70,22 @@ class ReproduceConfig(Config):
     noise_trials: int = 10
     noise_severities: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 3.0])
     seeds: int = 1  # fine-tuning seeds: seed, seed+1, ... (> 1: one seed<k>/ study each, pooled at the top)
-    methods: list[str] = dataclasses.field(default_factory=list)  # the methods trained and evaluated; [] = all
+    # the methods trained and evaluated; [] = the paper's (DEFAULT_METHODS); the depth controls when named
+    methods: list[str] = dataclasses.field(default_factory=list)
     # the reports only (changing them rewrites no result): the "loses little" claims' equivalence margin (a rate
     # difference: 0.05 = 5 points), and the initial states reported apart as the confirmatory set ("20-49":
     # states 20 to 49 of each task, inclusive; "": none), those not looked at while the method was developed
     equivalence_margin: float = 0.05
     confirmatory_states: str = "20-49"
+    # power (issue 31 item 3): the headline methods (HEADLINE: RGB-RF, DI² and the depth controls) evaluated at
+    # headline_trials initial states per task and trained at headline_seeds seeds, the others at trials × seeds
+    # (0: the same as the others). A comparison across the groups then pairs different trials: cross_group says
+    # what the claims do with it — "refuse" (a config whose groups differ and that runs methods of both is
+    # refused here, before any work) or "shared" (such a claim uses the trials both ran, the first `trials`
+    # states at the seeds both ran, and says so); within a group every claim uses all of its trials
+    headline_trials: int = 0
+    headline_seeds: int = 0
+    cross_group: Literal["refuse", "shared"] = "refuse"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -101,6 +114,20 @@ class ReproduceConfig(Config):
             raise ValueError(f"reproduce: equivalence_margin must be in (0, 1) (a rate difference: 0.05 = 5 "
                              f"points), got {self.equivalence_margin}")
         confirmatory_states(self)  # a malformed range is refused here, not at report time
+        if not (self.headline_trials == 0 or self.trials <= self.headline_trials <= 50):
+            raise ValueError(f"reproduce: headline_trials must be 0 (= trials) or in [trials = {self.trials}, 50], "
+                             f"got {self.headline_trials}")
+        if not (self.headline_seeds == 0 or self.headline_seeds >= self.seeds):
+            raise ValueError(f"reproduce: headline_seeds must be 0 (= seeds) or >= seeds = {self.seeds}, got "
+                             f"{self.headline_seeds}")
+        chosen = set(self.methods or DEFAULT_METHODS)
+        others = sorted(chosen - set(HEADLINE))
+        split = trials_of(self, "di2") != self.trials or all_seeds(self) != self.seeds
+        if split and others and self.cross_group == "refuse":
+            raise ValueError(f"reproduce: the headline methods run {trials_of(self, 'di2')} trials × "
+                             f"{all_seeds(self)} seeds and {others} {self.trials} × {self.seeds}: a claim across the "
+                             "groups would pair different trials. Set cross_group=shared (those claims then use the "
+                             "trials both ran, and say so) or run one group")
         if self.methods and "di2" not in self.methods:
             raise ValueError(f"reproduce: methods {self.methods} lacks di2, the method under study "
                              "(its pipeline also trains the baselines' teacher)")
@@ -150,18 +177,34 @@ def load_config(scale: str, overrides: list[str]) -> ReproduceConfig:
 def study_methods(cfg: ReproduceConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """(DI², the ablations and the depth controls: the DI² pipelines; the baselines) that the study trains: all of
     them, or ``cfg.methods``'."""
-    chosen = set(cfg.methods or METHODS)
+    chosen = set(cfg.methods or DEFAULT_METHODS)
     return (tuple(v for v in ("di2", *ABLATIONS, *CONTROLS) if v in chosen),
             tuple(b for b in BASELINES if b in chosen))
 
 
+def trials_of(cfg: ReproduceConfig, method: str) -> int:
+    """The initial states per task that ``method`` is evaluated at: ``headline_trials`` for a headline method
+    (:data:`HEADLINE`) where set, else ``trials``."""
+    return cfg.headline_trials if method in HEADLINE and cfg.headline_trials else cfg.trials
+
+
+def all_seeds(cfg: ReproduceConfig) -> int:
+    """How many fine-tuning seeds the study runs: ``headline_seeds`` where set (the headline methods'), else
+    ``seeds``."""
+    return max(cfg.seeds, cfg.headline_seeds)
+
+
 def seed_configs(cfg: ReproduceConfig) -> list[ReproduceConfig]:
     """The study of each fine-tuning seed: ``cfg`` itself for one seed, else one per seed under
-    ``<out_dir>/seed<k>`` (its training, evaluations, analyses and report; the data stays at the top)."""
-    if cfg.seeds == 1:
+    ``<out_dir>/seed<k>`` (its training, evaluations, analyses and report; the data stays at the top). The seeds
+    past ``seeds`` (up to ``headline_seeds``) run the headline methods alone."""
+    if all_seeds(cfg) == 1:
         return [cfg]
-    return [cfg.replace(seed=k, seeds=1, out_dir=str(Path(cfg.out_dir) / f"seed{k}"))
-            for k in range(cfg.seed, cfg.seed + cfg.seeds)]
+    chosen = list(cfg.methods or DEFAULT_METHODS)
+    headline = [m for m in chosen if m in HEADLINE]
+    return [cfg.replace(seed=k, seeds=1, headline_seeds=0, out_dir=str(Path(cfg.out_dir) / f"seed{k}"),
+                        methods=cfg.methods if k < cfg.seed + cfg.seeds else headline)
+            for k in range(cfg.seed, cfg.seed + all_seeds(cfg))]
 
 
 def seed_config(cfg: ReproduceConfig, seed: int) -> ReproduceConfig:
@@ -229,5 +272,5 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
 
 def _grows(prev: ReproduceConfig, cfg: ReproduceConfig) -> bool:
     """``cfg`` is ``prev`` with methods added."""
-    every = set(METHODS)
+    every = set(DEFAULT_METHODS)
     return prev.replace(methods=cfg.methods) == cfg and set(prev.methods or every) < set(cfg.methods or every)

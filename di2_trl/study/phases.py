@@ -24,7 +24,16 @@ from pathlib import Path
 from typing import Any
 
 from di2_trl.study import runs as jobs
-from di2_trl.study.config import ABLATIONS, DEPTH_INPUT, ReproduceConfig, data_dir, seed_config, seed_configs
+from di2_trl.study.config import (
+    ABLATIONS,
+    DEPTH_INPUT,
+    ReproduceConfig,
+    all_seeds,
+    data_dir,
+    seed_config,
+    seed_configs,
+    trials_of,
+)
 
 COLLECT, COMBINE, CACHE, TRAIN, EVAL = "collect", "combine", "cache", "train", "eval"
 OFFLINE, REPORT = "offline", "report"
@@ -85,7 +94,7 @@ def study_phases(cfg: ReproduceConfig, probe_budget: int = 0) -> list[Phase]:
     phases.append(Phase("data/combine", COMBINE, tuple(p.name for p in phases)))
     frames = Work(CACHE, cfg.demos * len(cfg.tasks), "feature_cache")  # demonstrations; priced per frame
     phases.append(Phase("data/cache", CACHE, ("data/combine",), (frames,)))
-    if cfg.seeds == 1:
+    if all_seeds(cfg) == 1:
         return phases + _seed_phases(cfg, data, init, probe_budget, "")
     reports = []
     for k, sub in enumerate(seed_configs(cfg)):
@@ -119,7 +128,7 @@ def _seed_phases(cfg: ReproduceConfig, data: Path, init: Path, probe_budget: int
     for name, modality, ck, label in jobs.eval_plan(ckpts):
         variant = next(v for v, p in ckpts.items() if p == ck)
         phases.append(Phase(f"{prefix}eval/{name}", EVAL, (made_by[variant],),
-                            (_eval_work(cfg, cfg.tasks, cfg.trials),),
+                            (_eval_work(cfg, cfg.tasks, trials_of(cfg, variant)),),
                             {"name": name, "modality": modality, "variant": variant, "label": label}))
     compared = [v for v in ("di2", *ABLATIONS) if v in ckpts]
     if len(compared) > 1:  # the action errors compare DI² with its ablations
@@ -181,7 +190,7 @@ def do_phase(cfg: ReproduceConfig, phase: Phase, progress: bool) -> Path | None:
     if "seed" in phase.args:  # a seed's phase: that seed's study, on the one dataset
         cfg = seed_config(cfg, phase.args["seed"])
         name = name.split("/", 1)[1]
-    elif kind == REPORT and cfg.seeds > 1:
+    elif kind == REPORT and all_seeds(cfg) > 1:
         return jobs.write_seeds_report(cfg, data)
     if kind == COLLECT:
         jobs.collect_task(cfg, phase.args["task"], progress)

@@ -33,6 +33,7 @@ from di2_trl.study.rule import (
     _only,
     label,
     same_trials,
+    shared_trials,
     verdict,
 )
 
@@ -58,16 +59,24 @@ def _index(results: Sequence[EvalResults]) -> tuple[dict[str, EvalResults], dict
     return rgb, rgbd
 
 
-def compare(a: EvalResults, b: EvalResults, states: Sequence[int] | None = None) -> dict[str, Any] | None:
+def compare(a: EvalResults, b: EvalResults, states: Sequence[int] | None = None,
+            shared: bool = False) -> dict[str, Any] | None:
     """A against B over their paired trials (one seed; :func:`~di2_trl.evaluation.stats.pooled_paired`'s
     fields, its crossed bootstrap then resampling the initial states only); ``states``: only those initial
-    states (None where none was evaluated)."""
-    same_trials(a, b, f"{a.modality}:{a.variant}", f"{b.modality}:{b.variant}")
-    ta, tb = _only(a.trials(), states), _only(b.trials(), states)
+    states (None where none was evaluated). Evaluations at other trials are refused, unless ``shared`` (the
+    study's ``cross_group: shared``): then both on the trials both ran (``shared_trials`` says how many)."""
+    ta, tb = a.trials(), b.trials()
+    mixed = set(ta) != set(tb)
+    if mixed and shared:
+        ta, tb = shared_trials(ta, tb)
+    else:
+        same_trials(a, b, f"{a.modality}:{a.variant}", f"{b.modality}:{b.variant}")
+    ta, tb = _only(ta, states), _only(tb, states)
     if not ta:
         return None
     out = pooled_paired([(ta, tb)])
-    return {"a": rate_of(ta.values()).rate, "b": rate_of(tb.values()).rate, **out}
+    return {"a": rate_of(ta.values()).rate, "b": rate_of(tb.values()).rate, **out,
+            **({"shared_trials": len(ta)} if mixed else {})}
 
 
 # ------------------------------------------------------------------------------------ the verdict rule
@@ -116,14 +125,14 @@ Compare = Callable[[str, str], "dict[str, Any] | None"]
 
 
 def claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: float | None = None,
-           states: Sequence[int] | None = None) -> dict[str, Any]:
+           states: Sequence[int] | None = None, shared: bool = False) -> dict[str, Any]:
     """The paper's claims, each with the measured effect, its tests and a verdict under the rule (one study);
     ``states``: only those initial states (the confirmatory set; the action-error claims then not measured)."""
     tables = _tables(results)
 
     def cmp(a: str, b: str) -> dict[str, Any] | None:
         ra, rb = _lookup(tables, a), _lookup(tables, b)
-        return None if ra is None or rb is None else compare(ra, rb, states)
+        return None if ra is None or rb is None else compare(ra, rb, states, shared)
 
     analyses = analyses if states is None else {}
     out = claims_from(cmp, analyses.get("actions", {}), analyses.get("closed_loop", {}),
@@ -133,12 +142,12 @@ def claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: flo
 
 
 def study_claims(results: Sequence[EvalResults], analyses: dict[str, Any], margin: float,
-                 confirmatory: Sequence[int]) -> dict[str, Any]:
+                 confirmatory: Sequence[int], shared: bool = False) -> dict[str, Any]:
     """:func:`claims` over every trial, with ``confirmatory``: the same claims over those initial states alone
     (None when no state is given)."""
-    cl = claims(results, analyses, margin)
+    cl = claims(results, analyses, margin, shared=shared)
     states = list(confirmatory)
-    cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, analyses, margin, states)}
+    cl["confirmatory"] = ({"states": [states[0], states[-1]], **claims(results, analyses, margin, states, shared)}
                           if states else None)
     return cl
 

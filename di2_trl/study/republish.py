@@ -65,7 +65,8 @@ def rebuild(results_dir: str | Path) -> Path:
         seed_dirs = [root]
     loaded = [load_seed(d) for d in seed_dirs]
     for d, (cfg, results, ana) in zip(seed_dirs, loaded, strict=True):
-        cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg))
+        cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg),
+                          cfg.cross_group == "shared")
         atomic_write_json(d / "claims.json", cl)
         text = results_markdown(cfg, results, ana, cl, _need(d / "timing.json", "timing"),
                                 _need(d / "machine.json", "machine"), d)
@@ -75,7 +76,7 @@ def rebuild(results_dir: str | Path) -> Path:
     if top is None:
         raise FileNotFoundError(f"{root / 'reproduce.yaml'}: missing (the several-seed study's config)")
     cl = pooled_claims([r for _, r, _ in loaded], [a for _, _, a in loaded], top.equivalence_margin,
-                       confirmatory_states(top))
+                       confirmatory_states(top), top.cross_group == "shared")
     atomic_write_json(root / "claims.json", cl)
     machine = _need(root / "machine.json" if (root / "machine.json").is_file() else seed_dirs[0] / "machine.json",
                     "machine")

@@ -59,3 +59,13 @@ def _lookup(tables: dict[str, dict[str, Any]], key: str) -> Any:
 
 
 NOT_MEASURED = "not measured"
+
+
+def shared_trials(a: dict[tuple[str, int], bool], b: dict[tuple[str, int], bool]
+                  ) -> tuple[dict[tuple[str, int], bool], dict[tuple[str, int], bool]]:
+    """A claim that explicitly asks for it (the study's ``cross_group: shared``): both sides on the trials both
+    ran (a headline method's 50 states against another's first 20)."""
+    both = set(a) & set(b)
+    if not both:
+        raise ValueError("shared trials: the two evaluations ran no trial in common")
+    return {k: a[k] for k in both}, {k: b[k] for k in both}

@@ -25,6 +25,7 @@ from di2_trl.study.config import (
     study_methods,
     study_size,
     task_data_dir,
+    trials_of,
 )
 
 ANALYSIS_ROOT = "analysis"
@@ -168,11 +169,13 @@ def eval_plan(ckpts: dict[str, Path]) -> list[tuple[str, str, Path, str]]:
     return plan
 
 
-def eval_config(cfg: ReproduceConfig, progress: bool) -> Any:
+def eval_config(cfg: ReproduceConfig, progress: bool, method: str = "") -> Any:
+    """The evaluation of ``method`` (its trials: :func:`~di2_trl.study.config.trials_of`)."""
     from di2_trl.evaluation.runner import EvalConfig
 
-    return EvalConfig(trials=cfg.trials, workers=cfg.workers, envs_per_worker=cfg.envs_per_worker, seed=cfg.seed,
-                      backend=cfg.eval_backend, max_steps=cfg.max_steps, progress=progress)
+    return EvalConfig(trials=trials_of(cfg, method) if method else cfg.trials, workers=cfg.workers,
+                      envs_per_worker=cfg.envs_per_worker, seed=cfg.seed, backend=cfg.eval_backend,
+                      max_steps=cfg.max_steps, progress=progress)
 
 
 def evaluate_one(cfg: ReproduceConfig, name: str, modality: str, ck: Path, label: str, progress: bool) -> Any:
@@ -180,8 +183,9 @@ def evaluate_one(cfg: ReproduceConfig, name: str, modality: str, ck: Path, label
     from di2_trl.evaluation.runner import evaluate
 
     video = cfg.videos if name in ("rgb/di2", "rgb/rgb") else 0
+    ecfg = eval_config(cfg, progress, name.split("/", 1)[1])  # rgb/di2, rgbd/di2: DI²'s trials
     return evaluate(ck, cfg.tasks, Path(cfg.out_dir) / "eval" / name,
-                    eval_config(cfg, progress).replace(modality=modality, label=label, video=video))
+                    ecfg.replace(modality=modality, label=label, video=video))
 
 
 def evaluate_all(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> list[Any]:
@@ -329,7 +333,8 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
         probes.setdefault(int(r["factor"]), r)
     ana["budget_probes"] = [probes[k] for k in sorted(probes)]
     build_report(results, out / "report.md")
-    cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg))
+    cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg),
+                      cfg.cross_group == "shared")
     atomic_write_json(out / "claims.json", cl)
     mach = machine()
     atomic_write_json(out / "machine.json", mach)
@@ -362,7 +367,7 @@ def write_seeds_report(cfg: ReproduceConfig, data: Path) -> Path:
     subs = seed_configs(cfg)
     outcomes = [seed_outcomes(sub, data) for sub in subs]
     cl = pooled_claims([r for r, _ in outcomes], [a for _, a in outcomes], cfg.equivalence_margin,
-                       confirmatory_states(cfg))
+                       confirmatory_states(cfg), cfg.cross_group == "shared")
     atomic_write_json(out / "claims.json", cl)
     mach = machine()
     atomic_write_json(out / "machine.json", mach)

@@ -24,6 +24,7 @@ from di2_trl.study.report import (
     rows,
     rule_markdown,
     same_trials,
+    shared_trials,
 )
 
 # (claim key in claims.json, what is measured, the goal); _goal says whether it is met
@@ -47,24 +48,37 @@ def _check_seeds(runs: Sequence[EvalResults], what: str) -> None:
 
 
 def pooled_compare(tables: Sequence[dict[str, dict[str, EvalResults]]], a: str, b: str,
-                   states: Sequence[int] | None = None) -> dict[str, Any] | None:
+                   states: Sequence[int] | None = None, shared: bool = False) -> dict[str, Any] | None:
     """A against B (``"rgb:di2"``, ``"rgbd:ours*"``) pooled over the seeds' tables under the crossed design
     (:func:`~di2_trl.evaluation.stats.pooled_paired`), with each side's pooled rate and its crossed interval;
     ``states``: only those initial states. None where a seed lacks one of them or no trial is left. Methods or
-    seeds evaluated on other trials (another trial count) are refused, naming both."""
+    seeds evaluated on other trials (another trial count) are refused, naming both, unless ``shared`` (the
+    study's ``cross_group: shared``): then the seeds both ran, on the trials both ran (``shared_trials``,
+    ``shared_seeds`` say so)."""
     got = [(_lookup(t, a), _lookup(t, b)) for t in tables]
+    both = [(ra, rb) for ra, rb in got if ra is not None and rb is not None]
+    mixed = False
+    if shared and both and len(both) < len(got):
+        mixed, got = True, both
     if any(ra is None or rb is None for ra, rb in got):
         return None
-    for ra, rb in got:
-        same_trials(ra, rb, a, b)
     _check_seeds([ra for ra, _ in got], a)
     _check_seeds([rb for _, rb in got], b)
-    pairs = [(_only(ra.trials(), states), _only(rb.trials(), states)) for ra, rb in got]
+    pairs = []
+    for ra, rb in got:
+        ta, tb = ra.trials(), rb.trials()
+        if set(ta) != set(tb) and shared:
+            mixed = True
+            ta, tb = shared_trials(ta, tb)
+        else:
+            same_trials(ra, rb, a, b)
+        pairs.append((_only(ta, states), _only(tb, states)))
     if not pairs[0][0]:
         return None
     out = pooled_paired(pairs)
     rate_a, rate_b = crossed_rate([x for x, _ in pairs]), crossed_rate([y for _, y in pairs])
-    return {"a": rate_a["rate"], "b": rate_b["rate"], "a_ci95": rate_a["ci95"], "b_ci95": rate_b["ci95"], **out}
+    return {"a": rate_a["rate"], "b": rate_b["rate"], "a_ci95": rate_a["ci95"], "b_ci95": rate_b["ci95"], **out,
+            **({"shared_trials": len(pairs[0][0]), "shared_seeds": len(pairs)} if mixed else {})}
 
 
 def merge_actions(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -97,14 +111,14 @@ def _goal(cl: dict[str, Any], key: str) -> tuple[float | None, bool | None]:
 
 def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
                   per_seed_analyses: Sequence[dict[str, Any]], margin: float = EQUIVALENCE_MARGIN,
-                  confirmatory: Sequence[int] = ()) -> dict[str, Any]:
+                  confirmatory: Sequence[int] = (), shared: bool = False) -> dict[str, Any]:
     """The paper's claims pooled over the seeds under the verdict rule (``margin``: the equivalence claims'),
     with each science goal's value and whether it is met; ``confirmatory``: initial states whose claims are
     reported apart too (``confirmatory`` in the result: None when none is given)."""
     if not per_seed_results:
         raise ValueError("pooled_claims: no seed")
     tables = [_tables(r) for r in per_seed_results]
-    cl = claims_from(lambda a, b: pooled_compare(tables, a, b),
+    cl = claims_from(lambda a, b: pooled_compare(tables, a, b, shared=shared),
                      merge_actions([a.get("actions", {}) for a in per_seed_analyses]),
                      merge_actions([a.get("closed_loop", {}) for a in per_seed_analyses]), margin)
     cl["seeds"] = len(per_seed_results)
@@ -117,7 +131,7 @@ def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
     if confirmatory:
         states = list(confirmatory)
         cl["confirmatory"] = {"states": [states[0], states[-1]], **claims_from(
-            lambda a, b: pooled_compare(tables, a, b, states), {}, {}, margin)}
+            lambda a, b: pooled_compare(tables, a, b, states, shared), {}, {}, margin)}
         cl["confirmatory"]["depth_controls"] = control_claims(tables, states)
     return cl
 
@@ -127,14 +141,15 @@ def _seed_table(per_seed: Sequence[dict[str, EvalResults]], seeds: Sequence[int]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in rows:
         got = [t.get(v) for t in per_seed]
-        if any(r is None for r in got):
+        ran = [r for r in got if r is not None]  # the seeds it ran (headline_seeds: the others fewer)
+        if not ran:
             continue
-        _check_seeds(got, label(v))  # type: ignore[arg-type]
-        pooled = crossed_rate([r.trials() for r in got])  # type: ignore[union-attr]
+        _check_seeds(ran, label(v))
+        pooled = crossed_rate([r.trials() for r in ran])
         lo, hi = pooled["ci95"]
         cell = (f"{100 * pooled['rate']:.1f} ({pooled['successes']}/{pooled['trials']}) "
                 f"[{100 * lo:.0f}, {100 * hi:.0f}]")
-        lines.append(f"| {label(v)} | " + " | ".join(rate_cell(r.overall()) for r in got)  # type: ignore[union-attr]
+        lines.append(f"| {label(v)} | " + " | ".join("–" if r is None else rate_cell(r.overall()) for r in got)
                      + f" | {cell} |")
     return lines
 
