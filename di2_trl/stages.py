@@ -79,7 +79,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
     Stage("finetune", "fusion and head on RGB + the variant's (predicted, quantised) depth tokens", "di2",
           _LM_SIDE, lm_frozen=True),
     Stage("baseline", "a baseline fine-tuned from the pre-trained policy on the same data and budget", "baseline",
-          ("proj_rgb", *_LM_SIDE), (("proj_depth", _own_depth_branch),), forbids=("completion", "codebook"),
+          ("proj_rgb", *_LM_SIDE), (("proj_depth", _own_depth_branch),),
+          forbids=("completion", "codebook", "di2_schedule"),
           lm_frozen=True, loss="variant"),
 )}
 

@@ -50,7 +50,8 @@ PARAMS: dict[str, list[str]] = {
 }
 LM_SIDE = ("text", "visual", "fusion", "head")
 BASELINES = ("rgb", "rgbd", "data_aug", "mm_prompt", "cmkd", "crd")
-DI2 = ("di2", "di2_mlp", "di2_no_dac", "di2_mlp_no_dac", "di2_gt")
+DI2 = ("di2", "di2_mlp", "di2_no_dac", "di2_mlp_no_dac", "di2_gt", "di2_shuffled_depth", "di2_mean_depth")
+SCHEDULE = "rgb_di2_schedule"  # RGB-RF on DI²'s schedule: its warm-up and fine-tuning train the RGB parts
 MLP = ("di2_mlp", "di2_mlp_no_dac")
 # inside the fusion, what pre-training alone trains: the LM blocks and the final norm
 LM_PARTS = (*(f"fusion.{n}" for n in _block("lm.0")), *(f"fusion.norm.{w}" for w in _LN))
@@ -64,14 +65,17 @@ TRAINS: dict[tuple[str, str], tuple[str, ...]] = {
     # CMKD / CRD: the depth branch is a frozen teacher
     **{(v, "baseline"): ("proj_rgb", *LM_SIDE) for v in ("cmkd", "crd")},
     **{(v, "warmup"): ("proj_rgb", "proj_depth", *LM_SIDE) for v in (*BASELINES[1:], *DI2)},
-    **{(v, "align"): ("dcm",) for v in ("di2", "di2_mlp", "di2_no_dac", "di2_mlp_no_dac")},
-    **{(v, "codebook"): ("codebook",) for v in ("di2", "di2_mlp", "di2_gt")},
+    **{(v, "align"): ("dcm",) for v in ("di2", "di2_mlp", "di2_no_dac", "di2_mlp_no_dac", *DI2[5:])},
+    **{(v, "codebook"): ("codebook",) for v in ("di2", "di2_mlp", "di2_gt", *DI2[5:])},
+    (SCHEDULE, "pretrain"): ("proj_rgb", *LM_SIDE), (SCHEDULE, "warmup"): ("proj_rgb", *LM_SIDE),
+    (SCHEDULE, "finetune"): LM_SIDE,
     **{(v, "finetune"): LM_SIDE for v in DI2},
     **{(v, "pretrain"): ("proj_rgb", *LM_SIDE) for v in (*BASELINES[1:], *DI2)},
     **{(v, "finetune"): LM_SIDE for v in BASELINES},
 }
-ERRORS = {("rgb", "warmup"), *((v, "align") for v in (*BASELINES, "di2_gt")),
-          *((v, "codebook") for v in (*BASELINES, "di2_no_dac", "di2_mlp_no_dac")), *((v, "baseline") for v in DI2)}
+ERRORS = {("rgb", "warmup"), *((v, "align") for v in (*BASELINES, "di2_gt", SCHEDULE)),
+          *((v, "codebook") for v in (*BASELINES, "di2_no_dac", "di2_mlp_no_dac", SCHEDULE)),
+          *((v, "baseline") for v in (*DI2, SCHEDULE))}
 
 
 def _names(variant: str, modules: tuple[str, ...]) -> set[str]:

@@ -55,7 +55,7 @@ def test_variant_shapes_and_keys(variant):
     if ch.deploy_rgbd is not None:
         assert any(_is_depth(k) for k in ch.deploy_rgbd.in_keys)
         assert ch.deploy_rgbd(frame_batch(CFG, 1))[keys.ACTION].shape == (1, 7)
-    assert any(_is_depth(k) for k in ch.train.in_keys) == (variant != "rgb")
+    assert any(_is_depth(k) for k in ch.train.in_keys) == (variant not in ("rgb", "rgb_di2_schedule"))
 
 
 def test_rgb_only_deploy_lists_no_depth_key_for_all_variants():
