@@ -79,6 +79,18 @@ def test_shuffled_rows_come_from_another_episode_of_the_same_task(data: Path) ->
     assert torch.equal(got.get(keys.ACTION), want.get(keys.ACTION))
 
 
+def test_shuffled_cached_features_come_from_the_partner_row(data: Path) -> None:
+    ds = open_dataset(data)
+    feats, rows = _features(ds), dc.shuffled_rows(ds, seed=1)
+    buf = make_window_buffer(ds, None, WindowConfig(window=2, stride=1, pad=0, batch_size=4), features=feats,
+                             depth_rows=rows)
+    idx = torch.tensor([3, 11, 40])
+    got = buf.storage.get(idx)
+    for cam in ds.cameras:
+        assert torch.equal(got.get(keys.vit_depth(cam)), feats.get(keys.vit_depth(cam))[rows[idx]])
+        assert torch.equal(got.get(keys.vit_rgb(cam)), feats.get(keys.vit_rgb(cam))[idx])
+
+
 def test_the_shuffled_control_reads_partner_depth_at_every_depth_stage(data: Path, tmp_path: Path) -> None:
     ds = open_dataset(data)
     for stage in ("warmup", "align", "codebook", "finetune"):
