@@ -286,6 +286,8 @@ def test_power_config_gives_the_headline_methods_more_trials_and_seeds() -> None
     assert all(set(s.methods) == set(HEADLINE) for s in subs[3:])  # the headline methods alone at the last two
     # the headline group alone needs no cross_group: no claim crosses the groups
     ReproduceConfig(headline_trials=50, headline_seeds=5, methods=list(HEADLINE))
+    with pytest.raises(ValueError, match="di2_mean_depth's constant is the mean cached depth feature"):
+        ReproduceConfig(methods=["di2", "di2_mean_depth"], random_shift={"front": 3})
     with pytest.raises(ValueError, match="headline_trials must be 0"):
         ReproduceConfig(trials=20, headline_trials=10, methods=list(HEADLINE))
 

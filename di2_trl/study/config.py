@@ -121,6 +121,9 @@ class ReproduceConfig(Config):
             raise ValueError(f"reproduce: headline_seeds must be 0 (= seeds) or >= seeds = {self.seeds}, got "
                              f"{self.headline_seeds}")
         chosen = set(self.methods or DEFAULT_METHODS)
+        if self.random_shift and any(VARIANTS[m].depth_control == "mean" for m in chosen):
+            raise ValueError(f"reproduce: random_shift {self.random_shift} trains on images (no feature cache), but "
+                             "di2_mean_depth's constant is the mean cached depth feature; drop one of them")
         others = sorted(chosen - set(HEADLINE))
         split = trials_of(self, "di2") != self.trials or all_seeds(self) != self.seeds
         if split and others and self.cross_group == "refuse":
