@@ -77,6 +77,7 @@ from di2_trl.recipes.weights import (  # noqa: F401
 )
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
+from di2_trl.train.average import WeightAverage
 from di2_trl.train.config import resolve_device
 from di2_trl.train.distributed import DistInfo, barrier, data_parallel, init_distributed  # noqa: F401 - re-exported
 from di2_trl.train.logging import make_logger
@@ -241,10 +242,11 @@ def checkpoint_extra(cfg: RunConfig, model: StageModel, data: RunData) -> dict[s
 
 def stage_run_state(cfg: RunConfig, model: StageModel, data: RunData, loss: StageLoss,
                     optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
-                    dist: DistInfo, resume: bool) -> RunState:
+                    dist: DistInfo, resume: bool, *, average: WeightAverage | None = None) -> RunState:
     """What the stage's step checkpoints hold (:func:`di2_trl.train.loop.save_step_checkpoint`): the chains'
     weights + ``run.yaml``, and — in the verified train state — the sampler of every rank and the loss's own
-    parameters (CRD's projections). Rank 0 checks a resumed run's config and writes ``run.yaml``."""
+    parameters (CRD's projections); with ``average`` (``train.ema_decay``), the averaged weights as the checkpoint's
+    and the live ones in the train state. Rank 0 checks a resumed run's config and writes ``run.yaml``."""
     out, chains, extra = Path(cfg.out_dir), model.chains, checkpoint_extra(cfg, model, data)
 
     def save_model(d: Path) -> None:
@@ -263,7 +265,8 @@ def stage_run_state(cfg: RunConfig, model: StageModel, data: RunData, loss: Stag
                     sampler_state=lambda: sampler_state(data.train),
                     load_sampler_state=lambda s: load_sampler_state(data.train, s),
                     loss_state=loss.own_state_dict if own else None,
-                    load_loss_state=(lambda d, s: restore_loss_state(loss, d, s)) if own else None)
+                    load_loss_state=(lambda d, s: restore_loss_state(loss, d, s)) if own else None,
+                    average=average)
 
 
 def run_name(cfg: RunConfig) -> str:

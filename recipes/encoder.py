@@ -94,6 +94,10 @@ class EncoderConfig(Config):
         super().__post_init__()
         if self.vit.freeze:
             raise ConfigError("vit.freeze=true: the encoder stage trains the ViT (set vit.freeze=false)")
+        if self.train.ema_decay:
+            # its loop (recipes/encoder.py) keeps no weight average: the key would do nothing
+            raise ConfigError(f"train.ema_decay = {self.train.ema_decay}: the encoder stage keeps no weight average "
+                              "(set train.ema_decay=0)")
 
 
 @dataclasses.dataclass

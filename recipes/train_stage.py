@@ -19,6 +19,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from di2_trl.objectives import make_loss
+from di2_trl.policies import PolicyChains, stage_modules
 from di2_trl.recipes.common import (
     DistInfo,
     RunConfig,
@@ -38,6 +39,7 @@ from di2_trl.recipes.common import (
 )
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
+from di2_trl.train.average import WeightAverage, shipped_weights
 from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     RunState,
@@ -97,12 +99,24 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         model, data, params, loss = parts.model, parts.data, parts.params, parts.loss
         optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(model.chains))  # release: x-attn weights
         scheduler = make_scheduler(optimizer, cfg.train)
-        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
+        # train.ema_decay: the average of the trained modules' weights, which the checkpoints ship
+        average = stage_average(model.chains, cfg.stage, cfg.train.ema_decay)
+        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume,  # what checkpoints hold
+                              average=average)
 
         # the loop (below), then <out_dir>/summary.json and <out_dir>/model, the checkpoint the next stage starts from
         summary, _ = train_loop(run, loss, params, data.train.sample, lambda: val_batches(data, cfg.train.val_batches),
                                 cfg.train, run_name(cfg), dist, stage_logger(cfg, dist), resume=resume)
-        return save_final(cfg, model, data, summary, summary["steps"], dist)
+        with shipped_weights(average):
+            return save_final(cfg, model, data, summary, summary["steps"], dist)
+
+
+def stage_average(chains: PolicyChains, stage: str, decay: float) -> WeightAverage | None:
+    """The exponential moving average of the parameters of the modules ``stage`` trains (``train.ema_decay``;
+    None when 0). The modules it does not train keep their weights, so averaging them would change nothing."""
+    if not decay:
+        return None
+    return WeightAverage({name: chains.modules[name] for name in stage_modules(chains, stage)}, decay)
 
 
 def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sample: Callable[[], TensorDictBase],
@@ -112,8 +126,10 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
     """The loop: sample, loss, backward, clip, step, log, validate, checkpoint — for ``cfg.steps`` steps from
     the resumed step (or 0). ``loss(batch)`` returns the ``loss_*`` terms (several ranks: its training forward
     runs under DDP, as :class:`~di2_trl.recipes.common.StageLoss` does); ``run`` holds the optimiser, scheduler
-    and what the step checkpoints save. Returns the summary (``summary.json``) and each step's metrics."""
-    optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
+    and what the step checkpoints save, and the weight average (``run.average``), updated after every optimiser
+    step: validation then measures the averaged weights, the ones the checkpoints ship. Returns the summary
+    (``summary.json``) and each step's metrics."""
+    optimizer, scheduler, steps, average = run.optimizer, run.scheduler, cfg.steps, run.average
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
@@ -129,10 +145,15 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
             clip_gradients(params, cfg.optim.grad_clip)
             optimizer.step()
             scheduler.step()
+            if average is not None:
+                average.update()
             meter.step(float(total.detach()))
             metrics = {"loss": float(total.detach()), **scalars(out), "lr": scheduler.get_last_lr()[0]}
             history.append(dict(metrics))
-            held_out = validate(loss, val(), dist) if due(step, cfg.val_every, steps) else {}
+            held_out = {}
+            if due(step, cfg.val_every, steps):
+                with shipped_weights(average):
+                    held_out = validate(loss, val(), dist)
             metrics.update(held_out)
             if step % cfg.log_every == 0 or held_out:
                 log_scalars(logger, {**metrics, "data_wait_frac": meter.data_wait_frac}, step)
@@ -141,8 +162,10 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
             if due(step, cfg.ckpt_every, steps):
                 save_step_checkpoint(run, step, history_len=len(history))
         meter.close()
+        with shipped_weights(average):
+            held_out = validate(loss, val(), dist)
         summary = {"steps": step, "final_loss": history[-1]["loss"] if history else None,
-                   "data_wait_frac": meter.data_wait_frac, **validate(loss, val(), dist)}
+                   "data_wait_frac": meter.data_wait_frac, **held_out}
     write_summary(run.out_dir, summary, dist)
     return summary, history
 

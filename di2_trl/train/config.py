@@ -51,6 +51,7 @@ class TrainConfig(Config):
     BOUNDS: ClassVar[dict[str, str]] = {
         "num_threads": "[0, 1024]",
         "val_batches": "[0, inf)",
+        "ema_decay": "[0, 1)",
     }
     steps: int = 1000
     batch_size: int = 32
@@ -68,6 +69,10 @@ class TrainConfig(Config):
     device: str = "auto"  # "auto": CUDA when available, else the CPU; "cpu", "cuda", "cuda:1"
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast of the forward passes
     optim: OptimConfig = field(default_factory=OptimConfig)
+    # an exponential moving average of the trained weights (torch.optim.swa_utils, di2_trl.train.average), updated
+    # after every optimiser step: ema = d * ema + (1 - d) * live. Checkpoints hold (evaluate, ship) the averaged
+    # weights, the training state the live ones. 0: off, the checkpoints hold the trained weights
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from di2_trl.io import atomic_dir, atomic_write_json, read_json
 from di2_trl.tensors import CheckpointError
+from di2_trl.train.average import WeightAverage, shipped_weights
 from di2_trl.train.config import TrainConfig
 from di2_trl.train.distributed import DistInfo, all_reduce_mean, barrier, gather_objects
 from di2_trl.train.logging import truncate_csv_logs
@@ -241,7 +242,8 @@ class RunState:
     ``save_model(dir)`` / ``load_model(dir)``: the model part (weights + config); ``sampler_state()`` /
     ``load_sampler_state(state)``: this rank's data-sampler RNG and cursor (JSON-able); ``loss_state()`` /
     ``load_loss_state(dir, tensors)``: the loss's own parameters (CRD's projections, not the model's),
-    ``None`` given back when the checkpoint has none."""
+    ``None`` given back when the checkpoint has none; ``average``: the weight average (``train.ema_decay``), whose
+    averaged weights ``save_model`` saves and whose live ones the training state keeps."""
 
     out_dir: Path
     optimizer: torch.optim.Optimizer
@@ -254,6 +256,7 @@ class RunState:
     load_sampler_state: Callable[[dict[str, Any]], None] | None = None
     loss_state: Callable[[], dict[str, torch.Tensor]] | None = None
     load_loss_state: Callable[[Path, dict[str, torch.Tensor] | None], None] | None = None
+    average: WeightAverage | None = None
 
     @property
     def ckpt_root(self) -> Path:
@@ -281,11 +284,13 @@ def save_step_checkpoint(run: RunState, step: int, history_len: int | None = Non
         if final.exists():  # re-saving the same step after a resume
             shutil.rmtree(final)
         with atomic_dir(final) as tmp:
-            run.save_model(tmp)
+            with shipped_weights(run.average):  # a checkpoint evaluates and ships the averaged weights
+                run.save_model(tmp)
             save_train_state(
                 tmp, step=step, optimizer=run.optimizer, scheduler=run.scheduler,
                 rng_per_rank=rngs,  # type: ignore[arg-type]
                 module_state=run.loss_state() if run.loss_state is not None else None,
+                average_state=run.average.state() if run.average is not None else None,
                 extra={"world_size": run.dist.world_size, "history_len": step if history_len is None else history_len,
                        **({"sampler": samplers} if samplers is not None else {})},
             )
@@ -313,6 +318,11 @@ def resume_state(run: RunState) -> int | None:
         raise CheckpointError(f"{path}: its training state is at step {step}, its name and {run.ckpt_root / LATEST} "
                               f"(step {pointed}) say otherwise; refusing to resume from a state that disagrees "
                               "with itself")
+    if run.average is not None:  # the checkpoint's weights are the average; the state's live/ the ones to train
+        run.average.restore(meta.get("average_state") or {}, step, path)
+    elif meta.get("average_state"):
+        raise CheckpointError(f"{path}: saved with a weight average (train.ema_decay > 0): its weights are the "
+                              "averaged ones, resume it with the same train.ema_decay")
     if run.load_loss_state is not None:
         run.load_loss_state(path, meta.get("module_state") or None)
     if run.load_sampler_state is not None:

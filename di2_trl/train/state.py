@@ -24,6 +24,9 @@ STATE_FORMAT = "di2-train-state/3"  # checksums of STATE_TENSORS ("tensors"); th
 # /1: no checksums; /2: the step in the JSON only (an edited step resumed the wrong weights)
 OLD_STATE_FORMATS = ("di2-train-state/1", "di2-train-state/2")
 MODULE_PREFIX = "loss/"  # tensors of the loss's own parameters (not in the model checkpoint)
+# with a weight average (train.ema_decay, di2_trl.train.average): the live parameters, which the checkpoint's
+# (averaged) weights are not, and the average's update count
+LIVE_PREFIX, EMA_PREFIX = "live/", "ema/"
 
 
 def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -66,9 +69,12 @@ def save_train_state(
     rng_per_rank: list[tuple[dict[str, torch.Tensor], dict[str, Any]]],
     extra: dict[str, Any] | None = None,
     module_state: dict[str, torch.Tensor] | None = None,
+    average_state: dict[str, torch.Tensor] | None = None,
 ) -> None:
     """``module_state``: tensors of modules outside the model checkpoint (a loss's own parameters), stored
-    as ``loss/<name>`` and returned by :func:`load_train_state` as ``meta["module_state"]``."""
+    as ``loss/<name>`` and returned by :func:`load_train_state` as ``meta["module_state"]``. ``average_state``:
+    the weight average's tensors, already named ``live/...`` and ``ema/...``
+    (:meth:`di2_trl.train.average.WeightAverage.state`), returned as ``meta["average_state"]`` ({} without)."""
     opt = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, Any]] = {}
@@ -83,6 +89,10 @@ def save_train_state(
             tensors[f"rng/{rank}/{name}"] = t.contiguous()
     for name, t in (module_state or {}).items():
         tensors[f"{MODULE_PREFIX}{name}"] = t.detach().contiguous().clone()
+    for name, t in (average_state or {}).items():
+        if not name.startswith((LIVE_PREFIX, EMA_PREFIX)):
+            raise ValueError(f"weight-average tensor {name!r} is not named {LIVE_PREFIX}... or {EMA_PREFIX}...")
+        tensors[name] = t.detach().contiguous().clone()
     sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
     # written inside a checkpoint directory that is itself renamed into place atomically
     sums = write_tensor_file(directory / STATE_TENSORS, tensors, metadata={"step": step, "format": STATE_FORMAT})
@@ -149,6 +159,7 @@ def load_train_state(
     rng = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"rng/{rank}/")}
     set_rng_state(rng, meta["rng_meta"][rank])
     meta["module_state"] = {k[len(MODULE_PREFIX):]: v for k, v in tensors.items() if k.startswith(MODULE_PREFIX)}
+    meta["average_state"] = {k: v for k, v in tensors.items() if k.startswith((LIVE_PREFIX, EMA_PREFIX))}
     return meta
 
 
