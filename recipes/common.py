@@ -25,6 +25,7 @@ from di2_trl.checkpoint import (
     save_checkpoint,
 )
 from di2_trl.config import ConfigError, load_yaml, save_yaml
+from di2_trl.data.windows import WindowConfig
 from di2_trl.io import atomic_dir
 from di2_trl.modules.config import ModelConfig
 from di2_trl.objectives import LossConfig  # noqa: F401 - re-exported: the run config's loss section
@@ -69,9 +70,11 @@ from di2_trl.recipes.weights import (  # noqa: F401
     MODEL_DIR,
     SHIPPED,
     SHIPPED_DIR,
+    ModelPlan,
     check_init_code,
     effective_model_config,
     init_weights,
+    model_plan,
     read_state,
     resolve_checkpoint,
 )
@@ -93,36 +96,69 @@ class StageModel:
     chains: PolicyChains
     init_from: Path | None  # the checkpoint the weights came from (None: fresh, pre-training)
     init_modules: list[str]  # the modules loaded from it; the others start fresh
+    # the run's own model.* keys merged over init_from's config (recipes.weights.model_plan)
+    applied: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     """Build the stage's chains of ``cfg.variant`` and load ``init_from`` (and ``teacher_from``'s depth branch).
 
-    The model config is the init checkpoint's + ``model_overrides`` (``cfg.model`` without one). Import paths
+    The model config is the init checkpoint's, with the run's own ``model.*`` keys merged in and then
+    ``model_overrides`` (``cfg.model`` without one; :func:`~di2_trl.recipes.weights.model_plan`): a key the
+    checkpoint's weights cannot take (a width or shape of a loaded module) is a ``ConfigError`` naming it, a swapped
+    component (``components.<slot>``) keeps its own weights. Import paths
     among the components that come from the ``init_from`` checkpoint are imported only with ``trust_code``;
     those of the run's own ``model`` / ``model_overrides`` always are. The training chain fuses the stage's
     depth source (:func:`di2_trl.policies.stage_train_depth`: warm-up, real depth) and starts from the cached
     ViT features with ``use_cache``; the ViT is a module of the chains either way."""
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
-    model_cfg = effective_model_config(cfg)
+    plan = model_plan(cfg)
+    model_cfg = plan.config
     if model_cfg.head.normalize and not model_cfg.head.pose_low:
         if cfg.init_from:
             raise ConfigError(f"head.normalize: the head of init_from = '{cfg.init_from}' was trained without action "
                               "normalisation; normalise a fresh head (pre-training with init_from='')")
         low, high = pose_range(cfg)
         model_cfg = model_cfg.replace(head={**model_cfg.head.to_dict(), "pose_low": low, "pose_high": high})
-    check_init_code(cfg, model_cfg, trust_code)
+    check_init_code(cfg, model_cfg, trust_code, user_slots={k.split(".", 1)[1] for k in plan.applied
+                                                            if k.startswith("components.")})
     check_config(cfg, model_cfg)
     init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None
     torch.manual_seed(cfg.train.seed)  # fresh modules start the same on every rank and every run
     # every import path left is the user's own (the run config) or was allowed by check_init_code
     chains = build_policy(cfg.variant, model_cfg, from_cache=cfg.use_cache,
                           train_depth=stage_train_depth(cfg.stage, cfg.variant), trust_code=True)
-    loaded = init_weights(chains, init) if init is not None else []
-    if cfg.teacher_from:
-        init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), only={"proj_depth"})
-    return StageModel(chains, init, loaded)
+    try:
+        loaded = init_weights(chains, init, exclude=plan.fresh) if init is not None else []
+        if cfg.teacher_from:
+            init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), only={"proj_depth"})
+    except ValueError as err:
+        if not plan.applied:
+            raise
+        raise refused_model_keys(cfg, plan, err, trust_code) from err
+    return StageModel(chains, init, loaded, plan.applied)
+
+
+def refused_model_keys(cfg: RunConfig, plan: ModelPlan, err: ValueError, trust_code: bool) -> ConfigError:
+    """The error of a run whose own ``model.*`` keys (``plan.applied``) the ``init_from`` weights cannot take: each
+    key is tried alone over the checkpoint's config, and those whose model cannot load them are named, with the
+    loader's list of the tensors at fault (all of them when no key alone fails)."""
+    culprits: dict[str, str] = {}
+    for key in plan.applied:
+        alone = model_plan(cfg, keys=[key])
+        chains = build_policy(cfg.variant, alone.config, from_cache=cfg.use_cache,
+                              train_depth=stage_train_depth(cfg.stage, cfg.variant), trust_code=True)
+        try:
+            init_weights(chains, resolve_checkpoint(cfg.init_from), exclude=alone.fresh)
+            if cfg.teacher_from:
+                init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), only={"proj_depth"})
+        except ValueError as one:
+            culprits[key] = str(one)
+    named = culprits or {", model.".join(plan.applied): str(err)}
+    lines = [f"model.{key} = {plan.applied.get(key, '...')!r}: the weights of init_from = '{cfg.init_from}' cannot "
+             f"take it ({reason})" for key, reason in named.items()]
+    return ConfigError("\n".join(lines) + "\n(drop the key, or train a fresh model with init_from='')")
 
 
 def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
@@ -201,6 +237,42 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
     if VARIANTS[cfg.variant].teacher and not cfg.teacher_from:
         raise ConfigError(f"variant '{cfg.variant}' distils from a trained depth branch: set teacher_from to a "
                           "warm-up run (e.g. teacher_from=runs/di2/warmup)")
+    if cfg.teacher_from and not VARIANTS[cfg.variant].teacher:
+        raise ConfigError(f"teacher_from = '{cfg.teacher_from}': variant '{cfg.variant}' distils from no teacher "
+                          "(cmkd and crd do); drop the key")
+    check_window_keys(cfg)
+    check_schedule_keys(cfg.train)
+
+
+def check_schedule_keys(train: TrainConfig) -> None:
+    """``train.optim.min_lr_ratio`` is the cosine's floor: with another schedule it would change nothing."""
+    o = train.optim
+    if o.min_lr_ratio and o.schedule != "cosine":
+        raise ConfigError(f"train.optim.min_lr_ratio = {o.min_lr_ratio} is the floor of the cosine schedule, but "
+                          f"train.optim.schedule = {o.schedule!r}: set schedule=cosine or drop the key")
+
+
+# window keys that act on the images of a batch (recipes/data.make_data, di2_trl.data.windows.make_window_buffer):
+# with use_cache the batches carry the cached features instead, and they would change nothing
+_IMAGE_ONLY = ("depth_noise", "depth_preprocess", "rgb_float", "depth")
+
+
+def check_window_keys(cfg: RunConfig) -> None:
+    """Refuse the ``window.*`` keys a training run would not apply (issue #33: every key applied or refused)."""
+    w, default = cfg.window, WindowConfig()
+    if not w.instruction:
+        raise ConfigError("window.instruction = false: every policy reads its instruction (the text encoder); "
+                          "drop the key")
+    if w.batch_size != default.batch_size and w.batch_size != cfg.train.batch_size:
+        raise ConfigError(f"window.batch_size = {w.batch_size}: a training run batches train.batch_size = "
+                          f"{cfg.train.batch_size} windows; set train.batch_size instead")
+    if cfg.use_cache:
+        changed = [f"window.{k} = {getattr(w, k)!r}" for k in _IMAGE_ONLY if getattr(w, k) != getattr(default, k)]
+        if changed:
+            raise ConfigError(f"{', '.join(changed)}: acts on the images of a batch, but use_cache=true trains on "
+                              "the cached ViT features; set use_cache=false to train on images")
+    elif not w.depth and VARIANTS[cfg.variant].depth_branch:
+        raise ConfigError(f"window.depth = false: variant '{cfg.variant}' reads depth")
 
 
 # ------------------------------------------------------------------------------------------- run
@@ -232,6 +304,7 @@ def checkpoint_extra(cfg: RunConfig, model: StageModel, data: RunData) -> dict[s
         "datasets": [str(Path(d)) for d in cfg.datasets],
         "init_from": str(model.init_from) if model.init_from is not None else "",
         "init_modules": model.init_modules,
+        "model_applied": model.applied,  # the run's model.* keys applied over init_from's config
         "trained_modules": sorted(stage_modules(model.chains, cfg.stage)),
         "frozen_parts": stage_frozen_parts(model.chains, cfg.stage),  # frozen inside them (the LM side)
         "image_size": image_size(ds),

@@ -94,6 +94,10 @@ class EncoderConfig(Config):
         super().__post_init__()
         if self.vit.freeze:
             raise ConfigError("vit.freeze=true: the encoder stage trains the ViT (set vit.freeze=false)")
+        o = self.train.optim
+        if o.min_lr_ratio and o.schedule != "cosine":
+            raise ConfigError(f"train.optim.min_lr_ratio = {o.min_lr_ratio} is the floor of the cosine schedule, "
+                              f"but train.optim.schedule = {o.schedule!r}: set schedule=cosine or drop the key")
         if self.train.ema_decay:
             # its loop (recipes/encoder.py) keeps no weight average: the key would do nothing
             raise ConfigError(f"train.ema_decay = {self.train.ema_decay}: the encoder stage keeps no weight average "

@@ -3,13 +3,16 @@ run directory), the model config it implies and copying a checkpoint's modules i
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Any
 
 import torch
 import yaml
 
 import di2_trl
 from di2_trl.checkpoint import HEADER, checkpoint_dir, load_into, read_header, read_weights
+from di2_trl.config import ConfigError
 from di2_trl.io import read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.policies import PolicyChains, UntrustedCodeError, import_paths
@@ -45,16 +48,97 @@ def read_state(ckpt: Path) -> dict[str, torch.Tensor]:
     return read_weights(ckpt)
 
 
-def effective_model_config(cfg: RunConfig) -> ModelConfig:
+# model.* keys that only set the first values of a module's weights: with that module loaded from init_from they
+# would change nothing, so they are refused there (the walk over every key, tests/test_config_keys_applied.py)
+INIT_ONLY = {"vit.init_seed": "vit", "fusion.gate_init": "fusion"}
+# model.* keys whose module then does not come from init_from: the user's component, or the ViT's own weights file
+SWAPS = {"vit.weights": "vit"}
+_UNSET = object()  # a key one config has and the other has not (a components slot)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelPlan:
+    """The stage's model config and how it was made: ``applied`` — the run's own ``model.*`` keys that differ from
+    the defaults and from the ``init_from`` checkpoint's config, merged over it (``{dotted key: value}``);
+    ``fresh`` — modules not loaded from ``init_from`` because one of them swapped the module's component
+    (``components.<slot>``) or weights (``vit.weights``)."""
+
+    config: ModelConfig
+    applied: dict[str, Any]
+    fresh: frozenset[str]
+
+
+def model_leaves(model: ModelConfig) -> dict[str, Any]:
+    """``model`` as dotted keys (``head.dropout``); each ``components.<slot>`` entry is one key."""
+    out: dict[str, Any] = {}
+
+    def walk(node: dict[str, Any], prefix: str) -> None:
+        for key, value in node.items():
+            dotted = f"{prefix}{key}"
+            if isinstance(value, dict) and dotted != "components":
+                walk(value, f"{dotted}.")
+            elif dotted == "components":
+                out.update({f"components.{slot}": v for slot, v in value.items()})
+            else:
+                out[dotted] = value
+
+    walk(model.to_dict(), "")
+    return out
+
+
+def _set(data: dict[str, Any], dotted: str, value: Any) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        data = data.setdefault(part, {})
+    data[last] = value
+
+
+def model_plan(cfg: RunConfig, keys: list[str] | None = None) -> ModelPlan:
+    """The stage's model config: ``cfg.model`` for a fresh model; with ``init_from``, the checkpoint's config with
+    the run's own ``model.*`` keys merged in (those that differ from :class:`ModelConfig`'s defaults: the others
+    cannot be told from a key left unset), then ``model_overrides``. ``keys``: merge only these (which key a
+    refusal is due to). A key the stage cannot apply is a :class:`ConfigError` naming it."""
+    applied: dict[str, Any] = {}
     if not cfg.init_from:
         model = cfg.model
     else:
+        source = f"{cfg.init_from}/{HEADER}"
         header = read_header(resolve_checkpoint(cfg.init_from))
-        model = ModelConfig.from_dict(header["config"], source=f"{cfg.init_from}/{HEADER}")
+        inherited = ModelConfig.from_dict(header["config"], source=source)
+        own, default, theirs = model_leaves(cfg.model), model_leaves(ModelConfig()), model_leaves(inherited)
+        applied = {k: v for k, v in own.items() if v != default.get(k, _UNSET) and v != theirs.get(k, _UNSET)
+                   and (keys is None or k in keys)}
+        merged = inherited.to_dict()
+        for key, value in applied.items():
+            _set(merged, key, value)
+        try:
+            model = ModelConfig.from_dict(merged, source=f"model (over the config of init_from = '{cfg.init_from}')")
+        except ConfigError as err:
+            raise ConfigError(f"model.{', model.'.join(applied)}: cannot be applied over the config of init_from = "
+                              f"'{cfg.init_from}': {err}") from err
     if cfg.stage != "pretrain":
+        if not cfg.model.vit.freeze:
+            raise ConfigError(f"model.vit.freeze = false: only pre-training trains the ViT; stage '{cfg.stage}' "
+                              "keeps it frozen (drop the key)")
         # only pre-training may train the ViT (model.vit.freeze=false); every later stage keeps it frozen
         model = model.replace(vit={**model.vit.to_dict(), "freeze": True})
-    return model.with_overrides(cfg.model_overrides, source="model_overrides")
+    model = model.with_overrides(cfg.model_overrides, source="model_overrides")
+    if cfg.stage != "pretrain" and not model.vit.freeze:
+        raise ConfigError(f"model_overrides {cfg.model_overrides}: vit.freeze = false, but only pre-training trains "
+                          f"the ViT; stage '{cfg.stage}' keeps it frozen")
+    fresh = {SWAPS[k] for k in applied if k in SWAPS} | {k.split(".", 1)[1] for k in applied
+                                                          if k.startswith("components.")}
+    for key, module in INIT_ONLY.items():
+        if key in applied and module not in fresh:
+            raise ConfigError(f"model.{key} = {applied[key]!r}: it sets the first weights of a fresh {module}, but "
+                              f"the {module} comes from init_from = '{cfg.init_from}' (drop the key, or start "
+                              "from init_from='')")
+    return ModelPlan(model, applied, frozenset(fresh))
+
+
+def effective_model_config(cfg: RunConfig) -> ModelConfig:
+    """The stage's model config (:func:`model_plan`)."""
+    return model_plan(cfg).config
 
 
 def _override_slots(overrides: list[str]) -> set[str]:
@@ -71,20 +155,22 @@ def _override_slots(overrides: list[str]) -> set[str]:
     return slots
 
 
-def check_init_code(cfg: RunConfig, model: ModelConfig, trust_code: bool) -> None:
+def check_init_code(cfg: RunConfig, model: ModelConfig, trust_code: bool,
+                    user_slots: set[str] | frozenset[str] = frozenset()) -> None:
     """Refuse import paths that the model config inherits from the ``init_from`` checkpoint (a file, not the
     user's config) unless ``trust_code``. The run's own ``model`` and ``model_overrides`` are the user's:
     the paths they set are imported without the opt-in."""
     if trust_code or not cfg.init_from:
         return
-    user = _override_slots(cfg.model_overrides)
+    user = _override_slots(cfg.model_overrides) | set(user_slots)
     inherited = {slot: path for slot, path in import_paths(model).items() if slot not in user}
     if inherited:
         source = resolve_checkpoint(cfg.init_from) / HEADER
         raise UntrustedCodeError(inherited, f"init_from = '{cfg.init_from}' ({source})")
 
 
-def init_weights(chains: PolicyChains, ckpt: Path, *, only: set[str] | None = None) -> list[str]:
+def init_weights(chains: PolicyChains, ckpt: Path, *, only: set[str] | None = None,
+                 exclude: frozenset[str] | set[str] = frozenset()) -> list[str]:
     """Copy the checkpoint's weights (verified, :func:`read_state`) into every module of ``chains`` it has
     (``only``: these modules); returns the names of the modules loaded.
 
@@ -93,7 +179,9 @@ def init_weights(chains: PolicyChains, ckpt: Path, *, only: set[str] | None = No
     converted) and a variant from the pre-trained RGB policy. The one rule across variants: an RGB policy's
     ``visual.slot_embed`` (rows ``rgb/<cam>...``) initialises the RGB slots of a variant that also fuses depth
     (rows ``rgb/<cam>...`` then ``depth/<cam>...``); the depth slots, and MM Prompt's ``visual.prompts``, keep
-    their fresh initialisation."""
+    their fresh initialisation. ``exclude``: modules that keep their own weights (a component the run swapped)."""
+    if exclude:
+        only = (set(chains.modules) if only is None else set(only)) - set(exclude)
 
     def rgb_slots(key: str, saved: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
         if key == RGB_SLOTS and saved.shape[0] < own.shape[0] and saved.shape[1:] == own.shape[1:]:
