@@ -140,6 +140,11 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     return StageModel(chains, init, loaded, plan.applied)
 
 
+def _first_lines(text: str, n: int = 6) -> str:
+    lines = text.splitlines()
+    return "\n".join(lines[:n] + ([f"  ... and {len(lines) - n} more"] if len(lines) > n else []))
+
+
 def refused_model_keys(cfg: RunConfig, plan: ModelPlan, err: ValueError, trust_code: bool) -> ConfigError:
     """The error of a run whose own ``model.*`` keys (``plan.applied``) the ``init_from`` weights cannot take: each
     key is tried alone over the checkpoint's config, and those whose model cannot load them are named, with the
@@ -154,8 +159,8 @@ def refused_model_keys(cfg: RunConfig, plan: ModelPlan, err: ValueError, trust_c
             if cfg.teacher_from:
                 init_weights(chains, resolve_checkpoint(cfg.teacher_from, "teacher_from"), only={"proj_depth"})
         except ValueError as one:
-            culprits[key] = str(one)
-    named = culprits or {", model.".join(plan.applied): str(err)}
+            culprits[key] = _first_lines(str(one))
+    named = culprits or {", model.".join(plan.applied): _first_lines(str(err))}
     lines = [f"model.{key} = {plan.applied.get(key, '...')!r}: the weights of init_from = '{cfg.init_from}' cannot "
              f"take it ({reason})" for key, reason in named.items()]
     return ConfigError("\n".join(lines) + "\n(drop the key, or train a fresh model with init_from='')")

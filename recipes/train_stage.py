@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from di2_trl.config import ConfigError
 from di2_trl.objectives import make_loss
 from di2_trl.policies import PolicyChains, stage_modules
 from di2_trl.recipes.common import (
@@ -40,6 +41,7 @@ from di2_trl.recipes.common import (
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.average import WeightAverage, shipped_weights
+from di2_trl.train.config import OptimConfig
 from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     RunState,
@@ -85,7 +87,25 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     # runs the training chain; CRD's embedding heads are its own parameters, trained too
     core = make_loss(cfg.variant, stage.name, chains, cfg.loss, episodes=data.train_episode_lengths())
     loss = StageLoss(core, chains, stage.name, cfg.train, dist)
+    check_weight_decay(cfg, params, chains)
     return StageParts(model, data, params + loss.own_parameters(), loss)
+
+
+def check_weight_decay(cfg: RunConfig, params: list[nn.Parameter], chains: PolicyChains) -> None:
+    """Refuse ``train.optim`` decay keys set away from their defaults where :func:`make_optimizer` decays nothing:
+    Adam (no decay), or ``decay: release`` at a stage that trains none of the parameters it decays."""
+    o, default = cfg.train.optim, OptimConfig()
+    changed = [f"train.optim.{k} = {getattr(o, k)!r}" for k in ("weight_decay", "decay")
+               if getattr(o, k) != getattr(default, k)]
+    if not changed:
+        return
+    if o.name != "adamw":
+        raise ConfigError(f"{', '.join(changed)}: optimiser '{o.name}' decays no weight; use train.optim.name=adamw")
+    ids = {id(p) for p in decayed_parameters(chains)}
+    if o.decay == "release" and not any(id(p) in ids for p in params) and o.weight_decay != default.weight_decay:
+        raise ConfigError(f"train.optim.weight_decay = {o.weight_decay}: stage '{cfg.stage}' trains none of the "
+                          "parameters optim.decay=release decays (the fusion's cross-attention weights); set "
+                          "train.optim.decay=all or drop the key")
 
 
 def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:

@@ -108,6 +108,11 @@ def model_plan(cfg: RunConfig, keys: list[str] | None = None) -> ModelPlan:
         own, default, theirs = model_leaves(cfg.model), model_leaves(ModelConfig()), model_leaves(inherited)
         applied = {k: v for k, v in own.items() if v != default.get(k, _UNSET) and v != theirs.get(k, _UNSET)
                    and (keys is None or k in keys)}
+        overridden = [item.partition("=")[0].strip() for item in cfg.model_overrides]
+        clash = [k for k in applied for o in overridden if k == o or k.startswith(f"{o}.") or o.startswith(f"{k}.")]
+        if clash:
+            raise ConfigError(f"model.{', model.'.join(clash)}: set both in model and by model_overrides "
+                              f"{cfg.model_overrides}, which would win; set it in one place")
         merged = inherited.to_dict()
         for key, value in applied.items():
             _set(merged, key, value)

@@ -39,7 +39,7 @@ from di2_trl.recipes.common import (
     val_batches,
 )
 from di2_trl.recipes.train_stage import run_stage, stage_average, stage_parts
-from di2_trl.stages import stage_names
+from di2_trl.stages import get_stage, stage_names
 from di2_trl.tensors import tensors_sha256, write_tensor_file
 from di2_trl.train.loop import make_optimizer, make_scheduler, scalars
 from tests.test_recipes import tiny_run
@@ -52,6 +52,9 @@ LOOP_KEYS = {"train.ckpt_every", "train.val_every", "train.log_every", "train.de
 # pipeline.py), so the other variants leave them be; they are walked on the variants that read them
 VARIANT_LOSS_KEYS = {"cmkd": ("loss.kd_",), "crd": ("loss.crd_",)}
 WINDOW = 12  # every packaged YAML's window.window
+# the action loss's settings, which the align and codebook stages' losses (MSE of the DCM's tokens, VQ) do not read:
+# the same shared loss section; walked on every other stage
+ACTION_LOSS_KEYS = ("loss.pose_loss", "loss.gripper_weight")
 
 
 # ------------------------------------------------------------------------------------------ fixtures
@@ -143,6 +146,8 @@ def candidates(key: str, value: Any, world: dict[str, Path], stage: str) -> list
     }
     if key in ("model.head.pose_low", "model.head.pose_high"):
         return [{"model.head.pose_low": [-1.0] * 6, "model.head.pose_high": [1.0] * 6, "model.head.normalize": True}]
+    if key == "train.optim.warmup_steps":  # a warm-up of one step is one step at lr: the same as none
+        return [{key: value + 5}]
     if key in special:
         return [{key: v} for v in special[key] if v != value]
     tp = field_type(key)
@@ -250,13 +255,19 @@ def walk(stage: str, world: dict[str, Path], out: Path, variant: str | None = No
     base = built(RunConfig.from_dict(base_dict))
     result: dict[str, tuple[str, str]] = {}
     variant = base_dict["variant"]
+    # with init_from, a model.* value equal to the checkpoint's changes nothing, rightly: take another
+    inherited = leaves({"model": read_header(Path(base_dict["init_from"]))["config"]}) if base_dict["init_from"] else {}
     for key, value in leaves(base_dict).items():
         if key in LOOP_KEYS or (only and not key.startswith(only)):
             continue
         if any(key.startswith(p) for v, prefixes in VARIANT_LOSS_KEYS.items() if v != variant for p in prefixes):
             continue
+        if key in ACTION_LOSS_KEYS and get_stage(stage).loss in ("align", "codebook"):
+            continue
         change = None
         for cand in candidates(key, value, world, stage):
+            if key in inherited and cand.get(key) == inherited[key]:
+                continue
             d = base_dict
             for k, v in cand.items():
                 d = _set(d, k, v)
@@ -267,6 +278,9 @@ def walk(stage: str, world: dict[str, Path], out: Path, variant: str | None = No
                 continue
             change = cfg
             break
+        if change is None and key in inherited:
+            result[key] = ("inherited", f"its only other value is init_from's, {inherited[key]!r}")
+            continue
         if change is None:
             result[key] = ("refused", f"no valid other value: {locals().get('refused_at_config', 'none')}")
             continue
@@ -293,6 +307,8 @@ def _check(result: dict[str, tuple[str, str]]) -> None:
 def test_every_key_of_the_stage_config_is_applied_or_refused(stage, world, tmp_path):
     result = walk(stage, world, tmp_path / "run")
     variant_keys = {k for k in leaves(RunConfig().to_dict()) if k.startswith(("loss.kd_", "loss.crd_"))}
+    if get_stage(stage).loss in ("align", "codebook"):
+        variant_keys |= set(ACTION_LOSS_KEYS)
     assert set(result) | LOOP_KEYS | variant_keys == set(leaves(RunConfig().to_dict()))
     _check(result)
 
