@@ -136,7 +136,7 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     except ValueError as err:
         if not plan.applied:
             raise
-        raise refused_model_keys(cfg, plan, err, trust_code) from err
+        raise refused_model_keys(cfg, plan, err) from err
     return StageModel(chains, init, loaded, plan.applied)
 
 
@@ -145,7 +145,7 @@ def _first_lines(text: str, n: int = 6) -> str:
     return "\n".join(lines[:n] + ([f"  ... and {len(lines) - n} more"] if len(lines) > n else []))
 
 
-def refused_model_keys(cfg: RunConfig, plan: ModelPlan, err: ValueError, trust_code: bool) -> ConfigError:
+def refused_model_keys(cfg: RunConfig, plan: ModelPlan, err: ValueError) -> ConfigError:
     """The error of a run whose own ``model.*`` keys (``plan.applied``) the ``init_from`` weights cannot take: each
     key is tried alone over the checkpoint's config, and those whose model cannot load them are named, with the
     loader's list of the tensors at fault (all of them when no key alone fails)."""

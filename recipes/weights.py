@@ -163,8 +163,8 @@ def _override_slots(overrides: list[str]) -> set[str]:
 def check_init_code(cfg: RunConfig, model: ModelConfig, trust_code: bool,
                     user_slots: set[str] | frozenset[str] = frozenset()) -> None:
     """Refuse import paths that the model config inherits from the ``init_from`` checkpoint (a file, not the
-    user's config) unless ``trust_code``. The run's own ``model`` and ``model_overrides`` are the user's:
-    the paths they set are imported without the opt-in."""
+    user's config) unless ``trust_code``. The run's own ``model`` (``user_slots``: the slots it set over the
+    checkpoint's) and ``model_overrides`` are the user's: the paths they set are imported without the opt-in."""
     if trust_code or not cfg.init_from:
         return
     user = _override_slots(cfg.model_overrides) | set(user_slots)
