@@ -18,7 +18,9 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from di2_trl.config import ConfigError
 from di2_trl.objectives import make_loss
+from di2_trl.policies import PolicyChains, stage_modules
 from di2_trl.recipes.common import (
     DistInfo,
     RunConfig,
@@ -38,6 +40,8 @@ from di2_trl.recipes.common import (
 )
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
+from di2_trl.train.average import WeightAverage, shipped_weights
+from di2_trl.train.config import OptimConfig
 from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     RunState,
@@ -83,7 +87,25 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     # runs the training chain; CRD's embedding heads are its own parameters, trained too
     core = make_loss(cfg.variant, stage.name, chains, cfg.loss, episodes=data.train_episode_lengths())
     loss = StageLoss(core, chains, stage.name, cfg.train, dist)
+    check_weight_decay(cfg, params, chains)
     return StageParts(model, data, params + loss.own_parameters(), loss)
+
+
+def check_weight_decay(cfg: RunConfig, params: list[nn.Parameter], chains: PolicyChains) -> None:
+    """Refuse ``train.optim`` decay keys set away from their defaults where :func:`make_optimizer` decays nothing:
+    Adam (no decay), or ``decay: release`` at a stage that trains none of the parameters it decays."""
+    o, default = cfg.train.optim, OptimConfig()
+    changed = [f"train.optim.{k} = {getattr(o, k)!r}" for k in ("weight_decay", "decay")
+               if getattr(o, k) != getattr(default, k)]
+    if not changed:
+        return
+    if o.name != "adamw":
+        raise ConfigError(f"{', '.join(changed)}: optimiser '{o.name}' decays no weight; use train.optim.name=adamw")
+    ids = {id(p) for p in decayed_parameters(chains)}
+    if o.decay == "release" and not any(id(p) in ids for p in params) and o.weight_decay != default.weight_decay:
+        raise ConfigError(f"train.optim.weight_decay = {o.weight_decay}: stage '{cfg.stage}' trains none of the "
+                          "parameters optim.decay=release decays (the fusion's cross-attention weights); set "
+                          "train.optim.decay=all or drop the key")
 
 
 def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
@@ -97,12 +119,24 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
         model, data, params, loss = parts.model, parts.data, parts.params, parts.loss
         optimizer = make_optimizer(params, cfg.train, decay=decayed_parameters(model.chains))  # release: x-attn weights
         scheduler = make_scheduler(optimizer, cfg.train)
-        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume)  # what checkpoints hold
+        # train.ema_decay: the average of the trained modules' weights, which the checkpoints ship
+        average = stage_average(model.chains, cfg.stage, cfg.train.ema_decay)
+        run = stage_run_state(cfg, model, data, loss, optimizer, scheduler, dist, resume,  # what checkpoints hold
+                              average=average)
 
         # the loop (below), then <out_dir>/summary.json and <out_dir>/model, the checkpoint the next stage starts from
         summary, _ = train_loop(run, loss, params, data.train.sample, lambda: val_batches(data, cfg.train.val_batches),
                                 cfg.train, run_name(cfg), dist, stage_logger(cfg, dist), resume=resume)
-        return save_final(cfg, model, data, summary, summary["steps"], dist)
+        with shipped_weights(average):
+            return save_final(cfg, model, data, summary, summary["steps"], dist)
+
+
+def stage_average(chains: PolicyChains, stage: str, decay: float) -> WeightAverage | None:
+    """The exponential moving average of the parameters of the modules ``stage`` trains (``train.ema_decay``;
+    None when 0). The modules it does not train keep their weights, so averaging them would change nothing."""
+    if not decay:
+        return None
+    return WeightAverage({name: chains.modules[name] for name in stage_modules(chains, stage)}, decay)
 
 
 def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sample: Callable[[], TensorDictBase],
@@ -113,10 +147,11 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
     """The loop: sample, loss, backward, clip, step, log, validate, checkpoint — for ``cfg.steps`` steps from
     the resumed step (or 0). ``loss(batch)`` returns the ``loss_*`` terms (several ranks: its training forward
     runs under DDP, as :class:`~di2_trl.recipes.common.StageLoss` does); ``run`` holds the optimiser, scheduler
-    and what the step checkpoints save; ``evaluate()``: the held-out metrics, when not the mean of ``loss`` over
-    ``val()`` (the encoder draws its masks from a fixed seed). Returns the summary (``summary.json``) and each
-    step's metrics."""
-    optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
+    and what the step checkpoints save, and the weight average (``run.average``), updated after every optimiser
+    step: validation then measures the averaged weights, the ones the checkpoints ship. ``evaluate()``: the held-out
+    metrics, when not the mean of ``loss`` over ``val()`` (the encoder draws its masks from a fixed seed). Returns
+    the summary (``summary.json``) and each step's metrics."""
+    optimizer, scheduler, steps, average = run.optimizer, run.scheduler, cfg.steps, run.average
     evaluate = evaluate or (lambda: validate(loss, val(), dist))
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
@@ -133,10 +168,15 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
             clip_gradients(params, cfg.optim.grad_clip)
             optimizer.step()
             scheduler.step()
+            if average is not None:
+                average.update()
             meter.step(float(total.detach()))
             metrics = {"loss": float(total.detach()), **scalars(out), "lr": scheduler.get_last_lr()[0]}
             history.append(dict(metrics))
-            held_out = evaluate() if due(step, cfg.val_every, steps) else {}
+            held_out = {}
+            if due(step, cfg.val_every, steps):
+                with shipped_weights(average):
+                    held_out = evaluate()
             metrics.update(held_out)
             if step % cfg.log_every == 0 or held_out:
                 log_scalars(logger, {**metrics, "data_wait_frac": meter.data_wait_frac}, step)
@@ -145,8 +185,10 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
             if due(step, cfg.ckpt_every, steps):
                 save_step_checkpoint(run, step, history_len=len(history))
         meter.close()
+        with shipped_weights(average):
+            held_out = evaluate()
         summary = {"steps": step, "final_loss": history[-1]["loss"] if history else None,
-                   "data_wait_frac": meter.data_wait_frac, **evaluate()}
+                   "data_wait_frac": meter.data_wait_frac, **held_out}
     write_summary(run.out_dir, summary, dist)
     return summary, history
 
