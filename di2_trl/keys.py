@@ -103,6 +103,7 @@ VISUAL_MASK = (TOKENS, "visual_mask")  # bool [M]: False on tokens a modality dr
 MODALITY = (TOKENS, "modality")  # int64 []: 0 RGB only, 1 depth only, 2 RGB-D (modality dropout)
 LM_HIDDEN = (FEATURES, "lm_hidden")  # [L, D]: the fusion's last hidden states over the text tokens
 HEAD_IN = (FEATURES, "head_in")  # [D_in]: per-frame input of the LSTM head (fused [+ proprio])
+PROPRIO_IN = (FEATURES, "proprio")  # [P_sel]: the proprio dims the head reads, normalised (head.proprio_*)
 HISTORY = "history"
 HISTORY_FEATURES = (HISTORY, "head_in")  # [T, D_in]: rolling window of head inputs, oldest first
 HISTORY_LEN = (HISTORY, "len")  # int64 [1]: number of valid entries in the window

@@ -45,10 +45,11 @@ from di2_trl.modules.head import (
     RecurrentActionHead,
     TrainActionHead,
     head_input_module,
-    pool_module,
 )
 from di2_trl.modules.hf_vision import hf_component
 from di2_trl.modules.perceiver import PerceiverResampler, perceiver_module
+from di2_trl.modules.pool import make_pool, pool_step
+from di2_trl.modules.proprio import proprio_module
 from di2_trl.modules.text import make_text_encoder, text_module
 from di2_trl.modules.vit import make_vit, vit_module
 from di2_trl.stages import FLAG_PARTS, get_stage, stage_names
@@ -183,7 +184,7 @@ def register_component(kind: str, name: str, factory: Factory) -> None:
 
 
 def head_in_dim(cfg: ModelConfig) -> int:
-    return cfg.width + (cfg.head.proprio_dim if cfg.head.use_proprio else 0)
+    return cfg.width + (cfg.head.proprio_inputs if cfg.head.use_proprio else 0)
 
 
 def _dcm_in(cfg: ModelConfig) -> int:
@@ -364,6 +365,9 @@ def build_policy(variant: str, cfg: ModelConfig | None = None, from_cache: bool 
     mods["visual"] = VisualTokens(_slots(cfg, spec), cfg.width, prompts=spec.prompts)
     mods["fusion"] = build_component("fusion", cfg, spec, trust_code=trust_code)
     mods["head"] = build_component("head", cfg, spec, trust_code=trust_code)
+    pool = make_pool(cfg.head.pool, cfg.width, cfg.head.pool_queries)
+    if pool is not None:  # its own module (the stage table trains "pool" with the head); "max" has no parameters
+        mods["pool"] = pool
     if isinstance(mods["head"], TensorDictModuleBase):
         raise TypeError(f"components.head built a TensorDictModule ({type(mods['head']).__name__}); the head slot "
                         "takes a core module (HeadSlot: forward(x, mask) -> (pose, logit), in_dim, optional last())")
@@ -451,8 +455,11 @@ def _chain(modules: nn.ModuleDict, cfg: ModelConfig, spec: VariantSpec, from_cac
                                     default_modality=modality))
     fin = [keys.TEXT_TOKENS, keys.TEXT_MASK, keys.VISUAL_TOKENS, keys.VISUAL_MASK]
     steps.append(_wrap("fusion", modules["fusion"], fusion_module, fin, [keys.LM_HIDDEN]))
-    steps.append(pool_module())
-    steps.append(head_input_module(cfg.head.use_proprio))
+    steps.append(pool_step(modules["pool"] if "pool" in modules else None))
+    proprio = proprio_module(cfg.head, training=training) if cfg.head.use_proprio else None
+    if proprio is not None:
+        steps.append(proprio)
+    steps.append(head_input_module(cfg.head.use_proprio, keys.PROPRIO_IN if proprio is not None else keys.PROPRIO))
     head, norm = modules["head"], PoseNorm(cfg.head.pose_low, cfg.head.pose_high)
     if training:
         steps.append(TrainActionHead(head, norm))

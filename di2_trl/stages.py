@@ -46,7 +46,8 @@ class Stage:
         return set(self.trains) | {name for name, cond in self.trains_if if cond(spec, model_cfg)}
 
 
-_LM_SIDE = ("text", "visual", "fusion", "head")
+# "pool": the attention pool of head.pool = "attention" (absent from the chains, hence untrained, with "max")
+_LM_SIDE = ("text", "visual", "fusion", "head", "pool")
 # what a stage that requires a VariantSpec flag trains, for its error message
 FLAG_PARTS = {"depth_branch": "the depth branch", "completion": "the DCM", "codebook": "the codebook"}
 

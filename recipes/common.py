@@ -54,6 +54,7 @@ from di2_trl.recipes.data import (  # noqa: F401
     make_data,
     open_run_dataset,
     pose_range,
+    proprio_range,
     sampler_state,
     val_batches,
 )
@@ -111,6 +112,13 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
                               "normalisation; normalise a fresh head (pre-training with init_from='')")
         low, high = pose_range(cfg)
         model_cfg = model_cfg.replace(head={**model_cfg.head.to_dict(), "pose_low": low, "pose_high": high})
+    head = model_cfg.head
+    if head.use_proprio and head.proprio_normalize and not head.proprio_low:
+        if cfg.init_from:
+            raise ConfigError(f"head.proprio_normalize: the head of init_from = '{cfg.init_from}' was trained on "
+                              "unnormalised proprio; normalise a fresh head (pre-training with init_from='')")
+        low, high = proprio_range(cfg, head.proprio_select, head.proprio_dim)
+        model_cfg = model_cfg.replace(head={**head.to_dict(), "proprio_low": low, "proprio_high": high})
     check_init_code(cfg, model_cfg, trust_code)
     check_config(cfg, model_cfg)
     init = resolve_checkpoint(cfg.init_from) if cfg.init_from else None

@@ -104,6 +104,25 @@ def pose_range(cfg: RunConfig) -> tuple[list[float], list[float]]:
     return low, high
 
 
+def proprio_range(cfg: RunConfig, select: tuple[int, ...], dim: int) -> tuple[list[float], list[float]]:
+    """Per-dimension (min, max) of the selected proprio dims over the run's datasets (their manifests' proprio
+    statistics, computed for a dataset written before them): the bounds of ``head.proprio_normalize``."""
+    from di2_trl.data.storage import open_dataset
+
+    if not cfg.datasets:
+        raise ConfigError("head.proprio_normalize: no dataset to take the proprio statistics from "
+                          "(datasets=[DIR, ...])")
+    stats = []
+    for d in cfg.datasets:
+        s = open_dataset(d).proprio_stats()
+        if len(s["min"]) != dim:
+            raise ConfigError(f"head.proprio_normalize: dataset '{d}' has {len(s['min'])}-D proprio, the model reads "
+                              f"head.proprio_dim = {dim}")
+        stats.append(s)
+    idx = list(select) or list(range(dim))
+    return [min(s["min"][i] for s in stats) for i in idx], [max(s["max"][i] for s in stats) for i in idx]
+
+
 def sample_seed(cfg: RunConfig, rank: int = 0) -> int:
     """The seed of a rank's window sampler (order, augmentations): ``window.sample_seed``, moved by the rank and
     by ``train.seed``."""

@@ -191,6 +191,7 @@ def write_dataset(
     fin = TensorDict.load_memmap(root / mf.FINAL_DIR, allow_pickle=False)
     arrays = mf.array_entries(root, mf.DATA_DIR, data) | mf.array_entries(root, mf.FINAL_DIR, fin) | frames
     stats = {k: action_stats(data.get(k)) for k in (keys.ACTION, keys.EXPERT_ACTION) if k in data.keys()}
+    pstats = column_stats(data.get(keys.PROPRIO)) if keys.PROPRIO in data.keys() else None
     man = {
         "format": mf.FORMAT,
         "format_version": mf.FORMAT_VERSION,
@@ -207,6 +208,8 @@ def write_dataset(
         "episodes": table,
         "arrays": arrays,
         "action_stats": stats,  # per-dimension min/max/mean/std of the actions (the chunk head's normalisation)
+        # the same of the proprio column (head.proprio_normalize); absent from datasets written before it
+        **({"proprio_stats": pstats} if pstats is not None else {}),
     }
     atomic_write_json(root / mf.MANIFEST, man)
     return man
@@ -214,7 +217,14 @@ def write_dataset(
 
 def action_stats(actions: torch.Tensor) -> dict[str, list[float]]:
     """Per-dimension ``min``, ``max``, ``mean``, ``std`` of an ``[N, 7]`` action column."""
-    a = torch.as_tensor(actions).double()
+    return column_stats(actions)
+
+
+def column_stats(column: torch.Tensor) -> dict[str, list[float]]:
+    """Per-dimension ``min``, ``max``, ``mean``, ``std`` (population) of an ``[N, P]`` column."""
+    a = torch.as_tensor(column).double()
+    if a.dim() != 2 or a.shape[0] == 0:
+        raise ValueError(f"column statistics need a non-empty [N, P] column, got shape {list(a.shape)}")
     return {"min": a.amin(0).tolist(), "max": a.amax(0).tolist(), "mean": a.mean(0).tolist(),
             "std": a.std(0, correction=0).tolist()}
 
@@ -315,6 +325,16 @@ class Dataset:
         key = key or (keys.EXPERT_ACTION if keys.EXPERT_ACTION in self.data.keys() else keys.ACTION)
         recorded = (self.manifest.get("action_stats") or {}).get(key)
         return recorded if recorded is not None else action_stats(self.data.get(key))
+
+    def proprio_stats(self) -> dict[str, list[float]]:
+        """:func:`column_stats` of the ``proprio`` column: recorded in the manifest at collection, computed here for
+        a dataset written before (or an error naming the dataset when it has no proprio column)."""
+        recorded = self.manifest.get("proprio_stats")
+        if recorded is not None:
+            return recorded
+        if keys.PROPRIO not in self.data.keys():
+            raise ValueError(f"{self.root}: no '{keys.PROPRIO}' column to take proprio statistics from")
+        return column_stats(self.data.get(keys.PROPRIO))
 
     def episode_tasks(self) -> torch.Tensor:
         return torch.tensor([ep["task_index"] for ep in self.manifest["episodes"]], dtype=torch.int64)

@@ -160,14 +160,32 @@ class HeadConfig(Config):
         "chunk": "[1, 1000]",
         "ensemble_m": "[0, inf)",
         "execute": "[0, inf)",
+        "pool_queries": "[1, 64]",
+        "proprio_dropout": "[0, 1)",
     }
     hidden: int = 256
     # one layer at the CPU size: re-running a 2-layer LSTM over the 12-step window each control step
     # cost ~0.9 ms of a 10 ms budget (docs/BENCHMARKS.md, "Policy"); the release uses 4 (release_config)
     layers: int = 1
     dropout: float = 0.1
+    # how the fusion's output reaches the head (docs/MODULES.md, "Pooling"): "max" (the paper's / RoboFlamingo's: one
+    # max-pooled vector over the text positions) or "attention" (pool_queries learned queries cross-attending over
+    # every text position's hidden state and every visual token: the perceiver latents of each camera)
+    pool: Literal["max", "attention"] = "max"
+    pool_queries: int = 1
     use_proprio: bool = False
-    proprio_dim: int = 15
+    proprio_dim: int = 15  # the size of the proprio vector the data and the env give (keys.PROPRIO)
+    # which of its dimensions the head reads (empty: all proprio_dim, as before these keys); PROPRIO_EE_GRIPPER =
+    # (0, ..., 7) is the end-effector pose (pos 3, quat 4) and the gripper opening, without the joints
+    proprio_select: tuple[int, ...] = ()
+    # per-dimension min/max of the selected proprio dims in the training data, mapped to [-1, 1] (as pose_low/high;
+    # empty: raw values); filled from the datasets' manifests by pre-training with proprio_normalize=true
+    proprio_normalize: bool = False
+    proprio_low: tuple[float, ...] = ()
+    proprio_high: tuple[float, ...] = ()
+    # whole-vector dropout of the (normalised) proprio in training, against copycat behaviour: with probability p a
+    # frame's proprio is replaced by zeros (the middle of the data's range); never at deployment or in eval mode
+    proprio_dropout: float = 0.0
     window: int = 12
     # the chunk head (components={head: chunk}): k actions predicted per step (OpenVLA-OFT on LIBERO: 8), deployed
     # with ACT's temporal ensembling, weights exp(-m·i) from the oldest prediction (ACT: m = 0.01), or with
@@ -189,6 +207,25 @@ class HeadConfig(Config):
         if len(self.pose_low) != len(self.pose_high) or len(self.pose_low) not in (0, 6):
             raise ValueError(f"head.pose_low / head.pose_high: 6 values each (or both empty), got "
                              f"{len(self.pose_low)} and {len(self.pose_high)}")
+        self.proprio_select = tuple(int(i) for i in self.proprio_select)
+        bad = [i for i in self.proprio_select if not 0 <= i < self.proprio_dim]
+        if bad or len(set(self.proprio_select)) != len(self.proprio_select):
+            raise ValueError(f"head.proprio_select: distinct indices in [0, proprio_dim = {self.proprio_dim}) "
+                             f"needed, got {list(self.proprio_select)}")
+        n = self.proprio_inputs
+        if len(self.proprio_low) != len(self.proprio_high) or len(self.proprio_low) not in (0, n):
+            raise ValueError(f"head.proprio_low / head.proprio_high: {n} values each (one per selected proprio "
+                             f"dimension, head.proprio_select) or both empty, got {len(self.proprio_low)} and "
+                             f"{len(self.proprio_high)}")
+
+    @property
+    def proprio_inputs(self) -> int:
+        """How many proprio values the head reads: the selected dimensions (all ``proprio_dim`` without a selection)."""
+        return len(self.proprio_select) or self.proprio_dim
+
+
+# head.proprio_select for the end-effector pose (pos 3, quat wxyz 4) and the gripper opening (keys.PROPRIO's first 8)
+PROPRIO_EE_GRIPPER = tuple(range(8))
 
 
 @dataclasses.dataclass

@@ -200,8 +200,9 @@ def pool_module() -> TensorDictModule:
     return TensorDictModule(MaskedMaxPool(), in_keys=[keys.LM_HIDDEN, keys.TEXT_MASK], out_keys=[keys.FUSED])
 
 
-def head_input_module(use_proprio: bool) -> TensorDictModule:
-    in_keys = [keys.FUSED] + ([keys.PROPRIO] if use_proprio else [])
+def head_input_module(use_proprio: bool, proprio_key: str | tuple = keys.PROPRIO) -> TensorDictModule:
+    """``FUSED`` (+ the proprio, raw ``PROPRIO`` or the selected/normalised ``PROPRIO_IN``) → ``HEAD_IN``."""
+    in_keys = [keys.FUSED] + ([proprio_key] if use_proprio else [])
     return TensorDictModule(HeadInput(), in_keys=in_keys, out_keys=[keys.HEAD_IN])
 
 
