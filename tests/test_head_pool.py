@@ -92,8 +92,8 @@ def _outputs(variant: str, **head) -> dict[str, torch.Tensor]:
     return out
 
 
-@pytest.mark.parametrize(("name", "variant", "head"), [("rgb", "rgb", {}), ("rgb_proprio", "rgb", {"use_proprio": True}),
-                                                       ("di2", "di2", {})])
+@pytest.mark.parametrize(("name", "variant", "head"),
+                         [("rgb", "rgb", {}), ("rgb_proprio", "rgb", {"use_proprio": True}), ("di2", "di2", {})])
 def test_default_policy_outputs_are_bit_identical_to_before_the_pool_key(name, variant, head):
     golden = load_file(str(GOLDEN))
     for k, v in _outputs(variant, **head).items():
@@ -167,7 +167,6 @@ def test_feature_cache_key_does_not_depend_on_the_latents():
     assert encoder_key(build_vit_encoder(other, depth=False), other.preprocess) not in keys_
 
 
-@pytest.mark.slow
 def test_tiny_pretrain_with_the_attention_pool_and_more_latents(tmp_path):
     from di2_trl.data.synthetic import make_synthetic_dataset
     from tests.test_recipes import tiny_run
