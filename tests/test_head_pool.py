@@ -184,3 +184,13 @@ def test_tiny_pretrain_with_the_attention_pool_and_more_latents(tmp_path):
     assert not torch.equal(state["pool.queries"], fresh.modules["pool"].queries.detach()) or \
         not torch.equal(state["pool.to_out.weight"], fresh.modules["pool"].to_out.weight.detach())
     assert ch.modules["proj_rgb"].latents.shape[0] == 6
+
+
+def test_a_pool_mismatch_between_checkpoint_and_config_is_named(tmp_path):
+    from di2_trl.checkpoint import CheckpointError, save_checkpoint
+
+    attn = tiny_config().replace(head={"pool": "attention", "window": 4})
+    save_checkpoint(tmp_path / "attn", build_policy("rgb", attn))
+    assert "pool" in load_checkpoint(tmp_path / "attn").modules
+    with pytest.raises(CheckpointError, match=r"head.pool: 'attention' != 'max'"):
+        load_checkpoint(tmp_path / "attn", cfg=attn.replace(head={**attn.head.to_dict(), "pool": "max"}))

@@ -107,7 +107,7 @@ class FusionSlot(Protocol):
 class HeadSlot(Protocol):
     """Policy head over a history window of per-frame features ``x [B, T, in_dim]``.
 
-    - ``in_dim: int`` — the per-frame feature size (``cfg.width`` + proprio when ``head.use_proprio``);
+    - ``in_dim: int`` — the per-frame feature size (``cfg.width`` + ``head.proprio_inputs`` with ``use_proprio``);
       the deployment primer allocates the rolling window ``[T, in_dim]`` from it.
     - ``forward(x [*B, T, in_dim], mask bool [*B, T] | None) -> (pose [*B, T, 6] in [-1, 1],
       gripper_logit [*B, T, 1])``. Training windows start with padding at episode starts
