@@ -55,6 +55,7 @@ from di2_trl.recipes.data import (  # noqa: F401
     make_data,
     open_run_dataset,
     pose_range,
+    proprio_range,
     sampler_state,
     val_batches,
 )
@@ -100,6 +101,24 @@ class StageModel:
     applied: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
+def data_bounds(cfg: RunConfig, model_cfg: ModelConfig) -> ModelConfig:
+    """``model_cfg`` with the head's normalisation bounds filled from the datasets' statistics: the pose
+    (``head.normalize``) and the proprioception (``head.proprio_normalize``) of a fresh head; a head from
+    ``init_from`` was trained on what it was trained on, so asking it to normalise is refused."""
+    head = model_cfg.head
+    fills = [("normalize", "pose", "action", lambda: pose_range(cfg))] if head.normalize and not head.pose_low else []
+    if head.use_proprio and head.proprio_normalize and not head.proprio_low:
+        fills.append(("proprio_normalize", "proprio", "proprio",
+                      lambda: proprio_range(cfg, head.proprio_select, head.proprio_dim)))
+    for key, name, what, bounds in fills:
+        if cfg.init_from:
+            raise ConfigError(f"head.{key}: the head of init_from = '{cfg.init_from}' was trained on unnormalised "
+                              f"{what}; normalise a fresh head (pre-training with init_from='')")
+        low, high = bounds()
+        model_cfg = model_cfg.replace(head={**model_cfg.head.to_dict(), f"{name}_low": low, f"{name}_high": high})
+    return model_cfg
+
+
 def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     """Build the stage's chains of ``cfg.variant`` and load ``init_from`` (and ``teacher_from``'s depth branch).
 
@@ -115,12 +134,7 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
         torch.set_num_threads(cfg.train.num_threads)
     plan = model_plan(cfg)
     model_cfg = plan.config
-    if model_cfg.head.normalize and not model_cfg.head.pose_low:
-        if cfg.init_from:
-            raise ConfigError(f"head.normalize: the head of init_from = '{cfg.init_from}' was trained without action "
-                              "normalisation; normalise a fresh head (pre-training with init_from='')")
-        low, high = pose_range(cfg)
-        model_cfg = model_cfg.replace(head={**model_cfg.head.to_dict(), "pose_low": low, "pose_high": high})
+    model_cfg = data_bounds(cfg, model_cfg)  # head.normalize / head.proprio_normalize: from the datasets
     check_init_code(cfg, model_cfg, trust_code, user_slots={k.split(".", 1)[1] for k in plan.applied
                                                             if k.startswith("components.")})
     check_config(cfg, model_cfg)
