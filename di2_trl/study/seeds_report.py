@@ -137,7 +137,7 @@ def pooled_claims(per_seed_results: Sequence[Sequence[EvalResults]],
 
 
 def _seed_table(per_seed: Sequence[dict[str, EvalResults]], seeds: Sequence[int], rows: Sequence[str]) -> list[str]:
-    head = ["method", *(f"seed {s}" for s in seeds), "pooled [crossed 95 %]"]
+    head = ["method", *(f"seed {s}" for s in seeds), "pooled"]  # its interval: the crossed 95 % bootstrap (caption)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in rows:
         got = [t.get(v) for t in per_seed]
@@ -202,6 +202,9 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
           f"{'–' if g['met'] is None else 'yes' if g['met'] else 'no'} |" for g in cl["goals"]),
         "",
         "## Per seed",
+        "",
+        "Success rate per seed; *pooled*: over every seed and initial state, with its crossed 95 % bootstrap "
+        "interval (seeds and initial states resampled independently).",
         "",
         "RGB-only input:",
         "",
