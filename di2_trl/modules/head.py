@@ -7,6 +7,8 @@ reset where ``"is_init"`` is set) and re-runs the LSTM over it every step, as Ro
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
@@ -82,34 +84,41 @@ class ActionHead(nn.Module):
         return self.pose(last), self.gripper(last)
 
 
-class PoseNorm(nn.Module):
-    """Per-dimension action normalisation of the pose, min/max to [−1, 1] (the range of the head's tanh):
-    ``normalize(p) = (p − offset) / scale`` with ``offset = (high + low) / 2``, ``scale = (high − low) / 2``.
-    A dimension with no spread (high = low: a pose axis the data never moves) keeps scale 1, so it maps to 0 and
-    back without a division by zero. Empty bounds: the identity (every checkpoint written before normalisation).
-    The bounds live in the model config (``head.pose_low`` / ``head.pose_high``), so checkpoints carry them; the
-    buffers are not saved."""
+class MinMaxNorm(nn.Module):
+    """Per-dimension normalisation from data bounds to [−1, 1]: ``normalize(x) = (x − offset) / scale`` with
+    ``offset = (high + low) / 2``, ``scale = (high − low) / 2``. A dimension with no spread (high = low: an axis the
+    data never moves) keeps scale 1, so it maps to ``x − low`` (0 on the data) and back, with no division by zero.
+    Empty bounds: the identity. The bounds live in the model config (``<name>_low`` / ``<name>_high``), so
+    checkpoints carry them; the buffers are not saved."""
 
-    def __init__(self, low: list[float] | tuple[float, ...] = (), high: list[float] | tuple[float, ...] = ()) -> None:
+    def __init__(self, low: Sequence[float] = (), high: Sequence[float] = (), *, dim: int, name: str) -> None:
         super().__init__()
         self.enabled = bool(low) or bool(high)
-        if self.enabled and not (len(low) == len(high) == keys.POSE_DIM):
-            raise ValueError(f"head.pose_low / head.pose_high: need {keys.POSE_DIM} values each (one per pose "
-                             f"dimension), got {len(low)} and {len(high)}")
-        lo = torch.tensor(list(low) or [-1.0] * keys.POSE_DIM, dtype=torch.float32)
-        hi = torch.tensor(list(high) or [1.0] * keys.POSE_DIM, dtype=torch.float32)
+        if self.enabled and not (len(low) == len(high) == dim):
+            raise ValueError(f"{name}_low / {name}_high: need {dim} values each (one per dimension), got {len(low)} "
+                             f"and {len(high)}")
+        lo = torch.tensor(list(low) or [-1.0] * dim, dtype=torch.float32)
+        hi = torch.tensor(list(high) or [1.0] * dim, dtype=torch.float32)
         if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or bool((hi < lo).any()):
-            raise ValueError(f"head.pose_low / head.pose_high must be finite with low <= high, got {lo.tolist()} "
-                             f"and {hi.tolist()}")
+            raise ValueError(f"{name}_low / {name}_high must be finite with low <= high, got {lo.tolist()} and "
+                             f"{hi.tolist()}")
         scale = (hi - lo) / 2
         self.register_buffer("offset", (hi + lo) / 2, persistent=False)
         self.register_buffer("scale", torch.where(scale > 0, scale, torch.ones_like(scale)), persistent=False)
 
-    def normalize(self, pose: torch.Tensor) -> torch.Tensor:
-        return (pose - self.offset.to(pose.dtype)) / self.scale.to(pose.dtype) if self.enabled else pose
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.offset.to(x.dtype)) / self.scale.to(x.dtype) if self.enabled else x
 
-    def unnormalize(self, pose: torch.Tensor) -> torch.Tensor:
-        return pose * self.scale.to(pose.dtype) + self.offset.to(pose.dtype) if self.enabled else pose
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale.to(x.dtype) + self.offset.to(x.dtype) if self.enabled else x
+
+
+class PoseNorm(MinMaxNorm):
+    """The action normalisation of the pose (``head.pose_low`` / ``head.pose_high``), min/max to [−1, 1]: the range of
+    the head's tanh. Empty bounds: the identity (every checkpoint written before normalisation)."""
+
+    def __init__(self, low: Sequence[float] = (), high: Sequence[float] = ()) -> None:
+        super().__init__(low, high, dim=keys.POSE_DIM, name="head.pose")
 
 
 class RecurrentActionHead(TensorDictModuleBase):

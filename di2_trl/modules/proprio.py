@@ -24,6 +24,7 @@ from torch import nn
 
 from di2_trl import keys
 from di2_trl.modules.config import HeadConfig
+from di2_trl.modules.head import MinMaxNorm
 
 
 class ProprioInput(nn.Module):
@@ -33,21 +34,11 @@ class ProprioInput(nn.Module):
                  dropout: float = 0.0) -> None:
         super().__init__()
         self.dim, self.select = int(dim), [int(i) for i in select]
-        n = len(self.select) or self.dim
-        if len(low) != len(high) or len(low) not in (0, n):
-            raise ValueError(f"head.proprio_low / head.proprio_high: need {n} values each (one per selected proprio "
-                             f"dimension) or none, got {len(low)} and {len(high)}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"head.proprio_dropout = {dropout} must be in [0, 1)")
-        self.normalized, self.p = bool(low), float(dropout)
-        lo = torch.tensor(list(low) or [-1.0] * n, dtype=torch.float32)
-        hi = torch.tensor(list(high) or [1.0] * n, dtype=torch.float32)
-        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or bool((hi < lo).any()):
-            raise ValueError(f"head.proprio_low / head.proprio_high must be finite with low <= high, got "
-                             f"{lo.tolist()} and {hi.tolist()}")
-        scale = (hi - lo) / 2
-        self.register_buffer("offset", (hi + lo) / 2, persistent=False)
-        self.register_buffer("scale", torch.where(scale > 0, scale, torch.ones_like(scale)), persistent=False)
+        # one bound per selected dimension (per proprio dimension when none is selected)
+        self.norm = MinMaxNorm(low, high, dim=len(self.select) or self.dim, name="head.proprio")
+        self.normalized, self.p = self.norm.enabled, float(dropout)
 
     @classmethod
     def from_config(cls, head: HeadConfig, *, training: bool) -> ProprioInput:
@@ -67,8 +58,7 @@ class ProprioInput(nn.Module):
         x = proprio.float()
         if self.select:
             x = x[..., self.select]
-        if self.normalized:
-            x = (x - self.offset) / self.scale
+        x = self.norm.normalize(x)
         if self.training and self.p > 0:
             keep = torch.rand(x.shape[:-1], device=x.device) >= self.p
             x = x * keep.unsqueeze(-1).to(x.dtype)
