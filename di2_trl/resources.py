@@ -145,3 +145,68 @@ def exclusive_dir(directory: str | Path, what: str) -> Iterator[None]:
                     with contextlib.suppress(OSError):  # not empty: something else is there
                         p.rmdir()
             raise
+
+
+BUSY_ENV = "DI2_BUSY_PROCESSES"  # heavy processes beside this one that the run cannot see (another job)
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a container's or ``taskset``'s share, not the
+    machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on this platform
+        return max(1, os.cpu_count() or 1)
+
+
+def _env_int(name: str) -> int | None:
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return None
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise ValueError(f"environment variable {name}={text!r} is not an integer") from err
+    if value < 0:
+        raise ValueError(f"environment variable {name}={value} must be >= 0")
+    return value
+
+
+def torch_threads(requested: int = 0, busy_processes: int = 0) -> int:
+    """The torch thread count of a heavy process: ``requested`` when > 0 (an explicit value wins), else one
+    thread per available core left after ``busy_processes`` other heavy processes of the same run (evaluation
+    workers, a cache reader) and ``$DI2_BUSY_PROCESSES`` ones outside it, at least 1, and at most
+    ``$OMP_NUM_THREADS`` where that is set (Ray sets it to a task's CPUs). Why: on a 2-core machine busy with
+    another job, 2 torch threads ran 2.8-3.8x slower per step than 1 (docs/TRAINING.md)."""
+    if requested < 0 or busy_processes < 0:
+        raise ValueError(f"torch threads: requested ({requested}) and busy_processes ({busy_processes}) must be >= 0")
+    if requested:
+        return requested
+    threads = available_cores() - busy_processes - (_env_int(BUSY_ENV) or 0)
+    cap = _env_int("OMP_NUM_THREADS")
+    if cap:
+        threads = min(threads, cap)
+    return max(1, threads)
+
+
+def set_torch_threads(requested: int = 0, busy_processes: int = 0) -> int:
+    """``torch.set_num_threads`` by :func:`torch_threads`; returns the count set."""
+    import torch
+
+    threads = torch_threads(requested, busy_processes)
+    if threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
+    return threads
+
+
+@contextlib.contextmanager
+def torch_threads_for(requested: int = 0, busy_processes: int = 0) -> Iterator[int]:
+    """:func:`set_torch_threads` for the block, the previous count restored after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        yield set_torch_threads(requested, busy_processes)
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)

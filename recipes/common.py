@@ -75,6 +75,7 @@ from di2_trl.recipes.weights import (  # noqa: F401
     read_state,
     resolve_checkpoint,
 )
+from di2_trl.resources import set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import resolve_device
@@ -102,8 +103,7 @@ def stage_model(cfg: RunConfig, *, trust_code: bool = False) -> StageModel:
     those of the run's own ``model`` / ``model_overrides`` always are. The training chain fuses the stage's
     depth source (:func:`di2_trl.policies.stage_train_depth`: warm-up, real depth) and starts from the cached
     ViT features with ``use_cache``; the ViT is a module of the chains either way."""
-    if cfg.train.num_threads:
-        torch.set_num_threads(cfg.train.num_threads)
+    set_torch_threads(cfg.train.num_threads)  # 0: one per free core (di2_trl.resources.torch_threads)
     model_cfg = effective_model_config(cfg)
     if model_cfg.head.normalize and not model_cfg.head.pose_low:
         if cfg.init_from:
@@ -130,7 +130,7 @@ def stage_data(cfg: RunConfig, chains: PolicyChains, dist: DistInfo) -> RunData:
     ds = open_run_dataset(cfg, dist)
     depth = get_stage(cfg.stage).depth_data
     features = (feature_cache(ds, chains.cfg, chains.modules["vit"], dist, cfg.cache_batch_size, depth=depth,
-                              device=cfg.train.device) if cfg.use_cache else None)
+                              device=cfg.train.device, num_threads=cfg.train.num_threads) if cfg.use_cache else None)
     return make_data(cfg, ds, features, dist, action_chunk=int(getattr(chains.modules["head"], "chunk", 1)))
 
 

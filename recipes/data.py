@@ -77,8 +77,9 @@ def open_run_dataset(cfg: RunConfig, dist: DistInfo) -> Any:
 
 
 def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInfo, batch_size: int,
-                  depth: bool = True, device: str = "cpu") -> TensorDictBase:
-    """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use."""
+                  depth: bool = True, device: str = "cpu", num_threads: int = 0) -> TensorDictBase:
+    """The dataset's frozen-ViT features for this ViT, built by rank 0 on first use (``num_threads``: the
+    build's torch threads, 0: :func:`di2_trl.resources.torch_threads`'s rule)."""
     from di2_trl.data.cache import build_feature_cache, load_feature_cache
     from di2_trl.policies import build_vit_encoder
 
@@ -86,7 +87,7 @@ def feature_cache(ds: Any, model_cfg: ModelConfig, vit: nn.Module, dist: DistInf
     encoder = build_vit_encoder(model_cfg, depth=depth, vit=vit)
     if dist.is_main:
         build_feature_cache(ds, encoder, batch_size=batch_size, device=resolve_device(device),
-                            progress=bars_enabled())
+                            progress=bars_enabled(), num_threads=num_threads)
     barrier(dist)
     return load_feature_cache(ds, encoder)
 

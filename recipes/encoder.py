@@ -33,6 +33,7 @@ from di2_trl.modules.depth_preprocess import RGBNormalize
 from di2_trl.modules.mae import MAEConfig, MAELoss
 from di2_trl.modules.vit import ENCODER_RECORD, ViT
 from di2_trl.recipes.train_stage import train_loop
+from di2_trl.resources import set_torch_threads
 from di2_trl.train import TrainConfig
 from di2_trl.train.config import OptimConfig, resolve_device
 from di2_trl.train.distributed import DistInfo
@@ -188,8 +189,7 @@ def save_vit(out: Path, vit: ViT, cfg: EncoderConfig, summary: dict[str, Any], f
 
 def main(cfg: EncoderConfig, resume: bool = False, overwrite: bool = False) -> Path:
     """Train the ViT by masked autoencoding; returns ``<out_dir>/vit.safetensors``."""
-    if cfg.train.num_threads:
-        torch.set_num_threads(cfg.train.num_threads)
+    set_torch_threads(cfg.train.num_threads)  # 0: one per free core (di2_trl.resources.torch_threads)
     dist = DistInfo()
     out = Path(cfg.out_dir)
     with own_run_dir(cfg.out_dir, resume=resume, overwrite=overwrite, is_main=True):

@@ -14,7 +14,6 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -36,6 +35,7 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
+from di2_trl.resources import set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.distributed import init_distributed
@@ -118,8 +118,7 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
     step's metrics."""
     optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
     evaluate = evaluate or (lambda: validate(loss, val(), dist))
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+    set_torch_threads(cfg.num_threads)  # 0: one per free core (di2_trl.resources.torch_threads)
     with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
         start = step = start_state(run, cfg.seed, resume)  # the resumed step, or 0 (seeded)
         meter, history = StepMeter(name, steps, start, dist), []

@@ -22,7 +22,13 @@ from di2_trl.data.finite import check_finite, nonfinite_rows, where
 from di2_trl.data.storage import Dataset
 from di2_trl.data.transforms import DecodeFrames
 from di2_trl.io import atomic_dir, atomic_write_json, read_json, sha256_file
-from di2_trl.resources import check_disk, exclusive_dir, memmap_like_allocated, remove_stale_temporaries
+from di2_trl.resources import (
+    check_disk,
+    exclusive_dir,
+    memmap_like_allocated,
+    remove_stale_temporaries,
+    torch_threads_for,
+)
 
 CACHE_DIR = "cache"
 CACHE_INFO = "cache.json"
@@ -79,12 +85,15 @@ def build_feature_cache(
     dtype: torch.dtype = torch.float16,
     progress: bool = True,
     overlap: bool | None = None,
+    num_threads: int = 0,
 ) -> Path:
     """Run ``encoder`` over every frame (``preprocess`` defaults to :class:`DecodeFrames`: RGB float
     [0, 1], depth metres) and store its ``out_keys`` as ``dtype``. Returns the cache directory;
     an existing valid cache for the same encoder is reused. ``overlap``: read the next batch in a thread
     while the encoder runs (default: on an accelerator only; on CPU the encoder keeps every core busy and
-    a reader thread only contends with it, docs/BENCHMARKS.md)."""
+    a reader thread only contends with it, docs/BENCHMARKS.md). ``num_threads``: the build's torch threads
+    (0: one per available core, less one for the reader thread, :func:`di2_trl.resources.torch_threads`); the
+    caller's count is restored after the build."""
     preprocess = preprocess if preprocess is not None else DecodeFrames(ds.cameras)
     key = encoder_key(encoder, preprocess)
     path = cache_dir(ds, key)
@@ -97,8 +106,9 @@ def build_feature_cache(
             return path
         remove_stale_temporaries(ds.root / CACHE_DIR)
         overlap = torch.device(device).type != "cpu" if overlap is None else overlap
-        return _build(ds, encoder, key, path, batch_size=batch_size, preprocess=preprocess, device=device,
-                      dtype=dtype, progress=progress, overlap=overlap)
+        with torch_threads_for(num_threads, busy_processes=1 if overlap else 0):
+            return _build(ds, encoder, key, path, batch_size=batch_size, preprocess=preprocess, device=device,
+                          dtype=dtype, progress=progress, overlap=overlap)
 
 
 def _build(ds: Dataset, encoder: TensorDictModuleBase, key: str, path: Path, *, batch_size: int,

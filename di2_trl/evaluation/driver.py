@@ -27,6 +27,7 @@ from di2_trl import keys
 from di2_trl.envs.parallel import SleepyParallelEnv
 from di2_trl.envs.queue import QUEUE_ITEM, EpisodeQueueEnv, TaskEnvFactory, split_slots
 from di2_trl.envs.vector import VectorEnv
+from di2_trl.resources import torch_threads
 
 # slot index (one per queue env, worker-major) -> that queue env's task-env factory
 SlotFactory = Callable[[int], TaskEnvFactory]
@@ -126,7 +127,8 @@ def run_episodes(
         if len(fns) == 1:
             base: EnvBase = fns[0]()
         else:
-            kw = {} if num_threads is None else {"num_threads": num_threads}
+            # this process runs the batched policy beside len(fns) env workers: it gets the cores they leave
+            kw = {"num_threads": torch_threads(num_threads or 0, busy_processes=len(fns))}
             base = SleepyParallelEnv(len(fns), fns, mp_start_method="spawn", **kw)
         env = TransformedEnv(base, transform()) if transform is not None else base
         collector = Collector(env, policy, frames_per_batch=len(shares) * steps_per_batch, **common)

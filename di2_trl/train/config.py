@@ -62,7 +62,7 @@ class TrainConfig(Config):
     # TorchRL's loggers (di2_trl.train.logging); wandb and mlflow when their package is installed
     logger: Literal["csv", "tensorboard", "wandb", "mlflow", "none"] = "csv"
     seed: int = 0
-    num_threads: int = 0  # 0 leaves torch's default
+    num_threads: int = 0  # 0: one per free core (di2_trl.resources.torch_threads); > 0 wins
     # same data, seed and thread count -> the same weights (torch.use_deterministic_algorithms, warn_only)
     deterministic: bool = True
     device: str = "auto"  # "auto": CUDA when available, else the CPU; "cpu", "cuda", "cuda:1"
