@@ -15,7 +15,7 @@ from torchrl.envs import EnvBase
 
 from di2_trl import keys
 from di2_trl.config import Config
-from di2_trl.envs.cameras import CAMERA_NAMES, extrinsics, intrinsics
+from di2_trl.envs.cameras import CAMERA_NAMES, DEFAULT_FRONT_VIEW, extrinsics, front_view, intrinsics
 from di2_trl.envs.controller import DiffIKController, mat_to_quat
 from di2_trl.envs.experts import TaskExpert
 from di2_trl.envs.render import CameraRenderer
@@ -77,6 +77,9 @@ class EnvConfig(Config):
     placement: str = "layout"
     layout_jitter: float = 0.03  # metres, per axis
     layout_yaw_jitter: float = 0.25  # radians
+    # the front camera's framing, versioned (envs.cameras.FRONT_VIEWS): "v1" (every dataset and checkpoint made
+    # before it existed) or "agentview" (LIBERO-like, the objects several pixels wide at 64 px)
+    front_view: str = DEFAULT_FRONT_VIEW
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -88,6 +91,7 @@ class EnvConfig(Config):
             raise ValueError(f"height/width must be >= 8, got {self.height}x{self.width}")
         if self.substeps < 1 or self.control_hz <= 0:
             raise ValueError(f"substeps must be >= 1 and control_hz > 0, got {self.substeps}, {self.control_hz}")
+        front_view(self.front_view)  # an unknown framing is refused here, naming the valid ones
         if self.placement not in ("layout", "scatter"):
             raise ValueError(f"placement must be 'layout' or 'scatter', got {self.placement!r}")
         if self.layout_jitter < 0 or self.layout_yaw_jitter < 0:
@@ -138,7 +142,7 @@ class TabletopEnv(EnvBase):
         self.max_steps = cfg.max_steps or self.task.max_steps
         self.world = build_world(self.task.objects, height=cfg.height, width=cfg.width,
                                  timestep=1.0 / cfg.control_hz / cfg.substeps, use_meshes=cfg.use_meshes,
-                                 depth_near=cfg.depth_near, depth_far=cfg.depth_far)
+                                 depth_near=cfg.depth_near, depth_far=cfg.depth_far, front=cfg.front_view)
         self.model = self.world.model
         self.data = mujoco.MjData(self.model)
         self.state = SceneState(self.world, self.data)

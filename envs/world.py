@@ -10,7 +10,7 @@ import numpy as np
 from dm_control import mjcf
 
 from di2_trl.envs.arm import ArmHandles, build_arm
-from di2_trl.envs.cameras import FRONT_FOVY, FRONT_POS, FRONT_TARGET, WRIST_FOVY, look_at_xyaxes
+from di2_trl.envs.cameras import DEFAULT_FRONT_VIEW, WRIST_FOVY, front_view, look_at_xyaxes
 from di2_trl.envs.objects import BUILDERS, ObjectInfo
 
 TABLE_HALF = (0.75, 0.6)
@@ -44,7 +44,10 @@ def build_world(
     use_meshes: bool = False,
     depth_near: float = 0.01,
     depth_far: float = 3.0,
+    front: str = DEFAULT_FRONT_VIEW,
 ) -> World:
+    """``front``: the front camera's framing (:data:`di2_trl.envs.cameras.FRONT_VIEWS`)."""
+    front_pos, front_target, front_fovy = front_view(front)
     root = mjcf.RootElement(model="di2_tabletop")
     root.compiler.angle = "radian"
     root.option.timestep = timestep
@@ -79,8 +82,8 @@ def build_world(
         for sy in (-1, 1):
             root.worldbody.add("geom", type="box", size=(0.03, 0.03, 0.37), contype=0, conaffinity=0,
                                pos=(TABLE_CENTER_X - 0.25 + sx * 0.7, sy * 0.55, -0.42), rgba=(0.4, 0.3, 0.2, 1))
-    root.worldbody.add("camera", name="front", pos=FRONT_POS, xyaxes=look_at_xyaxes(FRONT_POS, FRONT_TARGET),
-                       fovy=FRONT_FOVY)
+    root.worldbody.add("camera", name="front", pos=front_pos, xyaxes=look_at_xyaxes(front_pos, front_target),
+                       fovy=front_fovy)
     arm = build_arm(root, use_meshes=use_meshes)
     hand = root.find("body", arm.hand_body)
     # wrist camera: behind the palm, looking down the fingers (hand +z) with a slight tilt to them

@@ -17,6 +17,9 @@ from typing import Any
 from tensordict import TensorDictBase
 from torch import nn
 
+from di2_trl.checkpoint import read_header
+from di2_trl.data.manifest import MANIFEST
+from di2_trl.io import read_json
 from di2_trl.objectives import make_loss
 from di2_trl.recipes.common import (
     DistInfo,
@@ -56,6 +59,7 @@ from di2_trl.train.loop import (
     write_summary,
 )
 from di2_trl.train.rundir import own_run_dir
+from di2_trl.views import check_same_front_view
 
 
 @dataclasses.dataclass
@@ -74,6 +78,7 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     # model and weights: the variant's chains (frozen ViT included), from init_from (pre-training: fresh or
     # init_from); the modules the checkpoint lacks (a new depth perceiver, DCM, codebook) start fresh
     model = stage_model(cfg, trust_code=trust_code)
+    check_front_views(cfg, model.init_from)  # one camera framing for the data and the init weights
     chains = model.chains
     # data: windows of the run's datasets, with depth where the stage reads it (use_cache: frozen-ViT features)
     data = stage_data(cfg, chains, dist)
@@ -84,6 +89,19 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     core = make_loss(cfg.variant, stage.name, chains, cfg.loss, episodes=data.train_episode_lengths())
     loss = StageLoss(core, chains, stage.name, cfg.train, dist)
     return StageParts(model, data, params + loss.own_parameters(), loss)
+
+
+def check_front_views(cfg: RunConfig, init_from: Path | None) -> str:
+    """The one front-camera framing of the run's datasets (their manifests' ``env``) and of the ``init_from``
+    checkpoint (its ``extra["env"]``); a mix is refused naming each (records without one are "v1")."""
+    records: dict[str, Any] = {}
+    for d in cfg.datasets:
+        manifest = Path(d) / MANIFEST
+        if manifest.is_file():  # a missing one is reported when the dataset is opened
+            records[f"dataset {d}"] = read_json(manifest, "dataset manifest").get("env")
+    if init_from is not None and records:
+        records[f"init_from {init_from}"] = (read_header(init_from).get("extra") or {}).get("env")
+    return check_same_front_view(records, f"the '{cfg.stage}' run")
 
 
 def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from di2_trl.views import DEFAULT_FRONT_VIEW, FRONT_VIEW_NAMES
+
 HELP = "collect scripted-expert demonstrations into a dataset (rerun the same command to resume)"
 
 
@@ -34,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", choices=("raw", "zstd", "zlib"), default="raw",
                    help="image storage: raw memory maps, or lossless compressed chunks (zstd: 10-20x smaller; "
                         "see docs/CONTRACTS.md)")
+    p.add_argument("--front-view", choices=FRONT_VIEW_NAMES, default=DEFAULT_FRONT_VIEW,
+                   help="the front camera's framing (envs.cameras.FRONT_VIEWS; recorded in the manifest's env)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -43,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = CollectConfig(suite=args.suite, tasks=list(args.task), demos=args.demos, seed=args.seed, size=args.size,
                         keep_failed=args.keep_failed, expert_noise=args.expert_noise,
-                        expert_noise_phases=args.expert_noise_phases, layout=args.layout)
+                        expert_noise_phases=args.expert_noise_phases, layout=args.layout,
+                        env={"front_view": args.front_view} if args.front_view != DEFAULT_FRONT_VIEW else {})
     if args.backend == "ray" and (args.workers is not None or args.envs_per_worker is not None):
         raise ValueError("with --backend ray the workers are Ray actors: use --ray-workers, not --workers / "
                          "--envs-per-worker")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from di2_trl.views import FRONT_VIEW_NAMES
+
 HELP = "evaluate a checkpoint on a suite's fixed evaluation initial states (rerun the same command to resume)"
 
 
@@ -35,6 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", default="", help="the method's name in reports")
     p.add_argument("--device", default="auto", help="where the policy runs: auto (CUDA when available), cpu, cuda[:N]")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--front-view", choices=FRONT_VIEW_NAMES, default=None,
+                   help="the front camera's framing (default: the one the checkpoint was trained on)")
+    p.add_argument("--allow-front-view-change", action="store_true",
+                   help="evaluate in another --front-view than the checkpoint's training data (refused otherwise)")
     p.add_argument("--trust-code", action="store_true",
                    help="import the components that the checkpoint's config names by import path (pkg.mod:Obj); "
                         "without it such a checkpoint is refused (importing a path runs the code it names)")
@@ -48,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
                      ray_address=args.address, ray_workers=args.ray_workers,
                      envs_per_worker=args.envs_per_worker, depth_noise=args.depth_noise,
                      video=args.video, seed=args.seed, max_steps=args.max_steps, label=args.label, device=args.device,
-                     progress=not args.no_progress, trust_code=args.trust_code)
+                     progress=not args.no_progress, trust_code=args.trust_code, front_view=args.front_view,
+                     allow_front_view_change=args.allow_front_view_change)
     tasks = resolve_tasks(args.task, args.suite)
     res = evaluate(args.checkpoint, tasks, args.out, cfg)
     print(results_markdown(res))

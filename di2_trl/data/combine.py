@@ -14,6 +14,7 @@ from di2_trl.config import Config, ConfigError, load_yaml, save_yaml
 from di2_trl.data.frames import DEFAULT_CHUNK, FRAMES_DIR
 from di2_trl.data.manifest import CONFIG, DATA_DIR, FINAL_DIR, MANIFEST, VERIFIED, DatasetError
 from di2_trl.data.storage import Dataset, open_dataset, write_dataset
+from di2_trl.views import check_same_front_view
 
 
 @dataclasses.dataclass
@@ -80,6 +81,8 @@ def combine_datasets(sources: Sequence[str | Path | Dataset], out: str | Path, *
     out = Path(out)
     _prepare(out)
     ref = dss[0]
+    # one framing of the front camera (a record without one is "v1"), refused naming each source otherwise
+    check_same_front_view({str(d.root): d.manifest.get("env") for d in dss}, "combining datasets")
     for ds in dss[1:]:
         for cam in set(ref.cameras) | set(ds.cameras):
             a, b = ref.manifest["cameras"].get(cam), ds.manifest["cameras"].get(cam)

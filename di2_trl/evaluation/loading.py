@@ -101,11 +101,16 @@ def load_for_eval(path: str | Path, modality: str, variant: str | None = None, *
     return LoadedPolicy(path, header, chains, chain, modality, dict(env), recorded)
 
 
-def make_env_config(env: dict[str, Any], *, max_steps: int | None, cameras: tuple[str, ...], source: str):
-    """The EnvConfig to evaluate in: the training data's, with the step limit overridden."""
+def make_env_config(env: dict[str, Any], *, max_steps: int | None, cameras: tuple[str, ...], source: str,
+                    front_view: str | None = None, allow_front_view_change: bool = False):
+    """The EnvConfig to evaluate in: the training data's, with the step limit overridden. ``front_view``: the
+    front camera's framing (None: the training data's; another one is refused unless ``allow_front_view_change``,
+    :func:`di2_trl.views.eval_front_view`)."""
     from di2_trl.envs import EnvConfig
+    from di2_trl.views import eval_front_view
 
     data = dict(env)
+    data["front_view"] = eval_front_view(env, front_view, allow_change=allow_front_view_change, source=source)
     if max_steps is not None:
         data["max_steps"] = int(max_steps)
     try:

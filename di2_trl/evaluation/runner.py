@@ -38,6 +38,7 @@ from di2_trl.evaluation.summary import results_markdown
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
 from di2_trl.resources import exclusive_dir, remove_stale_temporaries
 from di2_trl.train.config import resolve_device
+from di2_trl.views import recorded_front_view
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "di2-eval-run/1"
@@ -77,6 +78,10 @@ class EvalConfig(Config):
     progress: bool = True
     # import the components the checkpoint's config names by import path (pkg.mod:Obj); refused otherwise
     trust_code: bool = False
+    # the front camera's framing (None: the one the checkpoint's training data was rendered with); another one is
+    # refused unless allow_front_view_change (di2_trl.views.eval_front_view)
+    front_view: str | None = None
+    allow_front_view_change: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -227,10 +232,14 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
     device = resolve_device(cfg.device)  # CUDA that is not there: refused before anything is written
     loaded = load_for_eval(ckpt, cfg.modality, trust_code=cfg.trust_code)
     env_cfg = make_env_config(loaded.env, max_steps=cfg.max_steps, cameras=tuple(loaded.chains.cfg.cameras),
-                              source=str(ckpt))
+                              source=str(ckpt), front_view=cfg.front_view,
+                              allow_front_view_change=cfg.allow_front_view_change)
     env_dict = env_cfg.to_dict()
     check_chunk_fits(loaded.chains, {t: env_cfg.max_steps or specs[t].max_steps for t in tasks}, ckpt)
-    fp = _fingerprint(loaded.header, ckpt, cfg, loaded.env)
+    # a run in another framing than the checkpoint's (allow_front_view_change) is another evaluation
+    changed = env_cfg.front_view != recorded_front_view(loaded.env)
+    fp = _fingerprint(loaded.header, ckpt, cfg, {**loaded.env, "front_view": env_cfg.front_view} if changed
+                      else loaded.env)
     # Ray missing or its cluster unreachable: refused before anything is written
     session = ray_session(cfg.ray_address) if cfg.backend == "ray" else contextlib.nullcontext(cfg.workers)
     # only now is anything written; one evaluation per directory at a time (the OS drops the lock on kill -9)
