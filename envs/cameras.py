@@ -15,13 +15,13 @@ FRONT_TARGET = (0.34, 0.0, 0.13)
 FRONT_FOVY = 58.0
 WRIST_FOVY = 75.0
 
-# chosen by measuring base tasks at 64 px (bench/front_view.py): the orange cube of
-# base/orange_cube_on_green_plate 5 px wide (v1: 2), no background (v1: 33 %), the hand in view at reset
+# chosen by measuring base tasks at 64 px (bench/front_view.py, first 4 base tasks): cubes 5-7 px wide (v1: 2-4),
+# no background (v1: 33 %), the hand in view at reset
 AGENTVIEW = ((0.95, 0.0, 0.66), (0.36, 0.0, 0.02), 42.0)
 
 # The front camera's framings, by version (EnvConfig.front_view; datasets and checkpoints record theirs). A
 # framing is never changed once shipped: a new one gets a new name.
-#   "v1": the original view; a 4 cm cube is about 2 px wide at 64 px and ~40 % of the image is background.
+#   "v1": the original view; a 4 cm cube is 2-4 px wide at 64 px, a third of the image is floor or beyond the table.
 #   "agentview": framed as LIBERO's agent view (closer and lower, the workspace filling the image); measured
 #     in tests/test_front_view.py and bench/front_view.py (cube width, background fraction).
 FRONT_VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
