@@ -189,6 +189,11 @@ def torch_threads(requested: int = 0, busy_processes: int = 0) -> int:
     return max(1, threads)
 
 
+def local_peers() -> int:
+    """The other ranks of a ``torchrun`` job on this machine (``LOCAL_WORLD_SIZE`` - 1; 0 outside one)."""
+    return max(0, (_env_int("LOCAL_WORLD_SIZE") or 1) - 1)
+
+
 def set_torch_threads(requested: int = 0, busy_processes: int = 0) -> int:
     """``torch.set_num_threads`` by :func:`torch_threads`; returns the count set."""
     import torch

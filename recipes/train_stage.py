@@ -38,7 +38,7 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
-from di2_trl.resources import set_torch_threads
+from di2_trl.resources import local_peers, set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.distributed import init_distributed
@@ -136,7 +136,8 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
     step's metrics."""
     optimizer, scheduler, steps = run.optimizer, run.scheduler, cfg.steps
     evaluate = evaluate or (lambda: validate(loss, val(), dist))
-    set_torch_threads(cfg.num_threads)  # 0: one per free core (di2_trl.resources.torch_threads)
+    # 0: one per free core, the other ranks on this machine counted busy (di2_trl.resources.torch_threads)
+    set_torch_threads(cfg.num_threads, busy_processes=local_peers())
     with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
         start = step = start_state(run, cfg.seed, resume)  # the resumed step, or 0 (seeded)
         meter, history = StepMeter(name, steps, start, dist), []

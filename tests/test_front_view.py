@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from di2_trl import keys
+from di2_trl import checkpoint, keys
 from di2_trl.data.collect import CollectConfig, collect
 from di2_trl.data.combine import combine_datasets
 from di2_trl.data.storage import episode_to_steps, open_dataset, write_dataset
@@ -136,11 +136,8 @@ def test_training_refuses_a_mix(tmp_path):
     # an init checkpoint of another framing than the data (extra["env"])
     ck = tmp_path / "ck"
     ck.mkdir()
-    header = {"format_version": 0, "variant": "rgb_rf", "config": {}, "tensors": {}, "extra": {"env": {}}}
-    (ck / "header.json").write_text(json.dumps(header))
-    from di2_trl import checkpoint
-
-    header["format_version"] = checkpoint.FORMAT_VERSION
+    header = {"format_version": checkpoint.FORMAT_VERSION, "variant": "rgb_rf", "config": {}, "tensors": {},
+              "extra": {"env": {}}}  # a checkpoint trained on v1 data (no front_view key)
     (ck / checkpoint.HEADER).write_text(json.dumps(header))
     with pytest.raises(FrontViewMismatch, match=r"init_from .*ck: front_view='v1'"):
         check_front_views(one, ck)

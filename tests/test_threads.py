@@ -84,7 +84,7 @@ def test_train_loop_uses_rule(cores, keep_threads, monkeypatch):
         raise Stop
 
     seen = []
-    monkeypatch.setattr(train_stage, "set_torch_threads", lambda n: seen.append(n) or 1)
+    monkeypatch.setattr(train_stage, "set_torch_threads", lambda n, busy_processes: seen.append((n, busy_processes)))
     monkeypatch.setattr(train_stage, "deterministic_algorithms", stop)
 
     class Cfg:
@@ -95,8 +95,52 @@ def test_train_loop_uses_rule(cores, keep_threads, monkeypatch):
     class Run:
         optimizer = scheduler = None
 
-    for requested in (0, 3):
+    for requested, local_world in ((0, "1"), (3, "1"), (0, "2")):
         Cfg.num_threads = requested
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", local_world)  # torchrun's ranks on this machine
         with pytest.raises(Stop):
             train_stage.train_loop(Run(), None, [], lambda: None, lambda: [], Cfg(), "t", None)
-    assert seen == [0, 3]
+    assert seen == [(0, 0), (3, 0), (0, 1)]
+
+
+@pytest.mark.parametrize(("overlap", "requested", "want"), [(False, 0, 2), (True, 0, 1), (True, 2, 2)])
+def test_cache_build_threads(cores, keep_threads, tmp_path, monkeypatch, overlap, requested, want):
+    """The feature-cache build runs at the rule's count (its read-ahead thread counted busy) and restores the
+    caller's count after."""
+    from di2_trl.data import cache
+    from di2_trl.data.storage import open_dataset
+    from di2_trl.data.synthetic import make_synthetic_dataset
+    from tests.test_data_cache import make_encoder
+
+    cores(2)
+    seen = []
+    build = cache._build
+    monkeypatch.setattr(cache, "_build", lambda *a, **kw: seen.append(torch.get_num_threads()) or build(*a, **kw))
+    torch.set_num_threads(1 if want == 2 else 2)
+    before = torch.get_num_threads()
+    ds = open_dataset(make_synthetic_dataset(tmp_path / "d", episodes_per_task=1, tasks=1, lengths=(5,), size=16))
+    cache.build_feature_cache(ds, make_encoder(), progress=False, overlap=overlap, num_threads=requested)
+    assert seen == [want] and torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize(("workers", "requested", "want"), [(2, None, 2), (3, None, 1), (1 + 1, 1, 1)])
+def test_eval_driver_counts_its_workers(cores, monkeypatch, workers, requested, want):
+    """The evaluation driver runs the batched policy beside ``workers`` env processes: its threads are the
+    cores they leave (at least 1), an explicit count wins."""
+    from di2_trl.evaluation import driver
+
+    cores(4)
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_env(n, fns, **kw):
+        seen.update(kw, n=n)
+        raise Stop
+
+    monkeypatch.setattr(driver, "SleepyParallelEnv", fake_env)
+    items = [(f"t{i}", i) for i in range(workers)]
+    with pytest.raises(Stop):
+        next(driver.run_episodes(items, lambda s: None, None, workers=workers, num_threads=requested))
+    assert seen["n"] == workers and seen["num_threads"] == want
