@@ -14,11 +14,13 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from di2_trl.checkpoint import read_header
 from di2_trl.config import ConfigError
+from di2_trl.data.manifest import MANIFEST
+from di2_trl.io import read_json
 from di2_trl.objectives import make_loss
 from di2_trl.policies import PolicyChains, stage_modules
 from di2_trl.recipes.common import (
@@ -38,6 +40,7 @@ from di2_trl.recipes.common import (
     stage_run_state,
     val_batches,
 )
+from di2_trl.resources import local_peers, set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.average import WeightAverage, shipped_weights
@@ -60,6 +63,7 @@ from di2_trl.train.loop import (
     write_summary,
 )
 from di2_trl.train.rundir import own_run_dir
+from di2_trl.views import check_same_front_view
 
 
 @dataclasses.dataclass
@@ -78,6 +82,7 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     # model and weights: the variant's chains (frozen ViT included), from init_from (pre-training: fresh or
     # init_from); the modules the checkpoint lacks (a new depth perceiver, DCM, codebook) start fresh
     model = stage_model(cfg, trust_code=trust_code)
+    check_front_views(cfg, model.init_from)  # one camera framing for the data and the init weights
     chains = model.chains
     # data: windows of the run's datasets, with depth where the stage reads it (use_cache: frozen-ViT features)
     data = stage_data(cfg, chains, dist)
@@ -106,6 +111,19 @@ def check_weight_decay(cfg: RunConfig, params: list[nn.Parameter], chains: Polic
         raise ConfigError(f"train.optim.weight_decay = {o.weight_decay}: stage '{cfg.stage}' trains none of the "
                           "parameters optim.decay=release decays (the fusion's cross-attention weights); set "
                           "train.optim.decay=all or drop the key")
+
+
+def check_front_views(cfg: RunConfig, init_from: Path | None) -> str:
+    """The one front-camera framing of the run's datasets (their manifests' ``env``) and of the ``init_from``
+    checkpoint (its ``extra["env"]``); a mix is refused naming each (records without one are "v1")."""
+    records: dict[str, Any] = {}
+    for d in cfg.datasets:
+        manifest = Path(d) / MANIFEST
+        if manifest.is_file():  # a missing one is reported when the dataset is opened
+            records[f"dataset {d}"] = read_json(manifest, "dataset manifest").get("env")
+    if init_from is not None and records:
+        records[f"init_from {init_from}"] = (read_header(init_from).get("extra") or {}).get("env")
+    return check_same_front_view(records, f"the '{cfg.stage}' run")
 
 
 def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
@@ -153,8 +171,8 @@ def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sampl
     the summary (``summary.json``) and each step's metrics."""
     optimizer, scheduler, steps, average = run.optimizer, run.scheduler, cfg.steps, run.average
     evaluate = evaluate or (lambda: validate(loss, val(), dist))
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+    # 0: one per free core, the other ranks on this machine counted busy (di2_trl.resources.torch_threads)
+    set_torch_threads(cfg.num_threads, busy_processes=local_peers())
     with deterministic_algorithms(cfg.deterministic):  # same data, seed, threads -> same weights
         start = step = start_state(run, cfg.seed, resume)  # the resumed step, or 0 (seeded)
         meter, history = StepMeter(name, steps, start, dist), []
