@@ -93,7 +93,7 @@ def test_train_loop_uses_rule(cores, keep_threads, monkeypatch):
         deterministic = False
 
     class Run:
-        optimizer = scheduler = None
+        optimizer = scheduler = average = None
 
     for requested, local_world in ((0, "1"), (3, "1"), (0, "2")):
         Cfg.num_threads = requested
