@@ -22,11 +22,13 @@ from torch import nn
 from di2_trl.checkpoint import (
     CheckpointError,
     load_into,
+    read_header,
     save_checkpoint,
 )
 from di2_trl.config import ConfigError, load_yaml, save_yaml
+from di2_trl.data.manifest import MANIFEST
 from di2_trl.data.windows import WindowConfig
-from di2_trl.io import atomic_dir
+from di2_trl.io import atomic_dir, read_json
 from di2_trl.modules.config import ModelConfig
 from di2_trl.objectives import LossConfig  # noqa: F401 - re-exported: the run config's loss section
 from di2_trl.policies import (  # noqa: F401 - re-exported: the one list of stages and variants
@@ -83,11 +85,12 @@ from di2_trl.resources import set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
 from di2_trl.train.average import WeightAverage
-from di2_trl.train.config import resolve_device
+from di2_trl.train.config import OptimConfig, resolve_device
 from di2_trl.train.distributed import DistInfo, barrier, data_parallel, init_distributed  # noqa: F401 - re-exported
 from di2_trl.train.logging import make_logger
 from di2_trl.train.loop import RunState
 from di2_trl.train.rundir import own_run_dir  # noqa: F401 - re-exported
+from di2_trl.views import check_same_front_view
 
 
 # ------------------------------------------------------------------------------------------ model
@@ -394,3 +397,42 @@ def restore_loss_state(loss: StageLoss, d: Path, state: dict[str, torch.Tensor] 
         raise CheckpointError(f"{d}: no state for the loss's own parameters ({sorted(loss.own_state_dict())}) in "
                               "its train state; cannot resume exactly")
     loss.load_own_state_dict(state, f"{d} (train state 'loss/*')")
+
+
+# ------------------------------------------------------------------------------------- checks
+def check_weight_decay(cfg: RunConfig, params: list[nn.Parameter], chains: PolicyChains) -> None:
+    """Refuse ``train.optim`` decay keys set away from their defaults where :func:`make_optimizer` decays nothing:
+    Adam (no decay), or ``decay: release`` at a stage that trains none of the parameters it decays."""
+    o, default = cfg.train.optim, OptimConfig()
+    changed = [f"train.optim.{k} = {getattr(o, k)!r}" for k in ("weight_decay", "decay")
+               if getattr(o, k) != getattr(default, k)]
+    if not changed:
+        return
+    if o.name != "adamw":
+        raise ConfigError(f"{', '.join(changed)}: optimiser '{o.name}' decays no weight; use train.optim.name=adamw")
+    ids = {id(p) for p in decayed_parameters(chains)}
+    if o.decay == "release" and not any(id(p) in ids for p in params) and o.weight_decay != default.weight_decay:
+        raise ConfigError(f"train.optim.weight_decay = {o.weight_decay}: stage '{cfg.stage}' trains none of the "
+                          "parameters optim.decay=release decays (the fusion's cross-attention weights); set "
+                          "train.optim.decay=all or drop the key")
+
+
+def check_front_views(cfg: RunConfig, init_from: Path | None) -> str:
+    """The one front-camera framing of the run's datasets (their manifests' ``env``) and of the ``init_from``
+    checkpoint (its ``extra["env"]``); a mix is refused naming each (records without one are "v1")."""
+    records: dict[str, Any] = {}
+    for d in cfg.datasets:
+        manifest = Path(d) / MANIFEST
+        if manifest.is_file():  # a missing one is reported when the dataset is opened
+            records[f"dataset {d}"] = read_json(manifest, "dataset manifest").get("env")
+    if init_from is not None and records:
+        records[f"init_from {init_from}"] = (read_header(init_from).get("extra") or {}).get("env")
+    return check_same_front_view(records, f"the '{cfg.stage}' run")
+
+
+def stage_average(chains: PolicyChains, stage: str, decay: float) -> WeightAverage | None:
+    """The exponential moving average of the parameters of the modules ``stage`` trains (``train.ema_decay``;
+    None when 0). The modules it does not train keep their weights, so averaging them would change nothing."""
+    if not decay:
+        return None
+    return WeightAverage({name: chains.modules[name] for name in stage_modules(chains, stage)}, decay)

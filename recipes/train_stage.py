@@ -17,23 +17,21 @@ from typing import Any
 from tensordict import TensorDictBase
 from torch import nn
 
-from di2_trl.checkpoint import read_header
-from di2_trl.config import ConfigError
-from di2_trl.data.manifest import MANIFEST
-from di2_trl.io import read_json
 from di2_trl.objectives import make_loss
-from di2_trl.policies import PolicyChains, stage_modules
 from di2_trl.recipes.common import (
     DistInfo,
     RunConfig,
     RunData,
     StageLoss,
     StageModel,
+    check_front_views,
+    check_weight_decay,
     decayed_parameters,
     load_run_config,
     run_name,
     save_final,
     set_trainable,
+    stage_average,
     stage_data,
     stage_logger,
     stage_model,
@@ -43,8 +41,7 @@ from di2_trl.recipes.common import (
 from di2_trl.resources import local_peers, set_torch_threads
 from di2_trl.stages import get_stage
 from di2_trl.train import TrainConfig
-from di2_trl.train.average import WeightAverage, shipped_weights
-from di2_trl.train.config import OptimConfig
+from di2_trl.train.average import shipped_weights
 from di2_trl.train.distributed import init_distributed
 from di2_trl.train.loop import (
     RunState,
@@ -63,7 +60,6 @@ from di2_trl.train.loop import (
     write_summary,
 )
 from di2_trl.train.rundir import own_run_dir
-from di2_trl.views import check_same_front_view
 
 
 @dataclasses.dataclass
@@ -96,36 +92,6 @@ def stage_parts(cfg: RunConfig, dist: DistInfo, *, trust_code: bool = False) -> 
     return StageParts(model, data, params + loss.own_parameters(), loss)
 
 
-def check_weight_decay(cfg: RunConfig, params: list[nn.Parameter], chains: PolicyChains) -> None:
-    """Refuse ``train.optim`` decay keys set away from their defaults where :func:`make_optimizer` decays nothing:
-    Adam (no decay), or ``decay: release`` at a stage that trains none of the parameters it decays."""
-    o, default = cfg.train.optim, OptimConfig()
-    changed = [f"train.optim.{k} = {getattr(o, k)!r}" for k in ("weight_decay", "decay")
-               if getattr(o, k) != getattr(default, k)]
-    if not changed:
-        return
-    if o.name != "adamw":
-        raise ConfigError(f"{', '.join(changed)}: optimiser '{o.name}' decays no weight; use train.optim.name=adamw")
-    ids = {id(p) for p in decayed_parameters(chains)}
-    if o.decay == "release" and not any(id(p) in ids for p in params) and o.weight_decay != default.weight_decay:
-        raise ConfigError(f"train.optim.weight_decay = {o.weight_decay}: stage '{cfg.stage}' trains none of the "
-                          "parameters optim.decay=release decays (the fusion's cross-attention weights); set "
-                          "train.optim.decay=all or drop the key")
-
-
-def check_front_views(cfg: RunConfig, init_from: Path | None) -> str:
-    """The one front-camera framing of the run's datasets (their manifests' ``env``) and of the ``init_from``
-    checkpoint (its ``extra["env"]``); a mix is refused naming each (records without one are "v1")."""
-    records: dict[str, Any] = {}
-    for d in cfg.datasets:
-        manifest = Path(d) / MANIFEST
-        if manifest.is_file():  # a missing one is reported when the dataset is opened
-            records[f"dataset {d}"] = read_json(manifest, "dataset manifest").get("env")
-    if init_from is not None and records:
-        records[f"init_from {init_from}"] = (read_header(init_from).get("extra") or {}).get("env")
-    return check_same_front_view(records, f"the '{cfg.stage}' run")
-
-
 def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust_code: bool = False) -> Path:
     """Train stage ``cfg.stage`` of ``cfg.variant``; returns ``<out_dir>/model``. An ``out_dir`` holding a run
     needs ``resume`` (continue from its last step checkpoint) or ``overwrite``; ``trust_code``: import the
@@ -147,14 +113,6 @@ def main(cfg: RunConfig, resume: bool = False, overwrite: bool = False, *, trust
                                 cfg.train, run_name(cfg), dist, stage_logger(cfg, dist), resume=resume)
         with shipped_weights(average):
             return save_final(cfg, model, data, summary, summary["steps"], dist)
-
-
-def stage_average(chains: PolicyChains, stage: str, decay: float) -> WeightAverage | None:
-    """The exponential moving average of the parameters of the modules ``stage`` trains (``train.ema_decay``;
-    None when 0). The modules it does not train keep their weights, so averaging them would change nothing."""
-    if not decay:
-        return None
-    return WeightAverage({name: chains.modules[name] for name in stage_modules(chains, stage)}, decay)
 
 
 def train_loop(run: RunState, loss: nn.Module, params: list[nn.Parameter], sample: Callable[[], TensorDictBase],
