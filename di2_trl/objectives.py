@@ -583,8 +583,8 @@ def make_loss(variant: str, stage: str, chains: Any, cfg: LossConfig | None = No
     if name == "codebook":
         return CodebookLoss(net)
     kw = {**(cfg.kwargs(variant) if cfg is not None else {}), **kw}
-    head = chains.cfg.head
-    if head.pose_low:  # action normalisation: the loss compares poses in the normalised space
+    head = getattr(chains.cfg, "head", None)
+    if head is not None and head.pose_low:  # action normalisation: the loss compares poses in the normalised space
         from di2_trl.modules.head import PoseNorm
 
         kw.setdefault("norm", PoseNorm(head.pose_low, head.pose_high))

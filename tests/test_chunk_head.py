@@ -176,3 +176,17 @@ def test_a_chunk_longer_than_a_step_limit_is_refused():
     with pytest.raises(ValueError, match=r"ck: head.chunk = 16 is longer than the step limit of \{'goal/x': 8\}"):
         check_chunk_fits(ch, {"goal/open_drawer": 200, "goal/x": 8}, "ck")
     check_chunk_fits(build_policy("rgb", CFG), {"goal/x": 1}, "ck")  # the LSTM head: one action per step
+
+
+def test_evaluation_carries_the_chunk_state_from_step_to_step():
+    """The rollout's policy wrapper writes back every recurrent-state key the chain writes: without the chunks and
+    their age, deployment would act on the newest chunk alone (no ensembling)."""
+    from di2_trl.evaluation.rollout import DeployedPolicy
+
+    ch = build_policy("rgb", chunk_cfg(4))
+    policy = DeployedPolicy(ch.deploy.eval())
+    for key in (keys.HISTORY_FEATURES, keys.HISTORY_LEN, keys.HISTORY_CHUNKS, keys.HISTORY_AGE):
+        assert ("next", *key) in policy.out_keys
+    td = frame_batch(chunk_cfg(4), 1, depth=False)
+    out = policy(td)
+    assert out["next", *keys.HISTORY_CHUNKS].shape == (1, 4, 4, 7) and int(out["next", *keys.HISTORY_AGE]) == 1

@@ -87,10 +87,10 @@ def test_duplicates_suggest_a_label_and_labels_tell_them_apart(tmp_path, capsys)
     assert main(["report", a, b, "--out", out, "--label", f"{b}=RGB-RF seed 1", "--reference", "RGB-RF seed 1"]) == 0
     text = (tmp_path / "r.md").read_text()
     assert "| RGB-RF seed 1 |" in text and "Δ vs RGB-RF seed 1" in text and "-30.0 (p=" in text
-    assert main(["report", a, "--out", out, "--label", f"{tmp_path / 'c'}=x"]) == 2
+    assert main(["report", a, "--out", out, "--overwrite", "--label", f"{tmp_path / 'c'}=x"]) == 2
     assert "is not one of the runs given" in capsys.readouterr().err
-    assert main(["report", a, b, "--out", out, "--reference", "rgb"]) == 2  # two rgb runs: the variant is ambiguous
-    assert main(["report", a, "--out", out, "--reference", "nope"]) == 2
+    assert main(["report", a, b, "--out", out, "--overwrite", "--reference", "rgb"]) == 2  # two rgb runs: the variant is ambiguous
+    assert main(["report", a, "--out", out, "--overwrite", "--reference", "nope"]) == 2
     assert "reference 'nope' is not among the runs" in capsys.readouterr().err
 
 

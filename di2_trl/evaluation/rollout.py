@@ -31,8 +31,9 @@ from di2_trl import keys
 from di2_trl.envs.queue import EpisodeQueueEnv
 from di2_trl.evaluation.driver import run_episodes, traj_task  # noqa: F401 - traj_task: re-exported
 
-# what the policy keeps in the collected data: the action, its rolling history (carried by step_mdp)
-_KEEP = [keys.ACTION, ("next", *keys.HISTORY_FEATURES), ("next", *keys.HISTORY_LEN)]
+# what the policy keeps in the collected data: the action and its recurrent state (carried by step_mdp): every
+# ("next", "history", ...) key the chain writes — the rolling window, and a chunk head's chunks and age
+_KEEP = [keys.ACTION]
 # depth tokens a video can show, in order of preference (the ones the fusion sees come first)
 VIDEO_TOKEN_KEYS = (keys.depth_q_tokens, keys.depth_pred_tokens, keys.depth_tokens)
 
@@ -47,7 +48,8 @@ class DeployedPolicy(TensorDictModuleBase):
         self.device = torch.device(device)
         self.chain = chain.to(self.device)
         self.in_keys = [k for k in chain.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
-        self.out_keys = list(_KEEP) + list(keep)
+        state = [k for k in chain.out_keys if isinstance(k, tuple) and k[:2] == ("next", keys.HISTORY)]
+        self.out_keys = [*_KEEP, *state, *keep]
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:

@@ -36,8 +36,12 @@ def _outputs(out: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.slow
-def test_reproduce_killed_then_rerun_equals_an_uninterrupted_study(tmp_path: Path) -> None:
+def test_reproduce_killed_then_rerun_equals_an_uninterrupted_study(tmp_path: Path, monkeypatch) -> None:
     from di2_trl.cli import main
+
+    # every run of the comparison at one torch thread (the killed one is a subprocess with OMP_NUM_THREADS=1): the
+    # thread rule (di2_trl.resources.torch_threads) honours it, and weights are only bit-equal at equal thread counts
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
 
     data = make_synthetic_dataset(tmp_path / "syn", episodes_per_task=3, tasks=1, size=16)
     pre = run_stage(tiny_run(data, tmp_path / "pre", train={"steps": 2}))
