@@ -89,7 +89,8 @@ def test_duplicates_suggest_a_label_and_labels_tell_them_apart(tmp_path, capsys)
     assert "| RGB-RF seed 1 |" in text and "Δ vs RGB-RF seed 1" in text and "-30.0 (p=" in text
     assert main(["report", a, "--out", out, "--overwrite", "--label", f"{tmp_path / 'c'}=x"]) == 2
     assert "is not one of the runs given" in capsys.readouterr().err
-    assert main(["report", a, b, "--out", out, "--overwrite", "--reference", "rgb"]) == 2  # two rgb runs: the variant is ambiguous
+    # two rgb runs: the variant is ambiguous
+    assert main(["report", a, b, "--out", out, "--overwrite", "--reference", "rgb"]) == 2
     assert main(["report", a, "--out", out, "--overwrite", "--reference", "nope"]) == 2
     assert "reference 'nope' is not among the runs" in capsys.readouterr().err
 
