@@ -32,6 +32,15 @@ def test_no_import_cycle_through_evaluation_or_envs():
     assert found == [], "\n".join(" -> ".join(ig.closed_path(graph, c)) for c in found)
 
 
+def test_the_whole_package_has_no_import_cycle():
+    """Issue #30's number: 0 circles among the modules of di2_trl, envs/ and recipes/, function-level imports included."""
+    ig = _graph_module()
+    graph = ig.import_graph(ROOT)
+    assert "di2_trl.recipes.train_stage" in graph and "di2_trl.study.phases" in graph
+    found = ig.cycles(graph)
+    assert found == [], "\n".join(" -> ".join(ig.closed_path(graph, c)) for c in found)
+
+
 def test_a_cycle_through_a_function_level_import_is_found(tmp_path):
     ig = _graph_module()
     root = _write(tmp_path, {
