@@ -33,7 +33,7 @@ def test_no_import_cycle_through_evaluation_or_envs():
 
 
 def test_the_whole_package_has_no_import_cycle():
-    """Issue #30's number: 0 circles among the modules of di2_trl, envs/ and recipes/, function-level imports included."""
+    """Issue #30's number: 0 circles among the modules of di2_trl, envs/ and recipes/ (function-level imports too)."""
     ig = _graph_module()
     graph = ig.import_graph(ROOT)
     assert "di2_trl.recipes.train_stage" in graph and "di2_trl.study.phases" in graph
