@@ -22,6 +22,9 @@ def test_quickstart_tiny(tmp_path, capsys):
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "| RGB-RF (rgb fine-tune) |" in text and "| DI² (ours) |" in text
+    # the two lines under the table: this run's paired trials, and the published study beside them
+    assert "**What 1 paired trials can show:**" in text and "no gap can be significant" in text
+    assert "**What they cannot:**" in text and "docs/RESULTS.md" in text
     summary = json.loads((out / "quickstart.json").read_text())
     assert set(summary["checkpoints"]) == {"warmup", "align", "codebook", "finetune", "rgb"}
     assert all(r["trials"] == 1 for r in summary["results"].values())

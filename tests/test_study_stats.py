@@ -237,7 +237,8 @@ def test_report_keys_of_the_config() -> None:
 def test_reports_rebuild_from_stored_files(tmp_path: Path) -> None:
     from di2_trl.config import save_yaml
     from di2_trl.study.config import ReproduceConfig
-    from di2_trl.study.republish import republish
+    from di2_trl.study.headline import read_headline
+    from di2_trl.study.republish import main, republish
 
     root = tmp_path / "docs" / "results"
     top = ReproduceConfig(tasks=[TASK], trials=8, seeds=2)
@@ -254,14 +255,19 @@ def test_reports_rebuild_from_stored_files(tmp_path: Path) -> None:
         (d / "timing.json").write_text(json.dumps({"phases": {"train": 60.0}, "runs": 1, "total_s": 60.0}))
         (d / "machine.json").write_text(json.dumps({"cpus": 2, "platform": "test", "python": "3.11",
                                                     "date": "2026-12-18"}))
-    page = republish(root, tmp_path / "docs" / "RESULTS.md", header="> rebuilt")
-    text = page.read_text()
+    (tmp_path / "header.md").write_text("> rebuilt")
+    assert main([str(root), str(tmp_path / "docs" / "RESULTS.md"), str(tmp_path / "header.md"),
+                 "--headline", str(tmp_path / "headline.json")]) == 0
+    text = (tmp_path / "docs" / "RESULTS.md").read_text()
     assert text.startswith("# Results") and "> rebuilt" in text and "**Verdict rule**" in text
     cl = json.loads((root / "claims.json").read_text())
     head = cl["di2_beats_rgb_rf"]
     assert (head["only_a"], head["only_b"], head["n"]) == (11, 0, 16) and head["seeds"] == 2
     assert head["p"] == stats.mcnemar_exact(11, 0) and head["seed_test"]["df"] == 1
     assert "](results/seed1/RESULTS.md)" in text
+    headline = read_headline(tmp_path / "headline.json")  # what the quickstart cites
+    assert (headline["a"], headline["b"], headline["n"], headline["seeds"]) == (head["a"], 0.0, 16, 2)
+    assert headline["protocol"].startswith("1 tasks × 8 initial states × 2 seeds, 20 demonstrations per task")
     assert "needs ≥ 2 seeds" in (root / "seed0" / "RESULTS.md").read_text()
     # a seed's method evaluated at another trial count: the rebuild refuses, naming both files
     _result("rgb", [False] * 6, seed=1).save(root / "seed1" / "eval" / "rgb" / "rgb")

@@ -3,7 +3,8 @@
 (:mod:`di2_trl.study.report`), then the page (``docs/RESULTS.md``) with its links re-rooted as
 :func:`~di2_trl.study.report.publish` writes them.
 
-    python -m di2_trl.study.republish docs/results docs/RESULTS.md
+    python -m di2_trl.study.republish docs/results docs/RESULTS.md [HEADER_MD]
+        [--headline di2_trl/assets/study_headline.json]
 
 Reads, per seed ``seed<k>/``: ``reproduce.yaml``, ``eval/{rgb,rgbd}/<method>/results.json``,
 ``analysis/actions/action_error.json`` and ``analysis/closed_loop/closed_loop.json`` (where present),
@@ -14,6 +15,7 @@ are left as they are (their tables do not depend on the verdict rule).
 
 from __future__ import annotations
 
+import argparse
 import re
 import sys
 from pathlib import Path
@@ -23,6 +25,7 @@ from di2_trl.config import load_yaml
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
 from di2_trl.study.config import ReproduceConfig, confirmatory_states
+from di2_trl.study.headline import write_headline
 from di2_trl.study.report import results_markdown, study_claims
 from di2_trl.study.seeds_report import pooled_claims, seeds_markdown
 
@@ -115,7 +118,28 @@ def republish(results_dir: str | Path, dest_md: str | Path, header: str = "") ->
     return dest_md
 
 
+def protocol_line(cfg: ReproduceConfig, seeds: int) -> str:
+    """What a study ran, in one line (for the headline file)."""
+    return (f"{len(cfg.tasks)} tasks × {cfg.headline_trials or cfg.trials} initial states × {seeds} seeds, "
+            f"{cfg.demos} demonstrations per task, fine-tuned from `{cfg.init_from}`")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m di2_trl.study.republish", description=__doc__.split("\n\n")[0])
+    p.add_argument("results_dir")
+    p.add_argument("dest_md")
+    p.add_argument("header_md", nargs="?", help="Markdown put under the page's title")
+    p.add_argument("--headline", metavar="PATH", help="also write the pooled DI² − RGB-RF headline there "
+                   "(the package's copy: di2_trl/assets/study_headline.json, which the quickstart cites)")
+    args = p.parse_args(argv)
+    republish(args.results_dir, args.dest_md, Path(args.header_md).read_text() if args.header_md else "")
+    if args.headline:
+        root = Path(args.results_dir)
+        cfg = load_yaml(ReproduceConfig, root / "reproduce.yaml")
+        seeds = sum(1 for d in root.glob("seed*") if d.is_dir()) or 1
+        write_headline(read_json(root / "claims.json", "the pooled claims"), protocol_line(cfg, seeds), args.headline)
+    return 0
+
+
 if __name__ == "__main__":
-    if len(sys.argv) not in (3, 4):
-        sys.exit("usage: python -m di2_trl.study.republish RESULTS_DIR DEST_MD [HEADER_MD]")
-    republish(sys.argv[1], sys.argv[2], Path(sys.argv[3]).read_text() if len(sys.argv) == 4 else "")
+    sys.exit(main())
