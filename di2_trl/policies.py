@@ -25,6 +25,7 @@ from torch import nn
 
 from di2_trl import keys
 from di2_trl.modules.chunk_head import ChunkActionHead, ChunkEnsembleHead
+from di2_trl.modules.cnn import cnn_component
 from di2_trl.modules.codebook import DepthAwareCodebook, codebook_module
 from di2_trl.modules.config import ModelConfig, component_args, component_target
 from di2_trl.modules.contracts import SLOTS, check_component
@@ -176,7 +177,9 @@ Factory = Callable[..., nn.Module]  # factory(cfg: ModelConfig, **args from the 
 REGISTRY: dict[str, dict[str, Factory]] = {
     "vit": {"vit": lambda c: make_vit(c.vit),
             # a Hugging Face CLIP / SigLIP / DINOv2 from a local directory: {vit: {target: hf, path: DIR}}
-            "hf": hf_component},
+            "hf": hf_component,
+            # a small CNN trained end to end (the peer of a frozen ViT): {vit: cnn} or {vit: {target: cnn, form: ...}}
+            "cnn": cnn_component},
     "text": {
         "hashed": lambda c: make_text_encoder(c.text.replace(kind="hashed"), c.width),
         "minilm": lambda c: make_text_encoder(c.text.replace(kind="minilm"), c.width),
