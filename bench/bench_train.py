@@ -3,6 +3,7 @@
 
     python bench/bench_train.py                       # a synthetic 64 px dataset, the shipped model size
     python bench/bench_train.py --data runs/data/base_64 --steps 10
+    python bench/bench_train.py --only pretrain --peer --steps 30 --batch-size 16   # + the CNN peer (cnn_peer.yaml)
 
 Prints a Markdown table (the one in docs/BENCHMARKS.md, "## Training"). Measures, never asserts.
 """
@@ -66,6 +67,8 @@ def main() -> None:
     ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                     help="model config override of the (fresh) pre-trained policy, e.g. vit.depth=4")
     ap.add_argument("--only", action="append", default=[], help="stage(s) to time (default: all)")
+    ap.add_argument("--peer", action="store_true",
+                    help="also time recipes/configs/cnn_peer.yaml: pre-training a CNN end to end on images")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -100,6 +103,13 @@ def main() -> None:
         print(f"{stage:9s} {variant:5s} cache {c['windows_per_s']:8.1f} win/s (wait {100 * c['data_wait_frac']:.1f}%)"
               f"  images {n['windows_per_s']:7.1f} win/s (wait {100 * n['data_wait_frac']:.1f}%)"
               f"  speed-up {c['windows_per_s'] / n['windows_per_s']:.1f}x", flush=True)
+    if args.peer:  # the CNN trains, so it has no cached row: images only
+        cfg = load_yaml(RunConfig, CONFIG_DIR / "cnn_peer.yaml", [*common, f"out_dir={tmp / 'peer'}"])
+        n = time_stage(cfg, args.steps)
+        print(f"pretrain  cnn peer (images, CNN trained) {n['windows_per_s']:7.1f} win/s "
+              f"({1 / n['step_s']:.2f} steps/s at batch {cfg.train.batch_size}, wait {100 * n['data_wait_frac']:.1f}%; "
+              f"forward {n['forward_ms']:.0f} ms, backward {n['backward_ms']:.0f} ms; {n['trainable']:,} trainable)",
+              flush=True)
     print("\n| stage | windows/s, cache | windows/s, images | speed-up | data wait, cache | data wait, images |")
     print("|---|---|---|---|---|---|")
     for name, res in rows:

@@ -185,3 +185,23 @@ def test_bad_images_name_the_shape():
         enc(torch.zeros(2, 1, 32, 32))
     with pytest.raises(ValueError, match="expected a normalised float image, got dtype torch.uint8"):
         enc(torch.zeros(2, 3, 32, 32, dtype=torch.uint8))
+
+
+def test_the_peer_recipe_is_the_shipped_recipe_with_the_cnn_the_shift_and_the_chunk_head():
+    from di2_trl.recipes.common import CONFIG_DIR, load_run_config
+
+    peer = load_run_config(CONFIG_DIR / "cnn_peer.yaml", stage="pretrain")
+    shipped = load_run_config(CONFIG_DIR / "pretrain.yaml", stage="pretrain")
+    assert not peer.use_cache and not peer.model.vit.freeze and peer.init_from == ""
+    assert peer.window.random_shift == {"front": 4, "wrist": 4} and peer.loss.pose_loss == "l1"
+    assert peer.model.components["head"] == "chunk" and peer.model.head.chunk == 8
+    assert (peer.train.steps, peer.train.batch_size, peer.train.optim.decay) == (6000, 16, "all")  # the shipped run's
+    # the rest as pretrain.yaml: the same policy around the encoder, the same optimiser
+    assert peer.train.optim.replace(decay="release") == shipped.train.optim
+    for part in ("perceiver", "fusion", "text", "dcm", "codebook", "preprocess"):
+        assert getattr(peer.model, part) == getattr(shipped.model, part), part
+    assert peer.model.width == shipped.model.width
+    assert peer.model.head.replace(chunk=shipped.model.head.chunk) == shipped.model.head
+    assert peer.window.replace(random_shift={}) == shipped.window
+    enc = build_policy("rgb", peer.model).modules["vit"]
+    assert isinstance(enc, CNNEncoder) and enc(torch.zeros(1, 3, 64, 64)).shape == (1, 64, 64)
