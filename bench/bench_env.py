@@ -15,19 +15,42 @@ The ParallelEnv rows are also compared with the same ParallelEnv of 1 worker (it
 ``--envs-per-worker K`` adds one process stepping ``K`` envs (``envs.VectorEnv``; TorchRL's
 ``SerialEnv`` for comparison) and 2 ParallelEnv workers each holding such a batch (ParallelEnv batch
 ``[2, K]``): one message then carries K env steps, so the parent's share of each step shrinks.
+
+``--ratio``: the env step evaluation runs against *bare MuJoCo* doing the same physics and the same renders.
+
+    python bench/bench_env.py --ratio [--task base/stack_green_on_orange] [--size 64] [--steps 200] [--rounds 8]
+                              [--modality rgb] [--against REV] [--profile-steps 300]
+
+The env is evaluation's (``evaluation.rollout.TaskQueueEnv`` of ``make_task_env`` with ``InitTracker``: the
+policy's history primer left out, its cost is the policy's), zero action, the step limit raised so that no
+reset falls in a timed window; ``--modality`` says what the evaluated policy reads (``rgb``: the DI² RGB-only
+deployment). Bare MuJoCo is a second env of the same task stepped by hand: ``controller.apply`` +
+``mj_step(nstep=substeps)`` + the same ``CameraRenderer.render`` call the env makes (RGB, and depth where the
+env renders it), no TensorDict, no TorchRL. Each round times both in turn (order alternating) in a worker
+process; printed: the per-round ratio env / bare, median [min-max]. ``--against REV`` runs a second worker on
+the tree of git revision ``REV`` (``git archive``, into a temporary directory) in the same rounds: its ratio,
+and the env's speed here against there, per round. Then a cProfile of ``--profile-steps`` env steps here, its
+time grouped by where it goes.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+if __name__ == "__main__" and "--ratio-worker" in sys.argv:  # a worker of --ratio imports the tree it is given
+    sys.path.insert(0, sys.argv[sys.argv.index("--ratio-worker") + 1])
+else:
+    sys.path.insert(0, str(ROOT))
 
 
 def make(task: str, size: int, render: bool = True, strings: bool = True):
@@ -124,6 +147,223 @@ def _rate(env, env_steps: int, width: int) -> float:
     return width * steps / run(env, steps)[0]
 
 
+RATIO_TASK = "base/stack_green_on_orange"
+_READY = "RATIO-READY "
+_TIMES = "RATIO-TIMES "
+
+
+def _ratio_envs(task: str, size: int, modality: str):  # noqa: ANN202 - returns TorchRL / MuJoCo objects
+    """Evaluation's env of ``task`` (see ``--ratio``), reset, and the task env inside it (stepped by hand
+    for bare MuJoCo)."""
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from di2_trl import envs
+    from di2_trl.evaluation.rollout import TaskQueueEnv
+
+    spec = envs.get_task(task)
+    cfg = envs.EnvConfig(height=size, width=size, max_steps=100_000).to_dict()  # no reset in a timed window
+    env = TransformedEnv(TaskQueueEnv([(spec.name, spec.eval_seeds[0])], cfg, modality), InitTracker())
+    td = env.reset()
+    inner = env.base_env._env
+    while isinstance(inner, TransformedEnv):  # the depth keys' ExcludeTransform, where the tree has one
+        inner = inner.base_env
+    return env, td, inner
+
+
+def _env_steps(env, td, n: int):  # noqa: ANN001, ANN202
+    import torch
+
+    zero = torch.zeros(7)
+    for _ in range(n):
+        td["action"] = zero
+        _, td = env.step_and_maybe_reset(td)
+    return td
+
+
+def _bare_steps(inner, n: int) -> None:  # noqa: ANN001
+    """Controller, physics and the renders the env makes, nothing else."""
+    import mujoco
+    import numpy as np
+
+    model, data, ctrl, renderer = inner.model, inner.data, inner.controller, inner._renderer
+    substeps, zero = inner.config.substeps, np.zeros(7)
+    for _ in range(n):
+        ctrl.apply(data, zero)
+        mujoco.mj_step(model, data, nstep=substeps)
+        renderer.render(data)
+
+
+def _ratio_worker(task: str, size: int, modality: str) -> None:
+    """Reads ``[steps, env_first]`` lines on stdin, answers the seconds of both loops; ``null`` ends."""
+    import torch
+
+    import di2_trl
+
+    torch.set_num_threads(1)
+    env, td, inner = _ratio_envs(task, size, modality)
+    td = _env_steps(env, td, 10)  # warm-up: GL context, first renders
+    _bare_steps(inner, 10)
+    print(_READY + json.dumps(str(Path(di2_trl.__file__).resolve().parents[1])), flush=True)
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        if cmd is None:
+            break
+        steps, env_first = cmd
+        times: dict[str, float] = {}
+        for what in ("env", "bare") if env_first else ("bare", "env"):
+            t0 = time.perf_counter()
+            if what == "env":
+                td = _env_steps(env, td, steps)
+            else:
+                _bare_steps(inner, steps)
+            times[what] = time.perf_counter() - t0
+        print(_TIMES + json.dumps(times), flush=True)
+    env.close()
+
+
+def _export_tree(rev: str, dest: Path) -> Path:
+    """The files of git revision ``rev`` under ``dest``, importable as ``di2_trl`` (its ``envs`` and
+    ``recipes`` linked where the package maps them)."""
+    import io
+    import tarfile
+
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev], capture_output=True, check=False)
+    if tar.returncode != 0:
+        raise SystemExit(f"--against {rev}: git archive failed: {tar.stderr.decode().strip()}")
+    with tarfile.open(fileobj=io.BytesIO(tar.stdout)) as t:
+        t.extractall(dest, filter="data")
+    for sub in ("envs", "recipes"):
+        (dest / "di2_trl" / sub).symlink_to(Path("..") / sub)
+    return dest
+
+
+class _RatioWorker:
+    def __init__(self, tree: Path, task: str, size: int, modality: str) -> None:
+        self.tree = tree.resolve()
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--ratio-worker", str(self.tree), task, str(size),
+             modality], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(self.tree))
+        got = Path(json.loads(self._read(_READY)))
+        if got != self.tree:  # the worker must measure the tree it was given, not the installed one
+            raise SystemExit(f"the worker for {self.tree} imported di2_trl from {got}")
+
+    def _read(self, prefix: str) -> str:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if line.startswith(prefix):
+                return line[len(prefix):]
+        raise SystemExit(f"the worker on {self.tree} ended (exit {self.proc.wait()})")
+
+    def times(self, steps: int, env_first: bool) -> dict[str, float]:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps([steps, env_first]) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self._read(_TIMES))
+
+    def close(self) -> None:
+        if self.proc.poll() is None and self.proc.stdin is not None:
+            self.proc.stdin.write("null\n")
+            self.proc.stdin.close()
+        self.proc.wait()
+
+
+def _profile_breakdown(task: str, size: int, modality: str, steps: int) -> list[tuple[str, float]]:
+    """(part, seconds) of ``steps`` env steps under cProfile, the first being the total."""
+    import cProfile
+    import pstats
+
+    env, td, _ = _ratio_envs(task, size, modality)
+    td = _env_steps(env, td, 10)
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    _env_steps(env, td, steps)
+    prof.disable()
+    total = time.perf_counter() - t0
+    env.close()
+    stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+
+    def cum(func: str, file: str = "") -> float:
+        return sum(v[3] for (f, _, fn), v in stats.items() if fn == func and f.endswith(file))
+
+    def own(func: str) -> float:  # a C function's time (its callees are not profiled)
+        return sum(v[2] for (_, _, fn), v in stats.items() if func in fn)
+
+    render = cum("render", "envs/render.py")
+    gl = {"mjr_render": own("mjr_render"), "mjr_readPixels": own("mjr_readPixels"),
+          "mjv scene / camera / lights": own("mjv_updateScene") + own("mjv_updateCamera") + own("mjv_makeLights")}
+    step = cum("_step", "envs/env.py")
+    observation = cum("_observation", "envs/env.py")
+    advance = cum("_advance", "envs/env.py")
+    apply, mj_step = cum("apply", "envs/controller.py"), own("mj_step")
+    success = cum("task_success", "envs/tasks/spec.py")
+    checks = cum("_state_is_bad", "envs/env.py") + cum("_warning_counts", "envs/env.py")
+    return [
+        ("env step (step_and_maybe_reset), under cProfile", total),
+        ("render (CameraRenderer.render)", render),
+        *[(f"  {k}", v) for k, v in gl.items()],
+        ("  the rest of render: read-back arrays, flips, depth linearisation", render - sum(gl.values())),
+        ("mj_step", mj_step),
+        ("controller.apply (IK)", apply),
+        ("task_success", success),
+        ("divergence checks (warnings, finite state)", checks),
+        ("the rest of _advance", advance - apply - mj_step - success - checks),
+        ("observation TensorDict (_observation less render)", observation - render),
+        ("the rest of the task env's _step (reward, done flags)", step - observation - advance),
+        ("TorchRL step, transforms, queue env, step_mdp", total - step),
+    ]
+
+
+def ratio_main(a: argparse.Namespace) -> int:
+    load = os.getloadavg()[0]
+    trees = {"this tree": ROOT}
+    tmp = tempfile.TemporaryDirectory(prefix="bench_env_") if a.against else None
+    if tmp is not None:
+        trees[a.against] = _export_tree(a.against, Path(tmp.name))
+    workers = {name: _RatioWorker(tree, a.task, a.size, a.modality) for name, tree in trees.items()}
+    rounds: dict[str, list[dict[str, float]]] = {name: [] for name in workers}
+    try:
+        for r in range(a.rounds):
+            names = list(workers) if r % 2 == 0 else list(workers)[::-1]
+            for name in names:
+                rounds[name].append(workers[name].times(a.steps, env_first=r % 2 == 0))
+    finally:
+        for w in workers.values():
+            w.close()
+        if tmp is not None:
+            tmp.cleanup()
+
+    def spread(r: list[float], unit: str = "x") -> str:
+        return f"{statistics.median(r):.2f}{unit} [{min(r):.2f}-{max(r):.2f}]"
+
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average before "
+          f"{load:.1f}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    print(f"task {a.task}, {a.size}x{a.size}, cameras front+wrist, modality {a.modality} (evaluation's env), "
+          f"zero action; {a.rounds} rounds of {a.steps} steps")
+    for name, rs in rounds.items():
+        env_ms = [1e3 * t["env"] / a.steps for t in rs]
+        bare_ms = [1e3 * t["bare"] / a.steps for t in rs]
+        print(f"{name:12s} env step {statistics.median(env_ms):5.2f} ms, bare MuJoCo {statistics.median(bare_ms):5.2f}"
+              f" ms; env / bare {spread([t['env'] / t['bare'] for t in rs])}")
+    if a.against:
+        here, there = rounds["this tree"], rounds[a.against]
+        print(f"env step speed, this tree / {a.against}: "
+              f"{spread([o['env'] / n['env'] for n, o in zip(here, there, strict=True)])} (per round)")
+        print(f"bare MuJoCo speed, this tree / {a.against}: "
+              f"{spread([o['bare'] / n['bare'] for n, o in zip(here, there, strict=True)])} (per round)")
+    if a.profile_steps > 0:
+        import torch
+
+        torch.set_num_threads(1)
+        parts = _profile_breakdown(a.task, a.size, a.modality, a.profile_steps)
+        total = parts[0][1]
+        print(f"where the env step goes (this tree, cProfile of {a.profile_steps} steps; the profiler inflates the "
+              "Python parts):")
+        for name, sec in parts:
+            print(f"  {name:62s} {1e3 * sec / a.profile_steps:6.3f} ms  {100 * sec / total:5.1f} %")
+    return 0
+
+
 def main() -> int:
     import torch
 
@@ -132,12 +372,21 @@ def main() -> int:
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="goal/red_cube_on_plate")
-    p.add_argument("--steps", type=int, default=320, help="env steps per configuration per round")
+    p.add_argument("--task", default=None, help=f"default goal/red_cube_on_plate; --ratio: {RATIO_TASK}")
+    p.add_argument("--steps", type=int, default=None, help="env steps per configuration per round (320; --ratio 200)")
     p.add_argument("--rounds", type=int, default=8)
-    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--size", type=int, default=None, help="image size (128; --ratio: 64, evaluation's)")
     p.add_argument("--envs-per-worker", type=int, default=4, help="K for the batched rows; 0: skip")
+    p.add_argument("--ratio", action="store_true", help="evaluation's env step against bare MuJoCo (see above)")
+    p.add_argument("--modality", default="rgb", choices=("rgb", "rgbd"), help="--ratio: what the policy reads")
+    p.add_argument("--against", default="", help="--ratio: also measure the tree of this git revision")
+    p.add_argument("--profile-steps", type=int, default=300, help="--ratio: env steps to profile; 0: skip")
     a = p.parse_args()
+    a.task = a.task or (RATIO_TASK if a.ratio else "goal/red_cube_on_plate")
+    a.size = a.size or (64 if a.ratio else 128)
+    a.steps = a.steps or (200 if a.ratio else 320)
+    if a.ratio:
+        return ratio_main(a)
     task, size, k = a.task, a.size, a.envs_per_worker
 
     def par(fn, n: int = 2, **kw):  # noqa: ANN001, ANN003, ANN202
@@ -208,4 +457,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    if "--ratio-worker" in sys.argv:
+        _tree, _task, _size, _modality = sys.argv[sys.argv.index("--ratio-worker") + 1:][:4]
+        _ratio_worker(_task, int(_size), _modality)
+        sys.exit(0)
     sys.exit(main())
