@@ -111,6 +111,10 @@ class TabletopEnv(EnvBase):
     that a policy's NaN fails its episode instead of the whole evaluation. ``success`` is never set in an
     episode that diverged or received a non-finite action.
 
+    ``depth=False``: no depth at all, neither in the observation spec nor in the observations, and the z-buffer is
+    not read back: the env of a policy that reads RGB only (evaluation with modality ``"rgb"``); a dataset needs
+    depth, so data collection keeps the default.
+
     ``init_seeds``: the initial states of the coming resets, in order; once they are used up a reset raises,
     unless ``repeat_init_seeds``, with which they start again from the first (an evaluation env that a stock
     ``rollout``, ``check_env_specs`` or collector resets any number of times; each step carries its
@@ -127,6 +131,7 @@ class TabletopEnv(EnvBase):
         strings: bool = True,
         nonfinite_action: str = "raise",
         repeat_init_seeds: bool = False,
+        depth: bool = True,
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         if nonfinite_action not in NONFINITE_ACTION_MODES:
@@ -139,6 +144,7 @@ class TabletopEnv(EnvBase):
         # False: no instruction / task-name entries. A string makes ParallelEnv pickle it through a pipe
         # every step; a worker whose task the parent knows (data collection) need not send it.
         self.strings = strings
+        self.depth = depth
         self.max_steps = cfg.max_steps or self.task.max_steps
         self.world = build_world(self.task.objects, height=cfg.height, width=cfg.width,
                                  timestep=1.0 / cfg.control_hz / cfg.substeps, use_meshes=cfg.use_meshes,
@@ -177,7 +183,8 @@ class TabletopEnv(EnvBase):
         near, far = self._near_far()
         obs = {
             keys.RGB: Composite({c: Bounded(0, 255, (3, h, w), dtype=torch.uint8) for c in cfg.cameras}),
-            keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras}),
+            **({keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras})}
+               if self.depth else {}),
             keys.PROPRIO: Unbounded((PROPRIO_DIM,), dtype=torch.float32),
             **({keys.INSTRUCTION: NonTensor(shape=(), example_data=self.task.instruction),
                 keys.TASK_NAME: NonTensor(shape=(), example_data=self.task.name)} if self.strings else {}),
@@ -368,19 +375,21 @@ class TabletopEnv(EnvBase):
         rgb, depth = {}, {}
         if cfg.render:
             if self._renderer is None:
-                self._renderer = CameraRenderer(self.model, cfg.cameras, cfg.height, cfg.width)
+                self._renderer = CameraRenderer(self.model, cfg.cameras, cfg.height, cfg.width, depth=self.depth)
             for c, (im, dp) in self._renderer.render(d).items():
                 rgb[c] = torch.from_numpy(im)
-                depth[c] = torch.from_numpy(dp)
+                if dp is not None:
+                    depth[c] = torch.from_numpy(dp)
         else:
             near, far = self._near_far()
             for c in cfg.cameras:
                 rgb[c] = torch.zeros(3, cfg.height, cfg.width, dtype=torch.uint8)
-                depth[c] = torch.full((1, cfg.height, cfg.width), far, dtype=torch.float32)
+                if self.depth:
+                    depth[c] = torch.full((1, cfg.height, cfg.width), far, dtype=torch.float32)
         out = TensorDict(
             {
                 keys.RGB: TensorDict(rgb, []),
-                keys.DEPTH: TensorDict(depth, []),
+                **({keys.DEPTH: TensorDict(depth, [])} if self.depth else {}),
                 keys.PROPRIO: torch.as_tensor(proprio, dtype=torch.float32),
                 keys.INIT_SEED: torch.tensor(self._init_seed, dtype=torch.int64),
                 keys.SUCCESS: torch.tensor([self._succeeded]),
@@ -416,10 +425,11 @@ def make_env(
     strings: bool = True,
     nonfinite_action: str = "raise",
     repeat_init_seeds: bool = False,
+    depth: bool = True,
 ) -> TabletopEnv:
     """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`); ``init_seeds``,
-    ``repeat_init_seeds``, ``nonfinite_action``: see :class:`TabletopEnv`."""
+    ``repeat_init_seeds``, ``nonfinite_action``, ``depth``: see :class:`TabletopEnv`."""
     return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings,
-                       nonfinite_action=nonfinite_action, repeat_init_seeds=repeat_init_seeds)
+                       nonfinite_action=nonfinite_action, repeat_init_seeds=repeat_init_seeds, depth=depth)
 
 

@@ -30,7 +30,10 @@ def _gl_context_class():
 
 
 class CameraRenderer:
-    def __init__(self, model: mujoco.MjModel, cameras: Sequence[str], height: int, width: int) -> None:
+    """``depth=False``: colour only; the z-buffer is not read back (RGB-only evaluation, ``EnvConfig.depth``)."""
+
+    def __init__(self, model: mujoco.MjModel, cameras: Sequence[str], height: int, width: int, *,
+                 depth: bool = True) -> None:
         if height < 8 or width < 8:
             raise ValueError(f"image size must be at least 8x8, got {height}x{width}")
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
@@ -40,6 +43,7 @@ class CameraRenderer:
             )
         self.model = model
         self.height, self.width = height, width
+        self.depth = depth
         self.cam_ids = {}
         for c in cameras:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c)
@@ -60,7 +64,9 @@ class CameraRenderer:
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._viewport = mujoco.MjrRect(0, 0, width, height)
         self._rgb = np.empty((height, width, 3), np.uint8)
-        self._z = np.empty((height, width), np.float32)
+        self._z = np.empty((height, width), np.float32) if depth else None
+        # metric depth = near / (1 - z * (1 - near / far)) of the non-linear z-buffer value z in [0, 1]
+        self._z_scale = 1.0 - self.near / self.far
 
     def _ensure(self) -> None:
         if self._ctx is not None:
@@ -71,8 +77,9 @@ class CameraRenderer:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._scene = mujoco.MjvScene(self.model, maxgeom=1000)
 
-    def render(self, data: mujoco.MjData) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """{camera: (rgb uint8 [3,H,W], depth float32 [1,H,W] metres in [near, far])}; row 0 = top."""
+    def render(self, data: mujoco.MjData) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+        """{camera: (rgb uint8 [3,H,W], depth float32 [1,H,W] metres in [near, far], or None with
+        ``depth=False``)}; row 0 = top. Every call returns new arrays (an observation keeps them)."""
         self._ensure()
         self._gl.make_current()
         out = {}
@@ -89,13 +96,21 @@ class CameraRenderer:
                 mujoco.mjv_makeLights(self.model, data, self._scene)  # the headlight follows the camera
             mujoco.mjr_render(self._viewport, self._scene, self._ctx)
             mujoco.mjr_readPixels(self._rgb, self._z, self._viewport, self._ctx)
-            # GL rows are bottom-up; the z-buffer is non-linear in [0, 1]
+            # GL rows are bottom-up
             rgb = np.ascontiguousarray(self._rgb[::-1].transpose(2, 0, 1))
-            z = self._z[::-1]
-            depth = self.near / (1.0 - z * (1.0 - self.near / self.far))
-            depth = np.clip(depth, self.near, self.far).astype(np.float32)[None]
-            out[name] = (rgb, np.ascontiguousarray(depth))
+            out[name] = (rgb, self._linear_depth() if self._z is not None else None)
         return out
+
+    def _linear_depth(self) -> np.ndarray:
+        """The z-buffer as metric depth, [1, H, W], rows flipped: computed in place in the returned array, in
+        float32, the same operations in the same order as ``clip(near / (1 - z * scale), near, far)``."""
+        d = np.empty((1, self.height, self.width), np.float32)
+        v = d[0]
+        np.multiply(self._z[::-1], self._z_scale, out=v)
+        np.subtract(1.0, v, out=v)
+        np.divide(self.near, v, out=v)
+        np.clip(v, self.near, self.far, out=v)
+        return d
 
     def release(self) -> None:
         """Release the GL context from the calling thread, so that another thread can render next.

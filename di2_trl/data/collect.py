@@ -73,6 +73,9 @@ class CollectConfig(Config):
             raise ValueError(f"size must be >= 8, got {self.size}")
         if self.expert_noise < 0:
             raise ValueError(f"expert_noise must be >= 0, got {self.expert_noise}")
+        if "depth" in self.env:  # not an EnvConfig field: an env's depth=False is for RGB-only evaluation
+            raise ValueError(f"env.depth = {self.env['depth']!r}: a dataset records depth (the stages that inject it "
+                             "read it), so collection always renders it; leave env.depth out")
         if self.expert_noise_phases not in ("all", "free"):
             raise ValueError(f"expert_noise_phases must be 'all' or 'free', got {self.expert_noise_phases!r}")
 

@@ -20,9 +20,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import (
     Compose,
     EnvBase,
-    ExcludeTransform,
     InitTracker,
-    RemoveEmptySpecs,
     TensorDictPrimer,
     TransformedEnv,
 )
@@ -50,9 +48,22 @@ class DeployedPolicy(TensorDictModuleBase):
         self.in_keys = [k for k in chain.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         state = [k for k in chain.out_keys if isinstance(k, tuple) and k[:2] == ("next", keys.HISTORY)]
         self.out_keys = [*_KEEP, *state, *keep]
+        self._depth_in = [k for k in self.in_keys if isinstance(k, tuple) and k[0] == keys.DEPTH]
+        self._checked = not self._depth_in
+
+    def _check_depth(self, td: TensorDictBase) -> None:
+        """A chain that reads depth, on observations without it: said once, naming the keys and the setting."""
+        missing = [k for k in self._depth_in if k not in td.keys(include_nested=True)]
+        if missing:
+            raise ValueError(f"the policy reads {missing}, which the env's observations lack: an env made with "
+                             "make_env(..., depth=False) renders no depth; evaluate a depth-reading chain with "
+                             "modality 'rgbd' (its env keeps depth=True)")
+        self._checked = True
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if not self._checked:
+            self._check_depth(td)
         # the chain's modules expect one batch dim; a ParallelEnv of VectorEnvs gives [workers, envs]
         shape = td.batch_size
         inp = td.reshape(-1).copy() if len(shape) > 1 else td.copy()
@@ -78,22 +89,21 @@ def video_token_keys(chain: TensorDictSequential, cams: Sequence[str]) -> list[t
 
 def make_task_env(task: str, env_cfg: dict[str, Any], init_seeds: Sequence[int], modality: str,
                   depth_noise: float, noise_seed: int, *, repeat_init_seeds: bool = False) -> EnvBase:
-    """The env of one task as the policy sees it: no depth for ``rgb``, noisy depth if asked; a NaN/inf
-    action ends the episode (``nonfinite_action``) rather than raising. ``repeat_init_seeds``: the initial
-    states start again from the first once used up (see :class:`~envs.env.TabletopEnv`)."""
+    """The env of one task as the policy sees it: no depth for ``rgb`` (the env renders none:
+    ``make_env(..., depth=False)``), noisy depth if asked; a NaN/inf action ends the episode (``nonfinite_action``)
+    rather than raising. ``repeat_init_seeds``: the initial states start again from the first once used up
+    (see :class:`~envs.env.TabletopEnv`)."""
     from di2_trl import envs
     cfg = envs.EnvConfig.from_dict(env_cfg, source="eval env config")
-    # a NaN/inf action from the policy fails its episode (failure "non-finite action") instead of the evaluation
+    # a NaN/inf action from the policy fails its episode (failure "non-finite action") instead of the evaluation;
+    # the policy cannot see what the env does not output: an RGB-only one gets an env without depth keys
     env = envs.make_env(task, cfg, init_seeds=list(init_seeds), nonfinite_action="fail",
-                        repeat_init_seeds=repeat_init_seeds)
-    depth_keys = [keys.depth(c) for c in cfg.cameras]
-    if modality == "rgb":
-        # the policy cannot see what the env does not output (the emptied "depth" entry goes too)
-        return TransformedEnv(env, Compose(ExcludeTransform(*depth_keys), RemoveEmptySpecs()))
-    if depth_noise > 0:
+                        repeat_init_seeds=repeat_init_seeds, depth=modality != "rgb")
+    if depth_noise > 0 and modality != "rgb":
         from di2_trl.data.noise import DepthNoise
 
-        return TransformedEnv(env, DepthNoise(depth_keys, severity=depth_noise, seed=noise_seed))
+        return TransformedEnv(env, DepthNoise([keys.depth(c) for c in cfg.cameras], severity=depth_noise,
+                                              seed=noise_seed))
     return env
 
 
