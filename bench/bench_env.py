@@ -18,7 +18,7 @@ The ParallelEnv rows are also compared with the same ParallelEnv of 1 worker (it
 
 ``--ratio``: the env step evaluation runs against *bare MuJoCo* doing the same physics and the same renders.
 
-    python bench/bench_env.py --ratio [--task base/stack_green_on_orange] [--size 64] [--steps 200] [--rounds 8]
+    python bench/bench_env.py --ratio [--task base/stack_green_on_orange] [--size 64] [--steps 100] [--rounds 30]
                               [--modality rgb] [--against REV] [--profile-steps 300]
 
 The env is evaluation's (``evaluation.rollout.TaskQueueEnv`` of ``make_task_env`` with ``InitTracker``: the
@@ -26,11 +26,12 @@ policy's history primer left out, its cost is the policy's), zero action, the st
 reset falls in a timed window; ``--modality`` says what the evaluated policy reads (``rgb``: the DI² RGB-only
 deployment). Bare MuJoCo is a second env of the same task stepped by hand: ``controller.apply`` +
 ``mj_step(nstep=substeps)`` + the same ``CameraRenderer.render`` call the env makes (RGB, and depth where the
-env renders it), no TensorDict, no TorchRL. Each round times both in turn (order alternating) in a worker
-process; printed: the per-round ratio env / bare, median [min-max]. ``--against REV`` runs a second worker on
-the tree of git revision ``REV`` (``git archive``, into a temporary directory) in the same rounds: its ratio,
-and the env's speed here against there, per round. Then a cProfile of ``--profile-steps`` env steps here, its
-time grouped by where it goes.
+env renders it), no TensorDict, no TorchRL. Each round times both, step by step in turn, in a worker
+process; printed: the per-round ratio env / bare, median [min-max], in the worker's CPU time (one thread, the
+rasteriser included: LP_NUM_THREADS=0; on a shared machine it is steadier than wall time) and in wall time.
+``--against REV`` runs a second worker on the tree of git revision ``REV`` (``git archive``, into a temporary
+directory) in the same rounds: its ratio, and the env's speed here against there, per round. Then a cProfile of
+``--profile-steps`` env steps here, its time grouped by where it goes.
 """
 
 from __future__ import annotations
@@ -209,14 +210,17 @@ def _ratio_worker(task: str, size: int, modality: str) -> None:
         if cmd is None:
             break
         steps, env_first = cmd
-        times: dict[str, float] = {}
-        for what in ("env", "bare") if env_first else ("bare", "env"):
-            t0 = time.perf_counter()
-            if what == "env":
-                td = _env_steps(env, td, steps)
-            else:
-                _bare_steps(inner, steps)
-            times[what] = time.perf_counter() - t0
+        times = dict.fromkeys(("env", "env cpu", "bare", "bare cpu"), 0.0)
+        # step by step, in turn: a slow spell of this shared machine falls on both alike
+        for i in range(steps):
+            for what in ("env", "bare") if (i % 2 == 0) == env_first else ("bare", "env"):
+                t0, c0 = time.perf_counter(), time.process_time()
+                if what == "env":
+                    td = _env_steps(env, td, 1)
+                else:
+                    _bare_steps(inner, 1)
+                times[what] += time.perf_counter() - t0
+                times[f"{what} cpu"] += time.process_time() - c0
         print(_TIMES + json.dumps(times), flush=True)
     env.close()
 
@@ -340,17 +344,20 @@ def ratio_main(a: argparse.Namespace) -> int:
           f"{load:.1f}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     print(f"task {a.task}, {a.size}x{a.size}, cameras front+wrist, modality {a.modality} (evaluation's env), "
           f"zero action; {a.rounds} rounds of {a.steps} steps")
-    for name, rs in rounds.items():
-        env_ms = [1e3 * t["env"] / a.steps for t in rs]
-        bare_ms = [1e3 * t["bare"] / a.steps for t in rs]
-        print(f"{name:12s} env step {statistics.median(env_ms):5.2f} ms, bare MuJoCo {statistics.median(bare_ms):5.2f}"
-              f" ms; env / bare {spread([t['env'] / t['bare'] for t in rs])}")
-    if a.against:
-        here, there = rounds["this tree"], rounds[a.against]
-        print(f"env step speed, this tree / {a.against}: "
-              f"{spread([o['env'] / n['env'] for n, o in zip(here, there, strict=True)])} (per round)")
-        print(f"bare MuJoCo speed, this tree / {a.against}: "
-              f"{spread([o['bare'] / n['bare'] for n, o in zip(here, there, strict=True)])} (per round)")
+    for clock, sfx in (("CPU time", " cpu"), ("wall time", "")):
+        print(f"{clock} of the worker process:")
+        for name, rs in rounds.items():
+            env_ms = [1e3 * t["env" + sfx] / a.steps for t in rs]
+            bare_ms = [1e3 * t["bare" + sfx] / a.steps for t in rs]
+            ratios = [e / b for e, b in zip(env_ms, bare_ms, strict=True)]
+            print(f"  {name:12s} env step {statistics.median(env_ms):5.2f} ms, bare MuJoCo "
+                  f"{statistics.median(bare_ms):5.2f} ms; env / bare {spread(ratios)}")
+        if a.against:
+            here, there = rounds["this tree"], rounds[a.against]
+            for what in ("env", "bare"):
+                label = "env step" if what == "env" else "bare MuJoCo"
+                print(f"  {label} speed, this tree / {a.against}: "
+                      f"{spread([o[what + sfx] / n[what + sfx] for n, o in zip(here, there, strict=True)])}")
     if a.profile_steps > 0:
         import torch
 
@@ -373,8 +380,8 @@ def main() -> int:
     load = os.getloadavg()[0]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=None, help=f"default goal/red_cube_on_plate; --ratio: {RATIO_TASK}")
-    p.add_argument("--steps", type=int, default=None, help="env steps per configuration per round (320; --ratio 200)")
-    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--steps", type=int, default=None, help="env steps per configuration per round (320; --ratio 100)")
+    p.add_argument("--rounds", type=int, default=None, help="8; --ratio: 30")
     p.add_argument("--size", type=int, default=None, help="image size (128; --ratio: 64, evaluation's)")
     p.add_argument("--envs-per-worker", type=int, default=4, help="K for the batched rows; 0: skip")
     p.add_argument("--ratio", action="store_true", help="evaluation's env step against bare MuJoCo (see above)")
@@ -384,7 +391,8 @@ def main() -> int:
     a = p.parse_args()
     a.task = a.task or (RATIO_TASK if a.ratio else "goal/red_cube_on_plate")
     a.size = a.size or (64 if a.ratio else 128)
-    a.steps = a.steps or (200 if a.ratio else 320)
+    a.steps = a.steps or (100 if a.ratio else 320)
+    a.rounds = a.rounds or (30 if a.ratio else 8)
     if a.ratio:
         return ratio_main(a)
     task, size, k = a.task, a.size, a.envs_per_worker
