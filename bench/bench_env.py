@@ -32,6 +32,13 @@ rasteriser included: LP_NUM_THREADS=0; on a shared machine it is steadier than w
 ``--against REV`` runs a second worker on the tree of git revision ``REV`` (``git archive``, into a temporary
 directory) in the same rounds: its ratio, and the env's speed here against there, per round. Then a cProfile of
 ``--profile-steps`` env steps here, its time grouped by where it goes.
+
+    python bench/bench_env.py --same-as REV
+
+checks that this tree's envs give exactly what revision ``REV``'s give: a short rollout (8 random actions, a
+truncation and a reset) of the expert's env (RGB + depth), evaluation's RGB-only env and its RGB-D env with depth
+noise; every entry of every output (keys, their order, dtypes, values bit for bit) and the specs. Exits 1 on
+a difference.
 """
 
 from __future__ import annotations
@@ -48,8 +55,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if __name__ == "__main__" and "--ratio-worker" in sys.argv:  # a worker of --ratio imports the tree it is given
-    sys.path.insert(0, sys.argv[sys.argv.index("--ratio-worker") + 1])
+_WORKER = next((f for f in ("--ratio-worker", "--dump-worker") if f in sys.argv), None)
+if __name__ == "__main__" and _WORKER:  # a worker of --ratio / --same-as imports the tree it is given
+    sys.path.insert(0, sys.argv[sys.argv.index(_WORKER) + 1])
 else:
     sys.path.insert(0, str(ROOT))
 
@@ -318,6 +326,70 @@ def _profile_breakdown(task: str, size: int, modality: str, steps: int) -> list[
     ]
 
 
+def _dump_worker(out: str) -> None:
+    """A short rollout of each env kind this bench knows (the expert's, evaluation's RGB-only and noisy RGB-D),
+    every entry of every step and reset, and the specs, saved to ``out``."""
+    import torch
+
+    from di2_trl import envs
+    from di2_trl.evaluation.rollout import make_task_env
+
+    torch.set_num_threads(1)
+    seeds = envs.get_task(RATIO_TASK).eval_seeds[:2]
+    cfg = envs.EnvConfig(height=64, width=64, max_steps=6)  # 8 steps: a truncation and a reset
+    makers = {
+        "expert env, RGB + depth": lambda: envs.make_env(RATIO_TASK, cfg, init_seeds=seeds, expert=True),
+        "evaluation, rgb": lambda: make_task_env(RATIO_TASK, cfg.to_dict(), seeds, "rgb", 0.0, 0),
+        "evaluation, rgbd with depth noise": lambda: make_task_env(RATIO_TASK, cfg.to_dict(), seeds, "rgbd", 0.5, 3),
+    }
+    gen, res = torch.Generator().manual_seed(1), {}
+    for name, make in makers.items():
+        env = make()
+        td = env.reset()
+        seq = [td.clone()]
+        for _ in range(8):
+            td["action"] = torch.rand(7, generator=gen) * 2 - 1
+            full, td = env.step_and_maybe_reset(td)
+            seq += [full.clone(), td.clone()]
+        flat = [[(k, v) for k in t.keys(True, True) for v in [t.get(k)]] for t in seq]
+        res[name] = (flat, str(env.observation_spec), str(env.full_done_spec), str(env.full_reward_spec))
+        env.close()
+    torch.save(res, out)
+
+
+def same_as_main(rev: str) -> int:
+    """Whether this tree's envs give exactly the outputs of revision ``rev``'s (see ``--same-as``)."""
+    import torch
+
+    with tempfile.TemporaryDirectory(prefix="bench_env_") as tmp:
+        got = {}
+        for name, tree in (("this tree", ROOT), (rev, _export_tree(rev, Path(tmp) / "tree"))):
+            out = Path(tmp) / f"{len(got)}.pt"
+            subprocess.run([sys.executable, str(Path(__file__).resolve()), "--dump-worker", str(tree), str(out)],
+                           check=True, cwd=str(tree), stdout=subprocess.DEVNULL)
+            got[name] = torch.load(out, weights_only=False)
+    here, there = got["this tree"], got[rev]
+    bad = 0
+    for name in there:
+        (a, *spec_a), (b, *spec_b) = there[name], here[name]
+        diff = [f"specs: {w}" for w, x, y in zip(("observation", "done", "reward"), spec_a, spec_b, strict=True)
+                if x != y]
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if [k for k, _ in x] != [k for k, _ in y]:
+                diff.append(f"output {i}: other keys or order")
+                continue
+            for (k, u), (_, v) in zip(x, y, strict=True):
+                same = u == v if isinstance(u, str) else (
+                    isinstance(v, torch.Tensor) and u.dtype == v.dtype and u.shape == v.shape and torch.equal(u, v))
+                if not same:
+                    diff.append(f"output {i}: {k}")
+        n = sum(len(x) for x in a)
+        print(f"{name}: {len(a)} outputs, {n} entries: " + ("identical (keys, order, dtypes, values), same specs"
+                                                            if not diff else "DIFFERENT: " + "; ".join(diff[:8])))
+        bad += bool(diff)
+    return 1 if bad else 0
+
+
 def ratio_main(a: argparse.Namespace) -> int:
     load = os.getloadavg()[0]
     trees = {"this tree": ROOT}
@@ -358,6 +430,11 @@ def ratio_main(a: argparse.Namespace) -> int:
                 label = "env step" if what == "env" else "bare MuJoCo"
                 print(f"  {label} speed, this tree / {a.against}: "
                       f"{spread([o[what + sfx] / n[what + sfx] for n, o in zip(here, there, strict=True)])}")
+            # across two processes the machine's spells do not cancel; within one they do: where both trees'
+            # bare MuJoCo is the same code, (env / bare there) / (env / bare here) is the steadier speed-up
+            quot = [(o["env" + sfx] / o["bare" + sfx]) / (n["env" + sfx] / n["bare" + sfx])
+                    for n, o in zip(here, there, strict=True)]
+            print(f"  (env / bare) {a.against} / (env / bare) this tree: {spread(quot)}")
     if a.profile_steps > 0:
         import torch
 
@@ -388,11 +465,14 @@ def main() -> int:
     p.add_argument("--modality", default="rgb", choices=("rgb", "rgbd"), help="--ratio: what the policy reads")
     p.add_argument("--against", default="", help="--ratio: also measure the tree of this git revision")
     p.add_argument("--profile-steps", type=int, default=300, help="--ratio: env steps to profile; 0: skip")
+    p.add_argument("--same-as", default="", metavar="REV", help="check that the envs' outputs equal REV's (above)")
     a = p.parse_args()
     a.task = a.task or (RATIO_TASK if a.ratio else "goal/red_cube_on_plate")
     a.size = a.size or (64 if a.ratio else 128)
     a.steps = a.steps or (100 if a.ratio else 320)
     a.rounds = a.rounds or (30 if a.ratio else 8)
+    if a.same_as:
+        return same_as_main(a.same_as)
     if a.ratio:
         return ratio_main(a)
     task, size, k = a.task, a.size, a.envs_per_worker
@@ -468,5 +548,8 @@ if __name__ == "__main__":
     if "--ratio-worker" in sys.argv:
         _tree, _task, _size, _modality = sys.argv[sys.argv.index("--ratio-worker") + 1:][:4]
         _ratio_worker(_task, int(_size), _modality)
+        sys.exit(0)
+    if "--dump-worker" in sys.argv:
+        _dump_worker(sys.argv[sys.argv.index("--dump-worker") + 2])
         sys.exit(0)
     sys.exit(main())
