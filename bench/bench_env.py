@@ -24,14 +24,16 @@ The ParallelEnv rows are also compared with the same ParallelEnv of 1 worker (it
 The env is evaluation's (``evaluation.rollout.TaskQueueEnv`` of ``make_task_env`` with ``InitTracker``: the
 policy's history primer left out, its cost is the policy's), zero action, the step limit raised so that no
 reset falls in a timed window; ``--modality`` says what the evaluated policy reads (``rgb``: the DI² RGB-only
-deployment). Bare MuJoCo is a second env of the same task stepped by hand: ``controller.apply`` +
+deployment). Bare MuJoCo is the task env inside it, stepped by hand between its steps: ``controller.apply`` +
 ``mj_step(nstep=substeps)`` + the same ``CameraRenderer.render`` call the env makes (RGB, and depth where the
-env renders it), no TensorDict, no TorchRL. Each round times both, step by step in turn, in a worker
+env renders it), no TensorDict, no TorchRL; and the same with the RGB-D render (colour and depth read back:
+the reference of issue 31, whatever the env reads). Each round times the three, step by step in turn, in a worker
 process; printed: the per-round ratio env / bare, median [min-max], in the worker's CPU time (one thread, the
 rasteriser included: LP_NUM_THREADS=0; on a shared machine it is steadier than wall time) and in wall time.
 ``--against REV`` runs a second worker on the tree of git revision ``REV`` (``git archive``, into a temporary
-directory) in the same rounds: its ratio, and the env's speed here against there, per round. Then a cProfile of
-``--profile-steps`` env steps here, its time grouped by where it goes.
+directory) in the same rounds: its ratio, and the env's speed here against there, per round (``--this REV2``:
+REV2's tree stands for this one). Then a cProfile of ``--profile-steps`` env steps here, its time grouped by
+where it goes.
 
     python bench/bench_env.py --same-as REV
 
@@ -189,12 +191,13 @@ def _env_steps(env, td, n: int):  # noqa: ANN001, ANN202
     return td
 
 
-def _bare_steps(inner, n: int) -> None:  # noqa: ANN001
-    """Controller, physics and the renders the env makes, nothing else."""
+def _bare_steps(inner, n: int, renderer=None) -> None:  # noqa: ANN001
+    """Controller, physics and the renders the env makes (or ``renderer``'s), nothing else."""
     import mujoco
     import numpy as np
 
-    model, data, ctrl, renderer = inner.model, inner.data, inner.controller, inner._renderer
+    model, data, ctrl = inner.model, inner.data, inner.controller
+    renderer = renderer or inner._renderer
     substeps, zero = inner.config.substeps, np.zeros(7)
     for _ in range(n):
         ctrl.apply(data, zero)
@@ -202,34 +205,54 @@ def _bare_steps(inner, n: int) -> None:  # noqa: ANN001
         renderer.render(data)
 
 
+def _rgbd_renderer(inner):  # noqa: ANN001, ANN202
+    """A renderer reading colour and depth (the issue's reference: bare physics + the RGB-D render), or None
+    where the env's own does (a tree whose renderer always reads depth, or an env with depth)."""
+    import inspect
+
+    from di2_trl.envs.render import CameraRenderer
+
+    if "depth" not in inspect.signature(CameraRenderer).parameters or inner._renderer.depth:
+        return None
+    return CameraRenderer(inner.model, inner.config.cameras, inner.config.height, inner.config.width, depth=True)
+
+
+_LOOPS = ("env", "bare", "bare rgbd")
+
+
 def _ratio_worker(task: str, size: int, modality: str) -> None:
-    """Reads ``[steps, env_first]`` lines on stdin, answers the seconds of both loops; ``null`` ends."""
+    """Reads ``[steps, env_first]`` lines on stdin, answers the seconds of each loop; ``null`` ends."""
     import torch
 
     import di2_trl
 
     torch.set_num_threads(1)
     env, td, inner = _ratio_envs(task, size, modality)
+    rgbd = _rgbd_renderer(inner)
     td = _env_steps(env, td, 10)  # warm-up: GL context, first renders
     _bare_steps(inner, 10)
+    _bare_steps(inner, 10, rgbd)
     print(_READY + json.dumps(str(Path(di2_trl.__file__).resolve().parents[1])), flush=True)
     for line in sys.stdin:
         cmd = json.loads(line)
         if cmd is None:
             break
         steps, env_first = cmd
-        times = dict.fromkeys(("env", "env cpu", "bare", "bare cpu"), 0.0)
-        # step by step, in turn: a slow spell of this shared machine falls on both alike
+        times = {f"{w}{c}": 0.0 for w in _LOOPS for c in ("", " cpu")}
+        # step by step, in turn: a slow spell of this shared machine falls on all alike
         for i in range(steps):
-            for what in ("env", "bare") if (i % 2 == 0) == env_first else ("bare", "env"):
+            order = _LOOPS if (i % 2 == 0) == env_first else _LOOPS[::-1]
+            for what in order:
                 t0, c0 = time.perf_counter(), time.process_time()
                 if what == "env":
                     td = _env_steps(env, td, 1)
                 else:
-                    _bare_steps(inner, 1)
+                    _bare_steps(inner, 1, rgbd if what == "bare rgbd" else None)
                 times[what] += time.perf_counter() - t0
                 times[f"{what} cpu"] += time.process_time() - c0
         print(_TIMES + json.dumps(times), flush=True)
+    if rgbd is not None:
+        rgbd.close()
     env.close()
 
 
@@ -239,6 +262,7 @@ def _export_tree(rev: str, dest: Path) -> Path:
     import io
     import tarfile
 
+    dest.mkdir(parents=True, exist_ok=True)
     tar = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev], capture_output=True, check=False)
     if tar.returncode != 0:
         raise SystemExit(f"--against {rev}: git archive failed: {tar.stderr.decode().strip()}")
@@ -392,10 +416,11 @@ def same_as_main(rev: str) -> int:
 
 def ratio_main(a: argparse.Namespace) -> int:
     load = os.getloadavg()[0]
-    trees = {"this tree": ROOT}
-    tmp = tempfile.TemporaryDirectory(prefix="bench_env_") if a.against else None
-    if tmp is not None:
-        trees[a.against] = _export_tree(a.against, Path(tmp.name))
+    tmp = tempfile.TemporaryDirectory(prefix="bench_env_") if a.against or a.this else None
+    here = _export_tree(a.this, Path(tmp.name) / "this") if a.this else ROOT
+    trees = {"this tree": here}
+    if a.against:
+        trees[a.against] = _export_tree(a.against, Path(tmp.name) / "against")
     workers = {name: _RatioWorker(tree, a.task, a.size, a.modality) for name, tree in trees.items()}
     rounds: dict[str, list[dict[str, float]]] = {name: [] for name in workers}
     try:
@@ -421,21 +446,23 @@ def ratio_main(a: argparse.Namespace) -> int:
         for name, rs in rounds.items():
             env_ms = [1e3 * t["env" + sfx] / a.steps for t in rs]
             bare_ms = [1e3 * t["bare" + sfx] / a.steps for t in rs]
-            ratios = [e / b for e, b in zip(env_ms, bare_ms, strict=True)]
+            rgbd_ms = [1e3 * t["bare rgbd" + sfx] / a.steps for t in rs]
             print(f"  {name:12s} env step {statistics.median(env_ms):5.2f} ms, bare MuJoCo "
-                  f"{statistics.median(bare_ms):5.2f} ms; env / bare {spread(ratios)}")
+                  f"{statistics.median(bare_ms):5.2f} ms, bare with the RGB-D render "
+                  f"{statistics.median(rgbd_ms):5.2f} ms")
+            print(f"  {'':12s} env / bare {spread([e / b for e, b in zip(env_ms, bare_ms, strict=True)])}; "
+                  f"env / bare RGB-D {spread([e / b for e, b in zip(env_ms, rgbd_ms, strict=True)])}")
         if a.against:
             here, there = rounds["this tree"], rounds[a.against]
-            for what in ("env", "bare"):
-                label = "env step" if what == "env" else "bare MuJoCo"
-                print(f"  {label} speed, this tree / {a.against}: "
-                      f"{spread([o[what + sfx] / n[what + sfx] for n, o in zip(here, there, strict=True)])}")
-            # across two processes the machine's spells do not cancel; within one they do: where both trees'
-            # bare MuJoCo is the same code, (env / bare there) / (env / bare here) is the steadier speed-up
-            quot = [(o["env" + sfx] / o["bare" + sfx]) / (n["env" + sfx] / n["bare" + sfx])
+            print(f"  env step speed, this tree / {a.against}: "
+                  f"{spread([o['env' + sfx] / n['env' + sfx] for n, o in zip(here, there, strict=True)])}")
+            # across two processes the machine's spells do not cancel; within one they do: bare MuJoCo with the
+            # RGB-D render is (nearly) the same code in both trees, so the quotient of the ratios to it is the
+            # steadier speed-up of the env step
+            quot = [(o["env" + sfx] / o["bare rgbd" + sfx]) / (n["env" + sfx] / n["bare rgbd" + sfx])
                     for n, o in zip(here, there, strict=True)]
-            print(f"  (env / bare) {a.against} / (env / bare) this tree: {spread(quot)}")
-    if a.profile_steps > 0:
+            print(f"  (env / bare RGB-D) {a.against} / (env / bare RGB-D) this tree: {spread(quot)}")
+    if a.profile_steps > 0 and not a.this:
         import torch
 
         torch.set_num_threads(1)
@@ -464,6 +491,7 @@ def main() -> int:
     p.add_argument("--ratio", action="store_true", help="evaluation's env step against bare MuJoCo (see above)")
     p.add_argument("--modality", default="rgb", choices=("rgb", "rgbd"), help="--ratio: what the policy reads")
     p.add_argument("--against", default="", help="--ratio: also measure the tree of this git revision")
+    p.add_argument("--this", default="", metavar="REV", help="--ratio: measure REV's tree instead of this one")
     p.add_argument("--profile-steps", type=int, default=300, help="--ratio: env steps to profile; 0: skip")
     p.add_argument("--same-as", default="", metavar="REV", help="check that the envs' outputs equal REV's (above)")
     a = p.parse_args()
