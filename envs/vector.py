@@ -83,8 +83,9 @@ class VectorEnv(EnvBase):
         return self._stack(outs)
 
     def _stack(self, outs: list[TensorDictBase]) -> TensorDictBase:
-        # a sub-env's _step output has no device and its reset output has the env's: stack both alike,
-        # or a ParallelEnv that caches one and merges the other (string entries) refuses to mix them
+        # a sub-env's _step output may have no device (TabletopEnv's has the env's) and its reset output has the
+        # env's: stack both alike, or a ParallelEnv that caches one and merges the other (string entries) refuses
+        # to mix them
         out = torch.stack(outs)
         return out.to(self.device) if self.device is not None else out.clear_device_()
 

@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", required=True, help="task suite (see `di2 tasks`)")
     p.add_argument("--task", action="append", default=[], help="task of the suite (repeatable; default: all)")
     p.add_argument("--modality", choices=["rgb", "rgbd"], default="rgb",
-                   help="rgb: depth removed from the env output; rgbd: the checkpoint's RGB-D chain")
+                   help="rgb: the env renders no depth; rgbd: the checkpoint's RGB-D chain")
     p.add_argument("--trials", type=int, default=50, help="initial states per task (the first N of the fixed 50)")
     p.add_argument("--out", required=True, help="run directory (new, or the same run to resume)")
     p.add_argument("--workers", type=int, default=1, help="env worker processes (results do not depend on it)")

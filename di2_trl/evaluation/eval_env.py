@@ -31,11 +31,11 @@ def make_eval_env(
     :func:`~di2_trl.evaluation.loading.load_for_eval` returned (then ``modality`` and ``trust_code`` are
     its own). The env is built from the env config the checkpoint was trained in (``extra["env"]`` of its
     header: image size, cameras, control, placement), with ``max_steps`` overriding the step limit; a task
-    the checkpoint was not trained on gets that same config. On top: the depth keys removed for
-    ``modality="rgb"`` (the policy cannot see depth), ``depth_noise`` on them for ``"rgbd"``, ``InitTracker``
-    (``is_init``, where the policy's history restarts) and the policy's zero-history primer. Resets run
-    the first ``trials`` of the task's fixed evaluation initial states in order, then start again from the
-    first, so that a rollout, ``check_env_specs`` or a collector never runs out of them.
+    the checkpoint was not trained on gets that same config. On top: no depth for ``modality="rgb"`` (the env
+    renders none, ``make_env(..., depth=False)``: the policy cannot see depth), ``depth_noise`` on it for
+    ``"rgbd"``, ``InitTracker`` (``is_init``, where the policy's history restarts) and the policy's zero-history
+    primer. Resets run the first ``trials`` of the task's fixed evaluation initial states in order, then start
+    again from the first, so that a rollout, ``check_env_specs`` or a collector never runs out of them.
 
     ``height`` / ``width``: only the size the policy was trained at is taken; another is refused, since the
     policy would see frames resized to its ViT, unlike any it was trained on."""
