@@ -32,8 +32,8 @@ process; printed: the per-round ratio env / bare, median [min-max], in the worke
 rasteriser included: LP_NUM_THREADS=0; on a shared machine it is steadier than wall time) and in wall time.
 ``--against REV`` runs a second worker on the tree of git revision ``REV`` (``git archive``, into a temporary
 directory) in the same rounds: its ratio, and the env's speed here against there, per round (``--this REV2``:
-REV2's tree stands for this one). Then a cProfile of ``--profile-steps`` env steps here, its time grouped by
-where it goes.
+REV2's tree stands for this one). Then a cProfile of ``--profile-steps`` env steps in a process of each tree,
+its time grouped by where it goes.
 
     python bench/bench_env.py --same-as REV
 
@@ -57,7 +57,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-_WORKER = next((f for f in ("--ratio-worker", "--dump-worker") if f in sys.argv), None)
+_WORKER = next((f for f in ("--ratio-worker", "--dump-worker", "--profile-worker") if f in sys.argv), None)
 if __name__ == "__main__" and _WORKER:  # a worker of --ratio / --same-as imports the tree it is given
     sys.path.insert(0, sys.argv[sys.argv.index(_WORKER) + 1])
 else:
@@ -161,6 +161,7 @@ def _rate(env, env_steps: int, width: int) -> float:
 RATIO_TASK = "base/stack_green_on_orange"
 _READY = "RATIO-READY "
 _TIMES = "RATIO-TIMES "
+_PROFILE = "RATIO-PROFILE "
 
 
 def _ratio_envs(task: str, size: int, modality: str):  # noqa: ANN202 - returns TorchRL / MuJoCo objects
@@ -428,11 +429,13 @@ def ratio_main(a: argparse.Namespace) -> int:
             names = list(workers) if r % 2 == 0 else list(workers)[::-1]
             for name in names:
                 rounds[name].append(workers[name].times(a.steps, env_first=r % 2 == 0))
+    except BaseException:
+        if tmp is not None:
+            tmp.cleanup()
+        raise
     finally:
         for w in workers.values():
             w.close()
-        if tmp is not None:
-            tmp.cleanup()
 
     def spread(r: list[float], unit: str = "x") -> str:
         return f"{statistics.median(r):.2f}{unit} [{min(r):.2f}-{max(r):.2f}]"
@@ -462,16 +465,24 @@ def ratio_main(a: argparse.Namespace) -> int:
             quot = [(o["env" + sfx] / o["bare rgbd" + sfx]) / (n["env" + sfx] / n["bare rgbd" + sfx])
                     for n, o in zip(here, there, strict=True)]
             print(f"  (env / bare RGB-D) {a.against} / (env / bare RGB-D) this tree: {spread(quot)}")
-    if a.profile_steps > 0 and not a.this:
-        import torch
-
-        torch.set_num_threads(1)
-        parts = _profile_breakdown(a.task, a.size, a.modality, a.profile_steps)
-        total = parts[0][1]
-        print(f"where the env step goes (this tree, cProfile of {a.profile_steps} steps; the profiler inflates the "
-              "Python parts):")
-        for name, sec in parts:
-            print(f"  {name:62s} {1e3 * sec / a.profile_steps:6.3f} ms  {100 * sec / total:5.1f} %")
+    if a.profile_steps > 0:
+        profiles = {}
+        for name, tree in trees.items():  # in a process of each tree, one after the other
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--profile-worker", str(tree), a.task, str(a.size),
+                   a.modality, str(a.profile_steps)]
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=str(tree)).stdout
+            profiles[name] = json.loads(next(x for x in out.splitlines() if x.startswith(_PROFILE))[len(_PROFILE):])
+        print(f"where the env step goes (cProfile of {a.profile_steps} steps, ms per step and share; the profiler "
+              "inflates the Python parts):")
+        print(f"  {'':66s}" + "".join(f"{name:>22s}" for name in profiles))
+        for i, (part, _) in enumerate(next(iter(profiles.values()))):
+            cells = []
+            for parts in profiles.values():
+                total, sec = parts[0][1], parts[i][1]
+                cells.append(f"{1e3 * sec / a.profile_steps:10.3f} ms {100 * sec / total:5.1f} %")
+            print(f"  {part:66s}" + "".join(f"{c:>22s}" for c in cells))
+    if tmp is not None:
+        tmp.cleanup()
     return 0
 
 
@@ -579,5 +590,12 @@ if __name__ == "__main__":
         sys.exit(0)
     if "--dump-worker" in sys.argv:
         _dump_worker(sys.argv[sys.argv.index("--dump-worker") + 2])
+        sys.exit(0)
+    if "--profile-worker" in sys.argv:
+        import torch
+
+        torch.set_num_threads(1)
+        _task, _size, _modality, _steps = sys.argv[sys.argv.index("--profile-worker") + 2:][:4]
+        print(_PROFILE + json.dumps(_profile_breakdown(_task, int(_size), _modality, int(_steps))), flush=True)
         sys.exit(0)
     sys.exit(main())
