@@ -19,12 +19,14 @@ The ParallelEnv rows are also compared with the same ParallelEnv of 1 worker (it
 ``--ratio``: the env step evaluation runs against *bare MuJoCo* doing the same physics and the same renders.
 
     python bench/bench_env.py --ratio [--task base/stack_green_on_orange] [--size 64] [--steps 100] [--rounds 30]
-                              [--modality rgb] [--against REV] [--profile-steps 300]
+                              [--modality rgb] [--envs-per-worker 1] [--against REV] [--profile-steps 300]
 
 The env is evaluation's (``evaluation.rollout.TaskQueueEnv`` of ``make_task_env`` with ``InitTracker``: the
-policy's history primer left out, its cost is the policy's), zero action, the step limit raised so that no
-reset falls in a timed window; ``--modality`` says what the evaluated policy reads (``rgb``: the DI² RGB-only
-deployment). Bare MuJoCo is the task env inside it, stepped by hand between its steps: ``controller.apply`` +
+policy's history primer left out, its cost is the policy's; ``--envs-per-worker K``: ``InitTracker`` over a
+``VectorEnv`` of K of them, as an evaluation worker of ``--envs-per-worker K`` steps them; times are per env
+step), zero action, the step limit raised so that no reset falls in a timed window; ``--modality`` says what the
+evaluated policy reads (``rgb``: the DI² RGB-only deployment). Bare MuJoCo is the task env(s) inside it,
+stepped by hand between its steps: ``controller.apply`` +
 ``mj_step(nstep=substeps)`` + the same ``CameraRenderer.render`` call the env makes (RGB, and depth where the
 env renders it), no TensorDict, no TorchRL; and the same with the RGB-D render (colour and depth read back:
 the reference of issue 31, whatever the env reads). Each round times the three, step by step in turn, in a worker
@@ -164,75 +166,82 @@ _TIMES = "RATIO-TIMES "
 _PROFILE = "RATIO-PROFILE "
 
 
-def _ratio_envs(task: str, size: int, modality: str):  # noqa: ANN202 - returns TorchRL / MuJoCo objects
-    """Evaluation's env of ``task`` (see ``--ratio``), reset, and the task env inside it (stepped by hand
-    for bare MuJoCo)."""
+def _ratio_envs(task: str, size: int, modality: str, k: int = 1):  # noqa: ANN202 - TorchRL / MuJoCo objects
+    """Evaluation's env of ``task`` (see ``--ratio``; ``k`` > 1: a ``VectorEnv`` of ``k`` queue envs, as a worker
+    of ``--envs-per-worker k`` steps them), reset, and the task envs inside it (stepped by hand for bare MuJoCo)."""
+    import functools
+
     from torchrl.envs import InitTracker, TransformedEnv
 
     from di2_trl import envs
+    from di2_trl.envs.vector import VectorEnv
     from di2_trl.evaluation.rollout import TaskQueueEnv
 
     spec = envs.get_task(task)
     cfg = envs.EnvConfig(height=size, width=size, max_steps=100_000).to_dict()  # no reset in a timed window
-    env = TransformedEnv(TaskQueueEnv([(spec.name, spec.eval_seeds[0])], cfg, modality), InitTracker())
+    queues = [functools.partial(TaskQueueEnv, [(spec.name, spec.eval_seeds[i])], cfg, modality) for i in range(k)]
+    base = queues[0]() if k == 1 else VectorEnv(queues)
+    env = TransformedEnv(base, InitTracker())
     td = env.reset()
-    inner = env.base_env._env
-    while isinstance(inner, TransformedEnv):  # the depth keys' ExcludeTransform, where the tree has one
-        inner = inner.base_env
-    return env, td, inner
+    inners = []
+    for q in [base] if k == 1 else base._envs:
+        inner = q._env
+        while isinstance(inner, TransformedEnv):  # the depth keys' ExcludeTransform, where the tree has one
+            inner = inner.base_env
+        inners.append(inner)
+    return env, td, inners
 
 
 def _env_steps(env, td, n: int):  # noqa: ANN001, ANN202
     import torch
 
-    zero = torch.zeros(7)
+    zero = torch.zeros(env.action_spec.shape)
     for _ in range(n):
         td["action"] = zero
         _, td = env.step_and_maybe_reset(td)
     return td
 
 
-def _bare_steps(inner, n: int, renderer=None) -> None:  # noqa: ANN001
-    """Controller, physics and the renders the env makes (or ``renderer``'s), nothing else."""
+def _bare_steps(inners, n: int, renderers=None) -> None:  # noqa: ANN001
+    """Controller, physics and the renders the envs make (or ``renderers``'), nothing else."""
     import mujoco
     import numpy as np
 
-    model, data, ctrl = inner.model, inner.data, inner.controller
-    renderer = renderer or inner._renderer
-    substeps, zero = inner.config.substeps, np.zeros(7)
+    zero = np.zeros(7)
     for _ in range(n):
-        ctrl.apply(data, zero)
-        mujoco.mj_step(model, data, nstep=substeps)
-        renderer.render(data)
+        for i, inner in enumerate(inners):
+            inner.controller.apply(inner.data, zero)
+            mujoco.mj_step(inner.model, inner.data, nstep=inner.config.substeps)
+            (renderers[i] if renderers else inner._renderer).render(inner.data)
 
 
-def _rgbd_renderer(inner):  # noqa: ANN001, ANN202
-    """A renderer reading colour and depth (the issue's reference: bare physics + the RGB-D render), or None
-    where the env's own does (a tree whose renderer always reads depth, or an env with depth)."""
+def _rgbd_renderers(inners):  # noqa: ANN001, ANN202
+    """Renderers reading colour and depth (the issue's reference: bare physics + the RGB-D render), or None
+    where the envs' own do (a tree whose renderer always reads depth, or envs with depth)."""
     import inspect
 
     from di2_trl.envs.render import CameraRenderer
 
-    if "depth" not in inspect.signature(CameraRenderer).parameters or inner._renderer.depth:
+    if "depth" not in inspect.signature(CameraRenderer).parameters or inners[0]._renderer.depth:
         return None
-    return CameraRenderer(inner.model, inner.config.cameras, inner.config.height, inner.config.width, depth=True)
+    return [CameraRenderer(e.model, e.config.cameras, e.config.height, e.config.width, depth=True) for e in inners]
 
 
 _LOOPS = ("env", "bare", "bare rgbd")
 
 
-def _ratio_worker(task: str, size: int, modality: str) -> None:
+def _ratio_worker(task: str, size: int, modality: str, k: int) -> None:
     """Reads ``[steps, env_first]`` lines on stdin, answers the seconds of each loop; ``null`` ends."""
     import torch
 
     import di2_trl
 
     torch.set_num_threads(1)
-    env, td, inner = _ratio_envs(task, size, modality)
-    rgbd = _rgbd_renderer(inner)
+    env, td, inners = _ratio_envs(task, size, modality, k)
+    rgbd = _rgbd_renderers(inners)
     td = _env_steps(env, td, 10)  # warm-up: GL context, first renders
-    _bare_steps(inner, 10)
-    _bare_steps(inner, 10, rgbd)
+    _bare_steps(inners, 10)
+    _bare_steps(inners, 10, rgbd)
     print(_READY + json.dumps(str(Path(di2_trl.__file__).resolve().parents[1])), flush=True)
     for line in sys.stdin:
         cmd = json.loads(line)
@@ -248,12 +257,12 @@ def _ratio_worker(task: str, size: int, modality: str) -> None:
                 if what == "env":
                     td = _env_steps(env, td, 1)
                 else:
-                    _bare_steps(inner, 1, rgbd if what == "bare rgbd" else None)
+                    _bare_steps(inners, 1, rgbd if what == "bare rgbd" else None)
                 times[what] += time.perf_counter() - t0
                 times[f"{what} cpu"] += time.process_time() - c0
-        print(_TIMES + json.dumps(times), flush=True)
-    if rgbd is not None:
-        rgbd.close()
+        print(_TIMES + json.dumps({w: t / k for w, t in times.items()}), flush=True)  # per env step
+    for r in rgbd or ():
+        r.close()
     env.close()
 
 
@@ -275,11 +284,11 @@ def _export_tree(rev: str, dest: Path) -> Path:
 
 
 class _RatioWorker:
-    def __init__(self, tree: Path, task: str, size: int, modality: str) -> None:
+    def __init__(self, tree: Path, task: str, size: int, modality: str, k: int) -> None:
         self.tree = tree.resolve()
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--ratio-worker", str(self.tree), task, str(size),
-             modality], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(self.tree))
+             modality, str(k)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(self.tree))
         got = Path(json.loads(self._read(_READY)))
         if got != self.tree:  # the worker must measure the tree it was given, not the installed one
             raise SystemExit(f"the worker for {self.tree} imported di2_trl from {got}")
@@ -304,12 +313,12 @@ class _RatioWorker:
         self.proc.wait()
 
 
-def _profile_breakdown(task: str, size: int, modality: str, steps: int) -> list[tuple[str, float]]:
-    """(part, seconds) of ``steps`` env steps under cProfile, the first being the total."""
+def _profile_breakdown(task: str, size: int, modality: str, steps: int, k: int = 1) -> list[tuple[str, float]]:
+    """(part, seconds) of ``steps`` (batched) env steps under cProfile, the first being the total."""
     import cProfile
     import pstats
 
-    env, td, _ = _ratio_envs(task, size, modality)
+    env, td, _ = _ratio_envs(task, size, modality, k)
     td = _env_steps(env, td, 10)
     prof = cProfile.Profile()
     t0 = time.perf_counter()
@@ -422,7 +431,7 @@ def ratio_main(a: argparse.Namespace) -> int:
     trees = {"this tree": here}
     if a.against:
         trees[a.against] = _export_tree(a.against, Path(tmp.name) / "against")
-    workers = {name: _RatioWorker(tree, a.task, a.size, a.modality) for name, tree in trees.items()}
+    workers = {name: _RatioWorker(tree, a.task, a.size, a.modality, a.envs_per_worker) for name, tree in trees.items()}
     rounds: dict[str, list[dict[str, float]]] = {name: [] for name in workers}
     try:
         for r in range(a.rounds):
@@ -442,8 +451,9 @@ def ratio_main(a: argparse.Namespace) -> int:
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average before "
           f"{load:.1f}; MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
-    print(f"task {a.task}, {a.size}x{a.size}, cameras front+wrist, modality {a.modality} (evaluation's env), "
-          f"zero action; {a.rounds} rounds of {a.steps} steps")
+    print(f"task {a.task}, {a.size}x{a.size}, cameras front+wrist, modality {a.modality} (evaluation's env"
+          + (f", a VectorEnv of {a.envs_per_worker}" if a.envs_per_worker > 1 else "")
+          + f"), zero action; {a.rounds} rounds of {a.steps} steps; times per env step")
     for clock, sfx in (("CPU time", " cpu"), ("wall time", "")):
         print(f"{clock} of the worker process:")
         for name, rs in rounds.items():
@@ -469,11 +479,12 @@ def ratio_main(a: argparse.Namespace) -> int:
         profiles = {}
         for name, tree in trees.items():  # in a process of each tree, one after the other
             cmd = [sys.executable, str(Path(__file__).resolve()), "--profile-worker", str(tree), a.task, str(a.size),
-                   a.modality, str(a.profile_steps)]
+                   a.modality, str(a.profile_steps), str(a.envs_per_worker)]
             out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=str(tree)).stdout
             profiles[name] = json.loads(next(x for x in out.splitlines() if x.startswith(_PROFILE))[len(_PROFILE):])
-        print(f"where the env step goes (cProfile of {a.profile_steps} steps, ms per step and share; the profiler "
-              "inflates the Python parts):")
+        batch = f" of the VectorEnv of {a.envs_per_worker}" if a.envs_per_worker > 1 else ""
+        print(f"where the env step goes (cProfile of {a.profile_steps} steps{batch}, ms per step and share; the "
+              "profiler inflates the Python parts):")
         print(f"  {'':66s}" + "".join(f"{name:>22s}" for name in profiles))
         for i, (part, _) in enumerate(next(iter(profiles.values()))):
             cells = []
@@ -498,7 +509,8 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=None, help="env steps per configuration per round (320; --ratio 100)")
     p.add_argument("--rounds", type=int, default=None, help="8; --ratio: 30")
     p.add_argument("--size", type=int, default=None, help="image size (128; --ratio: 64, evaluation's)")
-    p.add_argument("--envs-per-worker", type=int, default=4, help="K for the batched rows; 0: skip")
+    p.add_argument("--envs-per-worker", type=int, default=None,
+                   help="K for the batched rows, default 4; 0: skip. --ratio: the env is a VectorEnv of K (default 1)")
     p.add_argument("--ratio", action="store_true", help="evaluation's env step against bare MuJoCo (see above)")
     p.add_argument("--modality", default="rgb", choices=("rgb", "rgbd"), help="--ratio: what the policy reads")
     p.add_argument("--against", default="", help="--ratio: also measure the tree of this git revision")
@@ -507,6 +519,8 @@ def main() -> int:
     p.add_argument("--same-as", default="", metavar="REV", help="check that the envs' outputs equal REV's (above)")
     a = p.parse_args()
     a.task = a.task or (RATIO_TASK if a.ratio else "goal/red_cube_on_plate")
+    if a.envs_per_worker is None:
+        a.envs_per_worker = 1 if a.ratio else 4
     a.size = a.size or (64 if a.ratio else 128)
     a.steps = a.steps or (100 if a.ratio else 320)
     a.rounds = a.rounds or (30 if a.ratio else 8)
@@ -585,8 +599,8 @@ def main() -> int:
 
 if __name__ == "__main__":
     if "--ratio-worker" in sys.argv:
-        _tree, _task, _size, _modality = sys.argv[sys.argv.index("--ratio-worker") + 1:][:4]
-        _ratio_worker(_task, int(_size), _modality)
+        _tree, _task, _size, _modality, _k = sys.argv[sys.argv.index("--ratio-worker") + 1:][:5]
+        _ratio_worker(_task, int(_size), _modality, int(_k))
         sys.exit(0)
     if "--dump-worker" in sys.argv:
         _dump_worker(sys.argv[sys.argv.index("--dump-worker") + 2])
@@ -595,7 +609,8 @@ if __name__ == "__main__":
         import torch
 
         torch.set_num_threads(1)
-        _task, _size, _modality, _steps = sys.argv[sys.argv.index("--profile-worker") + 2:][:4]
-        print(_PROFILE + json.dumps(_profile_breakdown(_task, int(_size), _modality, int(_steps))), flush=True)
+        _task, _size, _modality, _steps, _k = sys.argv[sys.argv.index("--profile-worker") + 2:][:5]
+        print(_PROFILE + json.dumps(_profile_breakdown(_task, int(_size), _modality, int(_steps), int(_k))),
+              flush=True)
         sys.exit(0)
     sys.exit(main())
