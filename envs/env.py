@@ -45,6 +45,7 @@ DIVERGENCE_WARNINGS: tuple[int, ...] = tuple(int(w) for w in (
     _W.mjWARN_BADQPOS, _W.mjWARN_BADQVEL, _W.mjWARN_BADQACC, _W.mjWARN_BADCTRL, _W.mjWARN_CONTACTFULL,
     _W.mjWARN_CNSTRFULL,
 ))
+_DIVERGENCE_INDEX = np.array(DIVERGENCE_WARNINGS, np.intp)
 NONFINITE_ACTION_MODES = ("raise", "fail")
 
 
@@ -111,6 +112,10 @@ class TabletopEnv(EnvBase):
     that a policy's NaN fails its episode instead of the whole evaluation. ``success`` is never set in an
     episode that diverged or received a non-finite action.
 
+    ``depth=False``: no depth at all, neither in the observation spec nor in the observations, and the z-buffer is
+    not read back: the env of a policy that reads RGB only (evaluation with modality ``"rgb"``); a dataset needs
+    depth, so data collection keeps the default.
+
     ``init_seeds``: the initial states of the coming resets, in order; once they are used up a reset raises,
     unless ``repeat_init_seeds``, with which they start again from the first (an evaluation env that a stock
     ``rollout``, ``check_env_specs`` or collector resets any number of times; each step carries its
@@ -127,6 +132,7 @@ class TabletopEnv(EnvBase):
         strings: bool = True,
         nonfinite_action: str = "raise",
         repeat_init_seeds: bool = False,
+        depth: bool = True,
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         if nonfinite_action not in NONFINITE_ACTION_MODES:
@@ -139,6 +145,7 @@ class TabletopEnv(EnvBase):
         # False: no instruction / task-name entries. A string makes ParallelEnv pickle it through a pipe
         # every step; a worker whose task the parent knows (data collection) need not send it.
         self.strings = strings
+        self.depth = depth
         self.max_steps = cfg.max_steps or self.task.max_steps
         self.world = build_world(self.task.objects, height=cfg.height, width=cfg.width,
                                  timestep=1.0 / cfg.control_hz / cfg.substeps, use_meshes=cfg.use_meshes,
@@ -177,7 +184,8 @@ class TabletopEnv(EnvBase):
         near, far = self._near_far()
         obs = {
             keys.RGB: Composite({c: Bounded(0, 255, (3, h, w), dtype=torch.uint8) for c in cfg.cameras}),
-            keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras}),
+            **({keys.DEPTH: Composite({c: Bounded(near, far, (1, h, w), dtype=torch.float32) for c in cfg.cameras})}
+               if self.depth else {}),
             keys.PROPRIO: Unbounded((PROPRIO_DIM,), dtype=torch.float32),
             **({keys.INSTRUCTION: NonTensor(shape=(), example_data=self.task.instruction),
                 keys.TASK_NAME: NonTensor(shape=(), example_data=self.task.name)} if self.strings else {}),
@@ -296,7 +304,8 @@ class TabletopEnv(EnvBase):
         return np.clip(a, -1.0, 1.0)
 
     def _warning_counts(self) -> np.ndarray:
-        return np.array([self.data.warning[w].number for w in DIVERGENCE_WARNINGS], np.int64)
+        # one fancy index of MuJoCo's count array (a copy): a sixth of the time of reading the counts one by one
+        return self.data.warning.number[_DIVERGENCE_INDEX]
 
     def _state_is_bad(self, before: np.ndarray) -> bool:
         """A divergence warning was raised since the counts ``before``, or the state is not finite / runs away."""
@@ -334,10 +343,13 @@ class TabletopEnv(EnvBase):
         out = self._observation()
         terminated = self._succeeded or self._diverged or self._nonfinite
         truncated = self._steps >= self.max_steps and not terminated
-        out.set(keys.REWARD, torch.tensor([1.0 if (self._succeeded and not was) else 0.0]))
-        out.set(keys.TERMINATED, torch.tensor([terminated]))
-        out.set(keys.TRUNCATED, torch.tensor([truncated]))
-        out.set(keys.DONE, torch.tensor([terminated or truncated]))
+        # one update: each set() would validate and re-check the key on its own
+        out.update({
+            keys.REWARD: torch.tensor([1.0 if (self._succeeded and not was) else 0.0]),
+            keys.TERMINATED: torch.tensor([terminated]),
+            keys.TRUNCATED: torch.tensor([truncated]),
+            keys.DONE: torch.tensor([terminated or truncated]),
+        })
         return out
 
     def expert_episode(self) -> tuple[bool, int, bool]:
@@ -368,26 +380,31 @@ class TabletopEnv(EnvBase):
         rgb, depth = {}, {}
         if cfg.render:
             if self._renderer is None:
-                self._renderer = CameraRenderer(self.model, cfg.cameras, cfg.height, cfg.width)
+                self._renderer = CameraRenderer(self.model, cfg.cameras, cfg.height, cfg.width, depth=self.depth)
             for c, (im, dp) in self._renderer.render(d).items():
                 rgb[c] = torch.from_numpy(im)
-                depth[c] = torch.from_numpy(dp)
+                if dp is not None:
+                    depth[c] = torch.from_numpy(dp)
         else:
             near, far = self._near_far()
             for c in cfg.cameras:
                 rgb[c] = torch.zeros(3, cfg.height, cfg.width, dtype=torch.uint8)
-                depth[c] = torch.full((1, cfg.height, cfg.width), far, dtype=torch.float32)
+                if self.depth:
+                    depth[c] = torch.full((1, cfg.height, cfg.width), far, dtype=torch.float32)
+        # made on the env's device: TorchRL's step() would otherwise rebuild a device-less one, entry by entry, on it
+        dev = self.device
         out = TensorDict(
             {
-                keys.RGB: TensorDict(rgb, []),
-                keys.DEPTH: TensorDict(depth, []),
+                keys.RGB: TensorDict(rgb, batch_size=(), device=dev),
+                **({keys.DEPTH: TensorDict(depth, batch_size=(), device=dev)} if self.depth else {}),
                 keys.PROPRIO: torch.as_tensor(proprio, dtype=torch.float32),
                 keys.INIT_SEED: torch.tensor(self._init_seed, dtype=torch.int64),
                 keys.SUCCESS: torch.tensor([self._succeeded]),
                 keys.DIVERGED: torch.tensor([self._diverged]),
                 keys.NONFINITE_ACTION: torch.tensor([self._nonfinite]),
             },
-            batch_size=[],
+            batch_size=(),
+            device=dev,
         )
         if self.strings:
             out.set_non_tensor(keys.INSTRUCTION, self.task.instruction)
@@ -416,10 +433,11 @@ def make_env(
     strings: bool = True,
     nonfinite_action: str = "raise",
     repeat_init_seeds: bool = False,
+    depth: bool = True,
 ) -> TabletopEnv:
     """Build the env of task ``"suite/task"`` (see :func:`envs.list_tasks`); ``init_seeds``,
-    ``repeat_init_seeds``, ``nonfinite_action``: see :class:`TabletopEnv`."""
+    ``repeat_init_seeds``, ``nonfinite_action``, ``depth``: see :class:`TabletopEnv`."""
     return TabletopEnv(task, config, seed=seed, init_seeds=init_seeds, expert=expert, strings=strings,
-                       nonfinite_action=nonfinite_action, repeat_init_seeds=repeat_init_seeds)
+                       nonfinite_action=nonfinite_action, repeat_init_seeds=repeat_init_seeds, depth=depth)
 
 
