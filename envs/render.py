@@ -30,7 +30,8 @@ def _gl_context_class():
 
 
 class CameraRenderer:
-    """``depth=False``: colour only; the z-buffer is not read back (RGB-only evaluation, ``EnvConfig.depth``)."""
+    """``depth=False``: colour only; the z-buffer is not read back (RGB-only evaluation:
+    ``make_env(..., depth=False)``)."""
 
     def __init__(self, model: mujoco.MjModel, cameras: Sequence[str], height: int, width: int, *,
                  depth: bool = True) -> None:
