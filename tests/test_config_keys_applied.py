@@ -304,7 +304,10 @@ def _check(result: dict[str, tuple[str, str]]) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", STAGES)
-def test_every_key_of_the_stage_config_is_applied_or_refused(stage, world, tmp_path):
+def test_every_key_of_the_stage_config_is_applied_or_refused(stage, world, tmp_path, monkeypatch):
+    # $OMP_NUM_THREADS caps train.num_threads (resources.torch_threads): with it set, changing the key builds nothing
+    # different and the walk would call it dropped
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     result = walk(stage, world, tmp_path / "run")
     variant_keys = {k for k in leaves(RunConfig().to_dict()) if k.startswith(("loss.kd_", "loss.crd_"))}
     if get_stage(stage).loss in ("align", "codebook"):
