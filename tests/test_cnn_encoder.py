@@ -28,12 +28,7 @@ SMALL = {"widths": [8, 16], "blocks": 1, "stem_stride": 2, "groups": 4}  # strid
 CFG = tiny_config()  # vit.image_size 32, vit.width 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def cnn_cfg(cfg=CFG, **args):

@@ -21,12 +21,7 @@ TASK = "base/stack_green_on_orange"
 SIZE = 32
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _former_render(r: CameraRenderer, data: mujoco.MjData) -> dict[str, tuple[np.ndarray, np.ndarray]]:
