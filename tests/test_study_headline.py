@@ -41,7 +41,7 @@ def test_two_lines_state_the_short_run_and_the_study():
     line1, line2 = text.split("\n")
     assert "20 paired trials" in line1 and "DI² − RGB-RF = -30 pts" in line1 and "2 vs 8" in line1
     assert "p = 0.11" in line1 and "at least 6" in line1 and "±20 pts" in line1  # Wilson(10, 20) = [0.299, 0.701]
-    assert "45.0 % against 39.0 %, +6.0 pts, 95 % CI [-5.7, +17.0], over 300 pairs at 3 seeds" in line2
+    assert "DI² 45.0 % against RGB-RF 39.0 %, +6.0 pts, 95 % CI [-5.7, +17.0], over 300 pairs at 3 seeds" in line2
     too_few = what_trials_show(PairedComparison(1, 1, 1, 1), "A", "B", rec)
     assert "no gap can be significant" in too_few
     with pytest.raises(ValueError, match="non-finite"):

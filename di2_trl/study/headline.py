@@ -48,7 +48,7 @@ def smallest_significant_split(n: int, alpha: float = 0.05) -> int | None:
 
 def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str, Any]) -> str:
     """Two Markdown lines: what ``pair`` (``a`` against ``b`` on the short run's paired trials) can show, and the
-    published study's pooled result beside it."""
+    published study's pooled DI² − RGB-RF (the only claim the headline file holds) beside it."""
     n = pair.n
     d = smallest_significant_split(n)
     lo, hi = wilson_interval(n // 2, n) if n else (0.0, 1.0)
@@ -61,7 +61,7 @@ def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str,
     if not all(math.isfinite(float(x)) for x in (headline["a"], headline["b"], headline["difference"], *ci)):
         raise ValueError(f"the study headline has non-finite numbers: {headline}")
     line2 = (f"**What they cannot:** which method is better. The study ({headline['protocol']}; "
-             f"{headline['page']}) measured {100 * headline['a']:.1f} % against {100 * headline['b']:.1f} %, "
+             f"{headline['page']}) measured DI² {100 * headline['a']:.1f} % against RGB-RF {100 * headline['b']:.1f} %, "
              f"{100 * headline['difference']:+.1f} pts, 95 % CI [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}], over "
              f"{headline['n']} pairs at {headline['seeds']} seeds: *{headline['verdict']}*.")
     return line1 + "\n" + line2
