@@ -61,7 +61,8 @@ def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str,
     if not all(math.isfinite(float(x)) for x in (headline["a"], headline["b"], headline["difference"], *ci)):
         raise ValueError(f"the study headline has non-finite numbers: {headline}")
     line2 = (f"**What they cannot:** which method is better. The study ({headline['protocol']}; "
-             f"{headline['page']}) measured DI² {100 * headline['a']:.1f} % against RGB-RF {100 * headline['b']:.1f} %, "
+             f"{headline['page']}) measured DI² {100 * headline['a']:.1f} % against RGB-RF "
+             f"{100 * headline['b']:.1f} %, "
              f"{100 * headline['difference']:+.1f} pts, 95 % CI [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}], over "
              f"{headline['n']} pairs at {headline['seeds']} seeds: *{headline['verdict']}*.")
     return line1 + "\n" + line2
