@@ -74,10 +74,12 @@ def test_a_changed_rate_changes_the_plan(tmp_path):
     cfg = load_config("small", ["trials=10"])
     data = json.loads(RATES.read_text())
     before = make_plan(cfg, load_rates())
-    data["rates"]["eval"]["value"] *= 2
+    assert cfg.eval_backend == "process"  # the small scale's: priced with rates.eval_process
+    data["rates"]["eval_process"]["value"] *= 2
+    data["rates"]["eval"]["value"] *= 3  # the other backend's rate: no effect on this plan
     data["rates"]["train"]["values"]["align"] /= 4
     data["rates"]["train"]["cores"] = 8
-    data["rates"]["eval"]["gpus"] = 1
+    data["rates"]["eval_process"]["gpus"] = 1
     path = tmp_path / "rates.json"
     path.write_text(json.dumps(data))
     after = make_plan(cfg, load_rates(path))
@@ -90,6 +92,29 @@ def test_a_changed_rate_changes_the_plan(tmp_path):
     assert rows1["train/di2/align"]["seconds"] == pytest.approx(4 * rows0["train/di2/align"]["seconds"])
     assert rows1["train/di2/align"]["core_hours"] == pytest.approx(16 * rows0["train/di2/align"]["core_hours"])
     assert after["total"]["gpu_hours"] > 0 and after["total"]["core_hours"] != before["total"]["core_hours"]
+    assert rows1["eval/rgb/di2"]["rates"] == ["eval_process"] and after["config"]["eval_backend"] == "process"
+
+
+def test_the_eval_rate_is_the_backends(tmp_path):
+    data = json.loads(RATES.read_text())
+    rates = load_rates()
+    small = load_config("small", ["trials=10"])
+    batched = load_config("small", ["trials=10", "eval_backend=parallel_env"])
+    limit = sum(envs.get_task(t).max_steps for t in small.tasks)
+    start = data["rates"]["eval_startup"]["value"]
+    for cfg, key in ((small, "eval_process"), (batched, "eval")):
+        row = {r["phase"]: r for r in make_plan(cfg, rates)["phases"]}["eval/rgb/di2"]
+        assert row["rates"] == [key]
+        assert row["seconds"] == pytest.approx(10 * limit / data["rates"][key]["value"] + start, rel=1e-9)
+    assert {r["phase"]: r for r in make_plan(load_config("paper", []), rates)["phases"]}[
+        "eval/rgb/di2"]["rates"] == ["eval"]  # the paper scale keeps one batched policy (a GPU)
+    del data["rates"]["eval_process"]
+    path = tmp_path / "rates.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(RatesError, match=rf"{path}: the study evaluates with the process backend but the rates "
+                                         "file has no 'rates.eval_process'"):
+        make_plan(small, load_rates(path))
+    assert make_plan(batched, load_rates(path))["total"]["core_hours"] > 0
 
 
 def test_the_rates_are_the_figures_of_benchmarks_md():

@@ -5,7 +5,8 @@ the measured rates in ``docs/rates.json`` (the figures of docs/BENCHMARKS.md, wi
 Each phase of :mod:`di2_trl.study.phases` is priced on its own: collection = demonstrations × the mean
 expert episode length / the collection rate; the feature cache = the same frames / the cache-build rate;
 training = steps × batch / the stage's windows per second; evaluation = episodes × their task's step limit
-(an upper bound: a successful episode ends earlier) / the evaluation rate + its start-up. The analyses'
+(an upper bound: a successful episode ends earlier) / the evaluation rate of the study's ``eval_backend``
+(``rates.eval`` for ``parallel_env``, ``rates.eval_process`` for ``process``) + its start-up. The analyses'
 offline replays have no measured rate and are listed unpriced. core-hours = seconds × the cores the rate was
 measured on / 3600; ``critical_path_h`` is the longest chain of dependent phases: the wall time with as many
 machines as phases, each like the measuring one.
@@ -24,6 +25,7 @@ from di2_trl.study.phases import CACHE, COLLECT, EVAL, TRAIN, Phase, Work, study
 RATES_FORMAT = "di2-rates/1"
 RATES = Path(__file__).resolve().parents[2] / "docs" / "rates.json"
 PLAN_JSON, PLAN_MD = "plan.json", "plan.md"
+OPTIONAL_RATES = ("eval_process",)  # checked where present; a plan that needs one refuses a file without it
 
 
 class RatesError(ValueError):
@@ -42,7 +44,8 @@ def load_rates(path: str | Path = RATES) -> dict[str, Any]:
     rates = data.get("rates")
     if not isinstance(rates, dict):
         raise RatesError(f"{path}: no 'rates' object")
-    for key in ("collect", "expert_episode_steps", "eval", "eval_startup", "feature_cache", "train"):
+    optional = [k for k in OPTIONAL_RATES if k in rates]
+    for key in ("collect", "expert_episode_steps", "eval", "eval_startup", "feature_cache", "train", *optional):
         entry = rates.get(key)
         if not isinstance(entry, dict):
             raise RatesError(f"{path}: missing rate 'rates.{key}'")
@@ -72,8 +75,21 @@ def _train_rate(train: dict[str, Any], key: str, path: str) -> tuple[float, str]
     return float(train["values"][stand_in]), stand_in
 
 
-def price(work: Work, rates: dict[str, Any]) -> dict[str, Any]:
-    """Seconds, core-hours and GPU-hours (``None``: no GPU rate) of ``work``, and the rate it used."""
+def eval_rate_key(backend: str, rates: dict[str, Any]) -> str:
+    """The rate that prices evaluation on ``backend``: ``eval_process`` for the ``process`` backend (a policy
+    copy per worker, which keeps both cores busy: BENCHMARKS.md "Where the study's evaluation time goes"), else
+    ``eval`` (``parallel_env``: one batched policy in the main process)."""
+    if backend == "process":
+        if "eval_process" not in rates["rates"]:
+            raise RatesError(f"{rates['path']}: the study evaluates with the process backend but the rates file has "
+                             "no 'rates.eval_process' (measure it: bench/bench_eval.py --backend process)")
+        return "eval_process"
+    return "eval"
+
+
+def price(work: Work, rates: dict[str, Any], eval_key: str = "eval") -> dict[str, Any]:
+    """Seconds, core-hours and GPU-hours (``None``: no GPU rate) of ``work``, and the rate it used
+    (``eval_key``: the evaluation rate, :func:`eval_rate_key`)."""
     r, path = rates["rates"], rates["path"]
     if work.kind == COLLECT:
         entry, unit = r["collect"], float(r["expert_episode_steps"]["value"])
@@ -86,9 +102,9 @@ def price(work: Work, rates: dict[str, Any]) -> dict[str, Any]:
         value, used = _train_rate(entry, work.rate, path)
         seconds, used = work.amount / value, f"train/{used}"
     elif work.kind == EVAL:
-        entry = r["eval"]
+        entry = r[eval_key]
         seconds = work.amount / float(entry["value"]) + work.runs * float(r["eval_startup"]["value"])
-        used = "eval"
+        used = eval_key
     else:
         return {"seconds": None, "core_hours": None, "gpu_hours": None, "rate": None}
     gpus = entry.get("gpus")
@@ -104,9 +120,10 @@ def _sum(xs: list[float | None]) -> float | None:
 def make_plan(cfg: ReproduceConfig, rates: dict[str, Any], probe_budget: int = 0) -> dict[str, Any]:
     """The plan of study ``cfg``: each phase with its work and price, the totals and the rates used."""
     phases = study_phases(cfg, probe_budget)
+    eval_key = eval_rate_key(cfg.eval_backend, rates)
     rows = []
     for p in phases:
-        priced = [price(w, rates) for w in p.work]
+        priced = [price(w, rates, eval_key) for w in p.work]
         rows.append({
             "phase": p.name, "kind": p.kind, "after": list(p.after),
             "demonstrations": sum(w.episodes for w in p.work if w.kind == COLLECT),
@@ -140,7 +157,8 @@ def make_plan(cfg: ReproduceConfig, rates: dict[str, Any], probe_budget: int = 0
         "format": "di2-plan/1", "scale": cfg.scale, "probe_budget": probe_budget,
         "config": {k: getattr(cfg, k) for k in ("tasks", "demos", "trials", "batch_size", "warmup_steps",
                                                 "align_steps", "codebook_steps", "finetune_steps", "noise_tasks",
-                                                "noise_trials", "noise_severities", "max_steps", "workers")},
+                                                "noise_trials", "noise_severities", "max_steps", "workers",
+                                                "eval_backend")},
         "rates_file": rates["path"],
         "rates": {k: {f: rates["rates"][k].get(f) for f in ("value", "values", "unit", "cores", "gpus", "machine",
                                                              "command", "section") if f in rates["rates"][k]}
