@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "train": "di2_trl.commands.train",
     "eval": "di2_trl.commands.eval",
     "report": "di2_trl.commands.report",
+    "compare": "di2_trl.commands.compare",
     "analyze": "di2_trl.commands.analyze",
     "quickstart": "di2_trl.commands.quickstart",
     "reproduce": "di2_trl.commands.reproduce",
