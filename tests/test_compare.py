@@ -90,7 +90,16 @@ def test_cli_prints_and_writes_page_and_json(tmp_path, capsys):
     assert "# EMA against const" in capsys.readouterr().out
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["format"] == "di2-compare/1" and data["seeds"] == 2 and "tost" in data["difference"]
-    assert out.read_text().startswith("# EMA against const")
+    assert out.read_text().startswith("<!-- di2 compare -->\n# EMA against const")
+    again = ["compare", "--a", str(tmp_path / "a0"), "--b", str(tmp_path / "b0"), "--out", str(out)]
+    assert main(again) == 2 and "pass --overwrite" in capsys.readouterr().err  # its own page: only when asked
+    assert main([*again, "--overwrite"]) == 0 and json.loads(out.with_suffix(".json").read_text())["seeds"] == 1
+    notes = tmp_path / "notes.md"
+    notes.write_text("mine\n")
+    assert main([*again[:-1], str(notes), "--overwrite"]) == 2 and notes.read_text() == "mine\n"
+    assert "is not a comparison" in capsys.readouterr().err
+    assert main([*again[:-1], str(tmp_path / "a0" / "cmp.md")]) == 2  # inside an evaluation directory
+    assert "refusing to write into" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["compare", "--a", str(tmp_path / "a0")])  # --b missing: argparse's usage error
     assert main(["compare", "--a", str(tmp_path / "a0"), "--b", str(tmp_path / "b0"), "--margin", "5"]) == 2

@@ -17,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also test equivalence within this rate difference (two one-sided tests, e.g. 0.05)")
     p.add_argument("--out", default=None,
                    help="write the page (Markdown) here and its figures as JSON beside it (.json)")
+    p.add_argument("--overwrite", action="store_true", help="replace a page that `di2 compare` wrote there")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -24,12 +25,16 @@ def run(args: argparse.Namespace) -> int:
 
     from di2_trl.evaluation.results import EvalResults
     from di2_trl.io import atomic_write_json, atomic_write_text
-    from di2_trl.study.compare import compare_markdown, compare_runs
+    from di2_trl.outfile import check_output_file, starts_with
+    from di2_trl.study.compare import TITLE, compare_markdown, compare_runs
 
     if args.margin is not None and not 0.0 < args.margin < 1.0:
         raise ValueError(f"--margin {args.margin}: a rate difference in (0, 1), e.g. 0.05")
     if args.name_a == args.name_b:
         raise ValueError(f"--name-a and --name-b are both {args.name_a!r}: name the two recipes apart")
+    if args.out:  # refused before any work: never over a file it did not write, never inside a data directory
+        check_output_file(args.out, kind="comparison", is_own=starts_with(TITLE.encode()), overwrite=args.overwrite,
+                          beside=[Path(args.out).with_suffix(".json")])
     c = compare_runs([EvalResults.load(r) for r in args.a], [EvalResults.load(r) for r in args.b],
                      name_a=args.name_a, name_b=args.name_b, margin=args.margin)
     text = compare_markdown(c)

@@ -20,6 +20,7 @@ from di2_trl.evaluation.stats import crossed_rate, paired, pooled_paired, wilson
 from di2_trl.study.rule import verdict
 
 FORMAT = "di2-compare/1"
+TITLE = "<!-- di2 compare -->"  # the page's first line: how `di2 compare --overwrite` knows a page of its own
 
 
 def _check(a: Sequence[EvalResults], b: Sequence[EvalResults]) -> None:
@@ -89,7 +90,7 @@ def _pct(x: float) -> str:
 def compare_markdown(c: dict[str, Any]) -> str:
     """The comparison as a page: one row per recipe and seed, the pooled difference and its verdict."""
     d, a, b = c["difference"], c["a"], c["b"]
-    lines = [f"# {a} against {b}", "",
+    lines = [TITLE, f"# {a} against {b}", "",
              f"{c['seeds']} training seed(s) per recipe, paired by position; {c['trials_per_seed']} trials per seed, "
              "the same for every run.", "",
              "| recipe | seed | run | success | Wilson 95 % |", "|---|---|---|---|---|"]
