@@ -115,8 +115,10 @@ def test_a_decay_outside_0_1_is_refused(value):
 
 
 @pytest.mark.parametrize("stage", ["pretrain", "warmup", "align", "codebook", "finetune", "baseline"])
-def test_the_packaged_stages_do_not_average(stage):
-    assert load_run_config(default_config_path(stage), [], stage=stage).train.ema_decay == 0.0
+def test_only_the_packaged_pretrain_averages(stage):
+    # the shipped policy's recipe averages (session 19); the later stages keep the study's measured recipes
+    expected = 0.999 if stage == "pretrain" else 0.0
+    assert load_run_config(default_config_path(stage), [], stage=stage).train.ema_decay == expected
 
 
 def test_the_encoder_stage_refuses_a_decay_it_would_ignore():

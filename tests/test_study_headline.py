@@ -24,6 +24,8 @@ def test_the_shipped_headline_is_the_published_pooled_claim():
     pooled = claims["di2_beats_rgb_rf"]
     for key in ("a", "b", "difference", "ci95", "n", "seeds", "verdict"):
         assert rec[key] == pooled[key], key
+    study = json.loads((HEADLINE_FILE.parents[2] / "docs" / "results" / "init_policy.json").read_text())
+    assert rec["policy_sha256"] == study["weights_sha256"]  # the policy the published study started from
 
 
 @pytest.mark.parametrize("n", [1, 5, 6, 20, 300])
@@ -42,6 +44,12 @@ def test_two_lines_state_the_short_run_and_the_study():
     assert "20 paired trials" in line1 and "DI² − RGB-RF = -30 pts" in line1 and "2 vs 8" in line1
     assert "p = 0.11" in line1 and "at least 6" in line1 and "±20 pts" in line1  # Wilson(10, 20) = [0.299, 0.701]
     assert "DI² 45.0 % against RGB-RF 39.0 %, +6.0 pts, 95 % CI [-5.7, +17.0], over 300 pairs at 3 seeds" in line2
+    assert "another pre-trained policy" not in line2
+    pair = PairedComparison(both=4, only_a=2, only_b=8, neither=6)
+    same = what_trials_show(pair, "DI²", "RGB-RF", {**rec, "policy_sha256": "a" * 64}, policy_sha256="a" * 64)
+    assert same == text  # the study ran from this run's policy: nothing to add
+    other = what_trials_show(pair, "DI²", "RGB-RF", {**rec, "policy_sha256": "a" * 64}, policy_sha256="b" * 64)
+    assert "(5 tasks, from another pre-trained policy: weights `aaaaaaaa…`, this run's `bbbbbbbb…`;" in other
     too_few = what_trials_show(PairedComparison(1, 1, 1, 1), "A", "B", rec)
     assert "no gap can be significant" in too_few
     with pytest.raises(ValueError, match="non-finite"):

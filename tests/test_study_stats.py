@@ -256,6 +256,7 @@ def test_reports_rebuild_from_stored_files(tmp_path: Path) -> None:
         (d / "machine.json").write_text(json.dumps({"cpus": 2, "platform": "test", "python": "3.11",
                                                     "date": "2026-12-18"}))
     (tmp_path / "header.md").write_text("> rebuilt")
+    (root / "init_policy.json").write_text(json.dumps({"init_from": "shipped", "weights_sha256": "ab" * 32}))
     assert main([str(root), str(tmp_path / "docs" / "RESULTS.md"), str(tmp_path / "header.md"),
                  "--headline", str(tmp_path / "headline.json")]) == 0
     text = (tmp_path / "docs" / "RESULTS.md").read_text()
@@ -268,6 +269,7 @@ def test_reports_rebuild_from_stored_files(tmp_path: Path) -> None:
     headline = read_headline(tmp_path / "headline.json")  # what the quickstart cites
     assert (headline["a"], headline["b"], headline["n"], headline["seeds"]) == (head["a"], 0.0, 16, 2)
     assert headline["protocol"].startswith("1 tasks × 8 initial states × 2 seeds, 20 demonstrations per task")
+    assert headline["policy_sha256"] == "ab" * 32  # the study's init_policy.json: the quickstart compares its own
     assert "needs ≥ 2 seeds" in (root / "seed0" / "RESULTS.md").read_text()
     # a seed's method evaluated at another trial count: the rebuild refuses, naming both files
     _result("rgb", [False] * 6, seed=1).save(root / "seed1" / "eval" / "rgb" / "rgb")

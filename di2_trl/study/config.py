@@ -31,6 +31,7 @@ METHODS = (*DEFAULT_METHODS, *CONTROLS)  # every method a study can run (the con
 # the headline pair and the depth controls: with headline_trials / headline_seeds they get more trials and seeds
 HEADLINE = ("rgb", "di2", *CONTROLS)
 SCALES = ("small", "paper")
+INIT_POLICY = "init_policy.json"  # in every study directory: the policy it fine-tunes from
 
 
 @dataclasses.dataclass
@@ -256,6 +257,7 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "reproduce.yaml"
+    check_init_policy(cfg, out, fresh=not cfg_path.is_file())
     if cfg_path.is_file():
         prev = load_yaml(ReproduceConfig, cfg_path)
         # the reports' keys change no result: a study reported with another margin is the same study
@@ -271,6 +273,38 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
                              "out_dir")
     save_yaml(cfg, cfg_path)
     return out
+
+
+def init_policy(cfg: ReproduceConfig) -> dict[str, str]:
+    """The pre-trained policy a study fine-tunes from: ``init_from`` as given, its checkpoint and weights' sha256."""
+    from di2_trl.checkpoint import HEADER, resolve_checkpoint
+    from di2_trl.io import read_json
+
+    path = resolve_checkpoint(cfg.init_from)
+    sha = read_json(path / HEADER, "checkpoint header").get("weights_sha256")
+    if not isinstance(sha, str):
+        raise ValueError(f"{path / HEADER}: no weights_sha256; the study records which policy it starts from")
+    return {"init_from": cfg.init_from, "checkpoint": str(path), "weights_sha256": sha}
+
+
+def check_init_policy(cfg: ReproduceConfig, out: Path, *, fresh: bool) -> None:
+    """``out/init_policy.json`` names the policy the study started from; resuming from another one (e.g.
+    ``shipped`` re-shipped in between) is refused, or the seeds would mix policies. A study that predates the
+    file gets none: nothing says which policy its finished phases used."""
+    from di2_trl.io import atomic_write_json, read_json
+
+    path = out / INIT_POLICY
+    now = init_policy(cfg)
+    if path.is_file():
+        was = read_json(path, "the study's pre-trained policy")
+        if was.get("weights_sha256") != now["weights_sha256"]:
+            raise ValueError(
+                f"{path}: this study started from the pre-trained policy {was.get('init_from')!r} with weights "
+                f"sha256 {str(was.get('weights_sha256'))[:12]}…, but init_from={cfg.init_from!r} is now "
+                f"{now['checkpoint']} ({now['weights_sha256'][:12]}…); resume with init_from= that checkpoint, "
+                "or choose another out_dir")
+    elif fresh:
+        atomic_write_json(path, now)
 
 
 def _grows(prev: ReproduceConfig, cfg: ReproduceConfig) -> bool:

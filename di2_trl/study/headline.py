@@ -16,19 +16,23 @@ FORMAT = "di2-study-headline/1"
 _FIELDS = ("claim", "a", "b", "difference", "ci95", "n", "seeds", "verdict")
 
 
-def headline_of(claims: dict[str, Any], protocol: str) -> dict[str, Any]:
+def headline_of(claims: dict[str, Any], protocol: str, policy_sha256: str | None = None) -> dict[str, Any]:
     """The headline record of a pooled ``claims.json`` (its ``di2_beats_rgb_rf``); ``protocol``: one line saying
-    what was run (tasks, trials, seeds), for the reader of the short run."""
+    what was run (tasks, trials, seeds), for the reader of the short run; ``policy_sha256``: the weights of the
+    pre-trained policy the study fine-tuned from (its ``init_policy.json``), so a short run from another one
+    can say so."""
     c = claims.get("di2_beats_rgb_rf")
     if not isinstance(c, dict) or any(k not in c for k in _FIELDS):
         raise ValueError(f"claims: 'di2_beats_rgb_rf' missing or without {list(_FIELDS)}; not a pooled study's "
                          "claims.json")
-    return {"format": FORMAT, **{k: c[k] for k in _FIELDS}, "protocol": protocol, "page": "docs/RESULTS.md"}
+    rec = {"format": FORMAT, **{k: c[k] for k in _FIELDS}, "protocol": protocol, "page": "docs/RESULTS.md"}
+    return rec | ({"policy_sha256": policy_sha256} if policy_sha256 else {})
 
 
-def write_headline(claims: dict[str, Any], protocol: str, path: str | Path = HEADLINE_FILE) -> Path:
+def write_headline(claims: dict[str, Any], protocol: str, path: str | Path = HEADLINE_FILE,
+                   policy_sha256: str | None = None) -> Path:
     path = Path(path)
-    atomic_write_json(path, headline_of(claims, protocol))
+    atomic_write_json(path, headline_of(claims, protocol, policy_sha256))
     return path
 
 
@@ -46,9 +50,11 @@ def smallest_significant_split(n: int, alpha: float = 0.05) -> int | None:
     return next((d for d in range(1, n + 1) if mcnemar_exact(d, 0) < alpha), None)
 
 
-def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str, Any]) -> str:
+def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str, Any],
+                     policy_sha256: str | None = None) -> str:
     """Two Markdown lines: what ``pair`` (``a`` against ``b`` on the short run's paired trials) can show, and the
-    published study's pooled DI² − RGB-RF (the only claim the headline file holds) beside it."""
+    published study's pooled DI² − RGB-RF (the only claim the headline file holds) beside it. ``policy_sha256``:
+    the weights the short run fine-tuned from; where the study started from other ones, the line says so."""
     n = pair.n
     d = smallest_significant_split(n)
     lo, hi = wilson_interval(n // 2, n) if n else (0.0, 1.0)
@@ -60,7 +66,10 @@ def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str,
     ci = headline["ci95"]
     if not all(math.isfinite(float(x)) for x in (headline["a"], headline["b"], headline["difference"], *ci)):
         raise ValueError(f"the study headline has non-finite numbers: {headline}")
-    line2 = (f"**What they cannot:** which method is better. The study ({headline['protocol']}; "
+    study_policy = headline.get("policy_sha256")
+    other = (f", from another pre-trained policy: weights `{study_policy[:8]}…`, this run's `{policy_sha256[:8]}…`"
+             if study_policy and policy_sha256 and study_policy != policy_sha256 else "")
+    line2 = (f"**What they cannot:** which method is better. The study ({headline['protocol']}{other}; "
              f"{headline['page']}) measured DI² {100 * headline['a']:.1f} % against RGB-RF "
              f"{100 * headline['b']:.1f} %, "
              f"{100 * headline['difference']:+.1f} pts, 95 % CI [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}], over "

@@ -24,7 +24,7 @@ from typing import Any
 from di2_trl.config import load_yaml
 from di2_trl.evaluation.results import EvalResults
 from di2_trl.io import atomic_write_json, atomic_write_text, read_json
-from di2_trl.study.config import ReproduceConfig, confirmatory_states
+from di2_trl.study.config import INIT_POLICY, ReproduceConfig, confirmatory_states
 from di2_trl.study.headline import write_headline
 from di2_trl.study.report import results_markdown, study_claims
 from di2_trl.study.seeds_report import pooled_claims, seeds_markdown
@@ -137,7 +137,10 @@ def main(argv: list[str] | None = None) -> int:
         root = Path(args.results_dir)
         cfg = load_yaml(ReproduceConfig, root / "reproduce.yaml")
         seeds = sum(1 for d in root.glob("seed*") if d.is_dir()) or 1
-        write_headline(read_json(root / "claims.json", "the pooled claims"), protocol_line(cfg, seeds), args.headline)
+        policy = root / INIT_POLICY  # absent in a study older than the file: the headline then names no weights
+        sha = read_json(policy, "the study's pre-trained policy").get("weights_sha256") if policy.is_file() else None
+        write_headline(read_json(root / "claims.json", "the pooled claims"), protocol_line(cfg, seeds), args.headline,
+                       policy_sha256=sha)
     return 0
 
 

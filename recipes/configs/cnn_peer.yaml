@@ -1,8 +1,8 @@
 # The peer on the same data (issue 34 item 7): what a user would pick instead of a frozen-ViT policy — a small CNN
 # (di2_trl/modules/cnn.py, the vit slot's `cnn`) trained end to end from scratch with the policy, on images with a
 # ±4 px random shift, and the chunk head (k = 8, L1 pose loss, ACT's temporal ensembling at deployment). Everything
-# else is the shipped recipe's: recipes/configs/pretrain.yaml's model sizes and optimiser, at the shipped run's
-# budget (6,000 steps × 16 windows, AdamW decaying every parameter) — see di2_trl/assets/pretrained_rgb/MODEL_CARD.md.
+# else is the shipped recipe's: recipes/configs/pretrain.yaml's model sizes, budget and optimiser (6,000 steps ×
+# 16 windows, AdamW decaying every parameter, cosine, EMA 0.999) — see di2_trl/assets/pretrained_rgb/MODEL_CARD.md.
 #   di2 train pretrain --config recipes/configs/cnn_peer.yaml datasets=[R/base50] out_dir=R/cnn_peer
 #   di2 eval R/cnn_peer/model --suite base --trials 10 --workers 2 --envs-per-worker 4 --out R/eval_cnn_peer
 # robomimic's spatial-softmax form instead: model.components.vit.form=spatial_softmax (32 keypoint tokens).
@@ -40,4 +40,5 @@ train:
   val_batches: 4
   log_every: 10
   keep_checkpoints: 10
-  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, schedule: constant, warmup_steps: 50, decay: all}
+  ema_decay: 0.999
+  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, decay: all, schedule: cosine, warmup_steps: 50}

@@ -1,7 +1,9 @@
 # Stage 0: pre-train the RGB policy on the `base` suite — the recipe of the shipped checkpoint
-# (di2_trl/assets/pretrained_rgb), sized for a 2-core CPU.
-#   di2 collect --suite base --demos 3 --size 64 --out runs/data/base_64
-#   di2 train pretrain datasets=[runs/data/base_64] out_dir=runs/pretrain
+# (di2_trl/assets/pretrained_rgb, session 19: its MODEL_CARD.md gives the datasets and the encoder), sized for a
+# 2-core CPU (6,000 steps ≈ 14 min at 1 thread on the cached features):
+#   di2 train pretrain 'datasets=[R/base50,R/base50_dart03]' model.vit.weights=R/mae/vit.safetensors out_dir=R/pre
+# The weights it ships are the EMA average (train.ema_decay), annealed by the cosine: over three training seeds
+# this recipe made 31.1 % zero-shot against 21.1 % for the same one with a constant rate and no average.
 # The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint
 # (the codebook: 512 codes, the paper's and the release's N).
 stage: pretrain
@@ -24,10 +26,12 @@ model:
   head: {hidden: 128, layers: 1, dropout: 0.1, use_proprio: false, window: 12}
   text: {kind: hashed, max_len: 16}
 train:
-  steps: 1000
-  batch_size: 8
-  ckpt_every: 100
-  val_every: 100
+  steps: 6000
+  batch_size: 16
+  ckpt_every: 2000
+  val_every: 2000
   val_batches: 4
   log_every: 10
-  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, schedule: constant, warmup_steps: 50}
+  keep_checkpoints: 10
+  ema_decay: 0.999
+  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, decay: all, schedule: cosine, warmup_steps: 50}

@@ -2,7 +2,7 @@ stage: pretrain
 variant: rgb
 datasets:
 - /work/runs/base50
-- /work/runs/s11/base50_dart03
+- /work/runs/base50_dart03
 window:
   window: 12
   stride: 6
@@ -84,9 +84,22 @@ model:
     hidden: 128
     layers: 1
     dropout: 0.1
+    pool: max
+    pool_queries: 1
     use_proprio: false
     proprio_dim: 15
+    proprio_select: []
+    proprio_normalize: false
+    proprio_low: []
+    proprio_high: []
+    proprio_dropout: 0.0
     window: 12
+    chunk: 8
+    ensemble_m: 0.01
+    execute: 0
+    normalize: false
+    pose_low: []
+    pose_high: []
   dropout_p_rgb: 0.3
   dropout_p_depth: 0.3
   warmup_train_rgb_perceiver: true
@@ -95,7 +108,7 @@ model:
   components: {}
 model_overrides: []
 train:
-  steps: 12000
+  steps: 6000
   batch_size: 16
   ckpt_every: 2000
   keep_checkpoints: 10
@@ -104,7 +117,7 @@ train:
   log_every: 10
   logger: csv
   seed: 0
-  num_threads: 2
+  num_threads: 1
   deterministic: true
   device: auto
   precision: fp32
@@ -116,9 +129,11 @@ train:
     betas:
     - 0.9
     - 0.999
-    schedule: constant
+    schedule: cosine
+    min_lr_ratio: 0.0
     warmup_steps: 50
     grad_clip: 1.0
+  ema_decay: 0.999
 loss:
   pose_loss: huber
   gripper_weight: 0.01
@@ -134,4 +149,4 @@ init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: /work/runs/s11/pre_dart
+out_dir: /work/runs/s17_ship
