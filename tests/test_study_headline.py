@@ -49,7 +49,7 @@ def test_two_lines_state_the_short_run_and_the_study():
     same = what_trials_show(pair, "DI²", "RGB-RF", {**rec, "policy_sha256": "a" * 64}, policy_sha256="a" * 64)
     assert same == text  # the study ran from this run's policy: nothing to add
     other = what_trials_show(pair, "DI²", "RGB-RF", {**rec, "policy_sha256": "a" * 64}, policy_sha256="b" * 64)
-    assert "(5 tasks, from another pre-trained policy: weights `aaaaaaaa…`, this run's `bbbbbbbb…`;" in other
+    assert "(5 tasks; another pre-trained policy: its weights `aaaaaaaa…`, this run's `bbbbbbbb…`;" in other
     too_few = what_trials_show(PairedComparison(1, 1, 1, 1), "A", "B", rec)
     assert "no gap can be significant" in too_few
     with pytest.raises(ValueError, match="non-finite"):

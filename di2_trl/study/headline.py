@@ -67,7 +67,7 @@ def what_trials_show(pair: PairedComparison, a: str, b: str, headline: dict[str,
     if not all(math.isfinite(float(x)) for x in (headline["a"], headline["b"], headline["difference"], *ci)):
         raise ValueError(f"the study headline has non-finite numbers: {headline}")
     study_policy = headline.get("policy_sha256")
-    other = (f", from another pre-trained policy: weights `{study_policy[:8]}…`, this run's `{policy_sha256[:8]}…`"
+    other = (f"; another pre-trained policy: its weights `{study_policy[:8]}…`, this run's `{policy_sha256[:8]}…`"
              if study_policy and policy_sha256 and study_policy != policy_sha256 else "")
     line2 = (f"**What they cannot:** which method is better. The study ({headline['protocol']}{other}; "
              f"{headline['page']}) measured DI² {100 * headline['a']:.1f} % against RGB-RF "
