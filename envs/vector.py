@@ -83,11 +83,13 @@ class VectorEnv(EnvBase):
         return self._stack(outs)
 
     def _stack(self, outs: list[TensorDictBase]) -> TensorDictBase:
-        # a sub-env's _step output may have no device (TabletopEnv's has the env's) and its reset output has the
-        # env's: stack both alike, or a ParallelEnv that caches one and merges the other (string entries) refuses
-        # to mix them
-        out = torch.stack(outs)
-        return out.to(self.device) if self.device is not None else out.clear_device_()
+        # every output is made device-less before the stack and given this env's device after it. A collector
+        # clears its carrier's device in place, and that carrier holds the string leaves of the cached reset
+        # outputs (`_last_reset`), so a partial reset would otherwise stack device-less leaves with fresh ones
+        # (tensordict: "devices differ"); and a ParallelEnv that caches a reset output and merges a step output
+        # refuses to mix devices
+        out = torch.stack([o.clear_device_() for o in outs])
+        return out.to(self.device) if self.device is not None else out
 
     def _set_seed(self, seed: int | None) -> None:
         for e in self._envs:

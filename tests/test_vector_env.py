@@ -107,3 +107,22 @@ def test_parallel_partial_reset_with_strings():
         assert out[keys.INIT_SEED].tolist() == [[1, 10], [0, 10]]
     finally:
         env.close()
+
+
+def test_a_collector_over_staggered_episodes_with_strings():
+    """TorchRL's collector clears its carrier's device in place after each step, and the carrier holds the string
+    leaves of the VectorEnv's cached reset outputs: the next partial reset must still stack (the study's first
+    evaluation at 50 states per task died on "devices differ" before the fix)."""
+    from torchrl.collectors import Collector
+
+    env = VectorEnv([functools.partial(_env, 3, list(range(10)), True),
+                     functools.partial(_env, 5, list(range(10, 20)), True)])
+    collector = Collector(env, None, frames_per_batch=2 * 12, total_frames=2 * 12)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    done = batch["next", keys.DONE].squeeze(-1)
+    assert done[0].sum() == 4 and done[1].sum() == 2  # the 3- and 5-step episodes ended apart
+    assert batch[keys.INIT_SEED][0, :7].tolist() == [0, 0, 0, 1, 1, 1, 2]  # each reset took the next state
+    assert batch[keys.INSTRUCTION][1][0] == envs.get_task(TASK).instruction
