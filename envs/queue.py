@@ -21,15 +21,13 @@ QUEUE_ITEM = "queue_item"
 
 
 def split_queue(items: Sequence[Any], workers: int) -> list[list[Any]]:
-    """Contiguous, balanced shares, so that each worker switches task envs as rarely as possible."""
+    """Dealt shares: item ``i`` goes to worker ``i % workers``, in order. An evaluation's queue is sorted by task
+    and its tasks' episodes differ in length several-fold (a failed two-step task runs to its 320-step limit, a
+    solved pick-and-place ends in ~100), so contiguous shares left the env holding the long task working alone
+    at the end: 58-61 % of the envs' time was useful in the study's evaluations, 91-93 % dealt (measured on its
+    seed-0 episodes, docs/BENCHMARKS.md). Each env then switches task envs once per task (~0.07 s each)."""
     workers = max(1, min(workers, len(items)))
-    base, extra = divmod(len(items), workers)
-    out, start = [], 0
-    for w in range(workers):
-        n = base + (w < extra)
-        out.append(list(items[start:start + n]))
-        start += n
-    return out
+    return [list(items[w::workers]) for w in range(workers)]
 
 
 def split_slots(items: Sequence[Any], workers: int, envs_per_worker: int) -> tuple[int, list[list[Any]]]:

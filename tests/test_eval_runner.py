@@ -190,10 +190,20 @@ def test_eval_config_validation():
     with pytest.raises(ValueError, match="no effect with modality 'rgb'"):
         EvalConfig(depth_noise=0.5)
     q = [("a", 1), ("a", 2), ("b", 3)]
-    assert split_queue(q, 2) == [[("a", 1), ("a", 2)], [("b", 3)]] and split_queue(q[:1], 4) == [[("a", 1)]]
+    assert split_queue(q, 2) == [[("a", 1), ("b", 3)], [("a", 2)]] and split_queue(q[:1], 4) == [[("a", 1)]]
     # workers x envs: never more envs than items, so no env starts idle
-    assert split_slots(q, 2, 4) == (1, [[("a", 1), ("a", 2)], [("b", 3)]])
+    assert split_slots(q, 2, 4) == (1, [[("a", 1), ("b", 3)], [("a", 2)]])
     assert split_slots(q * 2, 2, 4) == (3, [[x] for x in q * 2])
+
+
+def test_dealt_shares_balance_tasks_of_different_lengths():
+    # an evaluation's queue is sorted by task; a long task's episodes must not all land on one env
+    steps = {"short": 100, "long": 320}
+    items = [("short", s) for s in range(8)] + [("long", s) for s in range(8)]
+    shares = split_queue(items, 4)
+    assert [sum(steps[t] for t, _ in share) for share in shares] == [840] * 4
+    assert sorted(x for share in shares for x in share) == sorted(items)  # each item once
+    assert all(share == sorted(share, key=items.index) for share in shares)  # queue order kept: one switch per task
 
 
 def test_cli_eval_bad_suite(ckpts, tmp_path, capsys):

@@ -114,7 +114,7 @@ def test_collect_on_ray_with_a_worker_killed_mid_episode_stores_the_same_dataset
     import functools
 
     marker = tmp_path / "killed"
-    # attempt 1 of the first task: the second episode of the first actor's share
+    # attempt 1 of the first task: an episode inside an actor's share, not its first
     env_fn = functools.partial(_dying_env, _attempt_seed(0, 1), str(marker), True, "kill")
     got = open_dataset(collect(COLLECT, tmp_path / "ray", backend="ray", ray_workers=2, env_fn=env_fn,
                                progress=False), verify="full")
@@ -127,10 +127,10 @@ def test_a_worker_that_keeps_dying_ends_the_run_naming_it_and_nothing_is_finalis
     import functools
 
     monkeypatch.setattr(ray_backend, "RETRIES", 1)
-    seed = _attempt_seed(1, 0)  # the first attempt of the second task: the second actor's first episode
+    seed = _attempt_seed(1, 0)  # the first attempt of the second task (the queue is dealt: the actor is not fixed)
     env_fn = functools.partial(_dying_env, seed, str(tmp_path / "died"), False, "exit")
     out = tmp_path / "ray"
-    with pytest.raises(WorkerDiedError, match=rf"Ray worker 1 died 2 times.*goal/open_drawer init seed {seed}"):
+    with pytest.raises(WorkerDiedError, match=rf"Ray worker [01] died 2 times.*goal/open_drawer init seed {seed}"):
         collect(COLLECT, out, backend="ray", ray_workers=2, env_fn=env_fn, progress=False)
     assert not (out / "manifest.json").exists()  # never reported as a finished dataset
     assert not (out / "chunks" / chunk_name(1, 0)).exists(), "the episode that kept failing was stored"
