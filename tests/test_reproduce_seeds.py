@@ -74,6 +74,7 @@ def test_seeds_study_pools_its_seeds_and_resumes(tmp_path, capsys):
     assert "](results/seed1/RESULTS.md)" in pub.read_text()
     assert (tmp_path / "pub" / "results" / "seed1" / "eval" / "rgb" / "di2" / "results.json").is_file()
     assert (tmp_path / "pub" / "results" / "seed1" / "RESULTS.md").is_file()
+    assert (tmp_path / "pub" / "results" / "init_policy.json").read_text() == (out / "init_policy.json").read_text()
     # resume: nothing retrained; more seeds or another config in the same directory is refused
     weights = "seed*/train/**/model/weights.safetensors"
     before = {p: p.stat().st_mtime_ns for p in out.glob(weights)}

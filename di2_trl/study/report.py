@@ -20,6 +20,7 @@ from di2_trl.evaluation.results import EvalResults
 from di2_trl.evaluation.stats import Rate, mcnemar_exact, pooled_paired, rate_of, tost_paired, tost_power
 from di2_trl.io import atomic_write_text
 from di2_trl.policies import VARIANTS
+from di2_trl.study.config import INIT_POLICY
 from di2_trl.study.controls_report import control_claims, controls_md
 from di2_trl.study.rule import (
     ALPHA,
@@ -493,7 +494,7 @@ def publish(out_dir: str | Path, dest_md: str | Path, notes: str | Path | None =
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no RESULTS.md (run the study first)")
     assets = dest_md.parent / "results"
-    patterns = ("*.png", "report.md", "claims.json", "reproduce.yaml", "timing.json", "machine.json",
+    patterns = ("*.png", "report.md", "claims.json", "reproduce.yaml", "timing.json", "machine.json", INIT_POLICY,
                 "analysis/*/*.png", "analysis/*/*.json", "analysis/*/*.md", "eval/*/*/results.*",
                 "eval/rgb/*/videos/*.mp4")
     # a several-seed study links each seed's own RESULTS.md and its files
