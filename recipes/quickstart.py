@@ -50,12 +50,12 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
         log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """Run (or continue) the quickstart in ``out``; returns what ``quickstart.json`` holds plus the
     Markdown table as ``"text"``. ``log`` receives one line per phase."""
-    from di2_trl.checkpoint import HEADER
+    from di2_trl.checkpoint import read_header
     from di2_trl.data.collect import CollectConfig, collect
     from di2_trl.evaluation.report import success_table
     from di2_trl.evaluation.runner import EvalConfig, evaluate
     from di2_trl.evaluation.stats import paired
-    from di2_trl.io import atomic_write_json, atomic_write_text, read_json
+    from di2_trl.io import atomic_write_json, atomic_write_text
     from di2_trl.recipes import pipeline
     from di2_trl.recipes.common import resolve_checkpoint
     from di2_trl.study.headline import read_headline, what_trials_show
@@ -86,7 +86,7 @@ def run(out: str | Path, *, tasks: Sequence[str] = (), demos: int = 10, size: in
     elapsed = time.perf_counter() - t0
     rgb, di2 = (results[name] for name in METHODS)  # METHODS' order: the baseline, then DI²
     caveat = what_trials_show(paired(di2.trials(), rgb.trials()), "DI²", "RGB-RF", read_headline(),
-                              policy_sha256=read_json(init / HEADER, "checkpoint header").get("weights_sha256"))
+                              policy_sha256=read_header(init).get("weights_sha256"))
     text = (f"# di2 quickstart\n\nRGB-only evaluation, {trials} initial states per task; "
             f"{demos} demos per task; {steps} warm-up/fine-tune steps (the study's stage ratios and learning rates "
             f"at a smaller budget). Wall time {elapsed / 60:.1f} min.\n\n"

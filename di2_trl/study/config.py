@@ -277,11 +277,10 @@ def check_study_dir(cfg: ReproduceConfig) -> Path:
 
 def init_policy(cfg: ReproduceConfig) -> dict[str, str]:
     """The pre-trained policy a study fine-tunes from: ``init_from`` as given, its checkpoint and weights' sha256."""
-    from di2_trl.checkpoint import HEADER, resolve_checkpoint
-    from di2_trl.io import read_json
+    from di2_trl.checkpoint import HEADER, read_header, resolve_checkpoint
 
     path = resolve_checkpoint(cfg.init_from)
-    sha = read_json(path / HEADER, "checkpoint header").get("weights_sha256")
+    sha = read_header(path).get("weights_sha256")
     if not isinstance(sha, str):
         raise ValueError(f"{path / HEADER}: no weights_sha256; the study records which policy it starts from")
     return {"init_from": cfg.init_from, "checkpoint": str(path), "weights_sha256": sha}
