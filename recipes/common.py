@@ -267,11 +267,13 @@ def check_config(cfg: RunConfig, model_cfg: ModelConfig) -> None:
 
 
 def check_schedule_keys(train: TrainConfig) -> None:
-    """``train.optim.min_lr_ratio`` is the cosine's floor: with another schedule it would change nothing."""
+    """``train.optim.min_lr_ratio`` and ``cosine_steps`` are the cosine's floor and horizon: with another schedule
+    they would change nothing."""
     o = train.optim
-    if o.min_lr_ratio and o.schedule != "cosine":
-        raise ConfigError(f"train.optim.min_lr_ratio = {o.min_lr_ratio} is the floor of the cosine schedule, but "
-                          f"train.optim.schedule = {o.schedule!r}: set schedule=cosine or drop the key")
+    for key in ("min_lr_ratio", "cosine_steps"):
+        if getattr(o, key) and o.schedule != "cosine":
+            raise ConfigError(f"train.optim.{key} = {getattr(o, key)} belongs to the cosine schedule, but "
+                              f"train.optim.schedule = {o.schedule!r}: set schedule=cosine or drop the key")
 
 
 # window keys that act on the images of a batch (recipes/data.make_data, di2_trl.data.windows.make_window_buffer):

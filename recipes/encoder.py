@@ -32,6 +32,7 @@ from di2_trl.modules.config import PreprocessConfig, ViTConfig
 from di2_trl.modules.depth_preprocess import RGBNormalize
 from di2_trl.modules.mae import MAEConfig, MAELoss
 from di2_trl.modules.vit import ENCODER_RECORD, ViT
+from di2_trl.recipes.common import check_schedule_keys
 from di2_trl.recipes.train_stage import train_loop
 from di2_trl.resources import set_torch_threads
 from di2_trl.train import TrainConfig
@@ -83,10 +84,7 @@ class EncoderConfig(Config):
         super().__post_init__()
         if self.vit.freeze:
             raise ConfigError("vit.freeze=true: the encoder stage trains the ViT (set vit.freeze=false)")
-        o = self.train.optim
-        if o.min_lr_ratio and o.schedule != "cosine":
-            raise ConfigError(f"train.optim.min_lr_ratio = {o.min_lr_ratio} is the floor of the cosine schedule, "
-                              f"but train.optim.schedule = {o.schedule!r}: set schedule=cosine or drop the key")
+        check_schedule_keys(self.train)
         if self.train.ema_decay:
             # its loop (recipes/encoder.py) keeps no weight average: the key would do nothing
             raise ConfigError(f"train.ema_decay = {self.train.ema_decay}: the encoder stage keeps no weight average "

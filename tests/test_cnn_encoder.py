@@ -190,10 +190,12 @@ def test_the_peer_recipe_is_the_shipped_recipe_with_the_cnn_the_shift_and_the_ch
     assert not peer.use_cache and not peer.model.vit.freeze and peer.init_from == ""
     assert peer.window.random_shift == {"front": 4, "wrist": 4} and peer.loss.pose_loss == "l1"
     assert peer.model.components["head"] == "chunk" and peer.model.head.chunk == 8
-    # the rest as pretrain.yaml: the same policy around the encoder, the same budget, optimiser and average
+    # the rest as pretrain.yaml: the same policy around the encoder, the same budget, optimiser and average, but
+    # the cosine over its own 6,000 steps, as the policy it was measured against (d212dbc5…, sessions 19-20)
     budget = (peer.train.steps, peer.train.batch_size, peer.train.optim.decay)
     assert budget == (shipped.train.steps, shipped.train.batch_size, shipped.train.optim.decay) == (6000, 16, "all")
-    assert peer.train.optim == shipped.train.optim and peer.train.ema_decay == shipped.train.ema_decay == 0.999
+    assert peer.train.optim == shipped.train.optim.replace(cosine_steps=0)
+    assert shipped.train.optim.cosine_steps == 12000 and peer.train.ema_decay == shipped.train.ema_decay == 0.999
     for part in ("perceiver", "fusion", "text", "dcm", "codebook", "preprocess"):
         assert getattr(peer.model, part) == getattr(shipped.model, part), part
     assert peer.model.width == shipped.model.width

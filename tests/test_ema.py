@@ -124,3 +124,19 @@ def test_only_the_packaged_pretrain_averages(stage):
 def test_the_encoder_stage_refuses_a_decay_it_would_ignore():
     with pytest.raises(ConfigError, match="ema_decay"):
         EncoderConfig.from_dict({"train": {"ema_decay": 0.9}})
+
+
+def test_a_run_stopped_half_way_down_its_cosine_ships_the_longer_runs_checkpoint(data, tmp_path):
+    # the shipped recipe (optim.cosine_steps: the cosine over twice the steps) is the checkpoint at half of the longer
+    # run, average included: nothing in the first steps depends on train.steps but the schedule
+    def cfg(out, steps, **optim):
+        return tiny_run(data, out, train={"steps": steps, "ckpt_every": 4, "val_every": 4, "ema_decay": DECAY,
+                                          "keep_checkpoints": 4,
+                                          "optim": {"warmup_steps": 0, "lr": 1e-3, "schedule": "cosine", **optim}})
+
+    stopped = _weights(run_stage(cfg(tmp_path / "stopped", 4, cosine_steps=8)))
+    run_stage(cfg(tmp_path / "long", 8))
+    half = _weights(tmp_path / "long" / "checkpoints" / "step_0000004")
+    assert [k for k in half if not torch.equal(half[k], stopped[k])] == []
+    annealed = _weights(run_stage(cfg(tmp_path / "annealed", 4)))
+    assert any(not torch.equal(annealed[k], stopped[k]) for k in stopped)

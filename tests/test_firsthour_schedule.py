@@ -85,6 +85,29 @@ def test_cosine_decays_to_the_floor():
         OptimConfig(min_lr_ratio=1.5)
 
 
+def test_a_run_stopped_before_the_cosine_horizon_is_the_first_part_of_the_longer_run():
+    # the shipped recipe: the cosine over 12,000 steps, stopped at 6,000 (optim.cosine_steps)
+    long = _lrs(_cfg(steps=40, schedule="cosine", warmup_steps=4, min_lr_ratio=0.1))
+    stopped = _lrs(_cfg(steps=20, schedule="cosine", warmup_steps=4, min_lr_ratio=0.1, cosine_steps=40))
+    assert stopped == long[:20]
+    # its last step is step 15 of the 36 after the warm-up: lr · (floor + (1 - floor) · (1 + cos(π · 15 / 36)) / 2)
+    assert stopped[-1] == pytest.approx(3e-4 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 15 / 36))), rel=1e-9)
+    assert stopped[-1] != pytest.approx(_lrs(_cfg(steps=20, schedule="cosine", warmup_steps=4))[-1])
+
+
+@pytest.mark.parametrize("bad", [-1, 19])
+def test_a_cosine_horizon_before_the_last_step_is_refused(bad):
+    with pytest.raises(ValueError, match="cosine_steps"):
+        _cfg(steps=20, schedule="cosine", cosine_steps=bad)
+
+
+def test_the_horizon_of_another_schedule_is_refused():
+    from di2_trl.config import ConfigError
+    from di2_trl.recipes.common import check_schedule_keys
+    with pytest.raises(ConfigError, match="cosine_steps = 40 belongs to the cosine schedule"):
+        check_schedule_keys(_cfg(steps=20, schedule="constant", cosine_steps=40))
+
+
 @pytest.mark.parametrize("at", [3, 9, 20])
 @pytest.mark.parametrize("kind", ["constant", "cosine"])
 def test_a_resumed_run_follows_the_uninterrupted_schedule(tmp_path, kind, at):

@@ -18,6 +18,7 @@ class OptimConfig(Config):
         "warmup_steps": "[0, inf)",
         "grad_clip": "[0, inf)",
         "min_lr_ratio": "[0, 1]",
+        "cosine_steps": "[0, inf)",
     }
     name: Literal["adamw", "adam"] = "adamw"
     lr: float = 1e-4
@@ -31,6 +32,11 @@ class OptimConfig(Config):
     # release's) or "cosine", a cosine decay from lr to lr * min_lr_ratio at train.steps
     schedule: Literal["constant", "cosine"] = "constant"
     min_lr_ratio: float = 0.0
+    # the step at which the cosine reaches its floor; 0: train.steps. A run may stop before it, part-way down, as
+    # the first train.steps of the longer run: the shipped recipe does (the cosine over 12,000 steps, stopped at
+    # 6,000), because policies annealed to the floor fine-tuned worse (MODEL_CARD.md). Never before train.steps:
+    # past its end the cosine rises again
+    cosine_steps: int = 0
     warmup_steps: int = 50
     grad_clip: float = 1.0
 
@@ -42,6 +48,8 @@ class OptimConfig(Config):
             raise ValueError(f"optim.warmup_steps must be >= 0, got {self.warmup_steps}")
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"optim.min_lr_ratio must lie in [0, 1], got {self.min_lr_ratio}")
+        if self.cosine_steps < 0:
+            raise ValueError(f"optim.cosine_steps must be >= 0 (0: train.steps), got {self.cosine_steps}")
         if not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"optim.betas must lie in [0, 1), got {list(self.betas)}")
 
@@ -84,6 +92,10 @@ class TrainConfig(Config):
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")
+        if 0 < self.optim.cosine_steps < self.steps:
+            raise ValueError(f"train.optim.cosine_steps = {self.optim.cosine_steps} ends the cosine before train.steps "
+                             f"= {self.steps}, after which it would rise again: set it to {self.steps} or more (0: "
+                             "train.steps)")
 
 
 def resolve_device(name: str) -> torch.device:

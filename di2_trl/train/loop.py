@@ -87,11 +87,13 @@ class _Schedule(torch.optim.lr_scheduler.SequentialLR):
 def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LRScheduler:
     """torch's schedulers, one ``step()`` per optimiser step: a linear warm-up from ``lr / warmup_steps`` to ``lr`` over
     ``optim.warmup_steps`` steps (LinearLR), then ``optim.schedule``: ``constant`` (ConstantLR) or ``cosine``
-    (CosineAnnealingLR from ``lr`` down to ``lr · optim.min_lr_ratio`` at ``train.steps``), chained by SequentialLR.
+    (CosineAnnealingLR from ``lr`` down to ``lr · optim.min_lr_ratio`` at ``optim.cosine_steps``, by default
+    ``train.steps``), chained by SequentialLR.
     Their state is plain numbers, saved with the training state, so a resumed run follows the same schedule (a resume
     with more ``train.steps`` stretches the rest of the cosine to end at the floor at the new last step)."""
     sched = torch.optim.lr_scheduler
-    warm, total, o = cfg.optim.warmup_steps, cfg.steps, cfg.optim
+    warm, o = cfg.optim.warmup_steps, cfg.optim
+    total = o.cosine_steps or cfg.steps
     after: sched.LRScheduler
     if o.schedule == "cosine":
         # every parameter group starts at optim.lr (make_optimizer): one absolute floor serves them all

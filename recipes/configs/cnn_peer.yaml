@@ -2,7 +2,8 @@
 # (di2_trl/modules/cnn.py, the vit slot's `cnn`) trained end to end from scratch with the policy, on images with a
 # ±4 px random shift, and the chunk head (k = 8, L1 pose loss, ACT's temporal ensembling at deployment). Everything
 # else is the shipped recipe's: recipes/configs/pretrain.yaml's model sizes, budget and optimiser (6,000 steps ×
-# 16 windows, AdamW decaying every parameter, cosine, EMA 0.999) — see di2_trl/assets/pretrained_rgb/MODEL_CARD.md.
+# 16 windows, AdamW decaying every parameter, cosine, EMA 0.999), with the cosine over its own 6,000 steps as the
+# policy it was measured against (d212dbc5…, shipped in sessions 19-20) — see di2_trl/assets/pretrained_rgb/MODEL_CARD.md.
 #   di2 train pretrain --config recipes/configs/cnn_peer.yaml datasets=[R/base50] out_dir=R/cnn_peer
 #   di2 eval R/cnn_peer/model --suite base --trials 10 --workers 2 --envs-per-worker 4 --out R/eval_cnn_peer
 # robomimic's spatial-softmax form instead: model.components.vit.form=spatial_softmax (32 keypoint tokens).

@@ -1,9 +1,12 @@
 # Stage 0: pre-train the RGB policy on the `base` suite — the recipe of the shipped checkpoint
-# (di2_trl/assets/pretrained_rgb, session 19: its MODEL_CARD.md gives the datasets and the encoder), sized for a
-# 2-core CPU (6,000 steps ≈ 14 min at 1 thread on the cached features):
+# (di2_trl/assets/pretrained_rgb, session 21: its MODEL_CARD.md gives the datasets and the encoder), sized for a
+# 2-core CPU (6,000 steps ≈ 11 min at 2 threads on the cached features):
 #   di2 train pretrain 'datasets=[R/base50,R/base50_dart03]' model.vit.weights=R/mae/vit.safetensors out_dir=R/pre
-# The weights it ships are the EMA average (train.ema_decay), annealed by the cosine: over three training seeds
-# this recipe made 31.1 % zero-shot against 21.1 % for the same one with a constant rate and no average.
+# The weights it ships are the EMA average (train.ema_decay) under a cosine over 12,000 steps, stopped at 6,000
+# (train.optim.cosine_steps: the rate ends at half its peak). The policy is there to be fine-tuned, and a policy
+# annealed to a rate of 0 fine-tuned worse: RGB-RF from this recipe's draws made 38.8 % on the study's tasks against
+# 27.4 % from the full cosine over 6,000 steps, at 39.6 % zero-shot on `base` against 31.9 % (MODEL_CARD.md,
+# "Why this policy").
 # The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint
 # (the codebook: 512 codes, the paper's and the release's N).
 stage: pretrain
@@ -34,4 +37,5 @@ train:
   log_every: 10
   keep_checkpoints: 10
   ema_decay: 0.999
-  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, decay: all, schedule: cosine, warmup_steps: 50}
+  optim: {name: adamw, lr: 3.0e-4, weight_decay: 0.1, decay: all, schedule: cosine, cosine_steps: 12000,
+          warmup_steps: 50}

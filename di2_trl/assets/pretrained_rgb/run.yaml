@@ -108,7 +108,7 @@ model:
   components: {}
 model_overrides: []
 train:
-  steps: 6000
+  steps: 12000
   batch_size: 16
   ckpt_every: 2000
   keep_checkpoints: 10
@@ -117,7 +117,7 @@ train:
   log_every: 10
   logger: csv
   seed: 0
-  num_threads: 1
+  num_threads: 2
   deterministic: true
   device: auto
   precision: fp32
@@ -149,4 +149,4 @@ init_from: ''
 teacher_from: ''
 use_cache: true
 cache_batch_size: 64
-out_dir: /work/runs/s17_ship
+out_dir: /work/runs/s20_long
