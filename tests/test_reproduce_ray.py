@@ -57,7 +57,7 @@ def test_ray_study_stops_naming_the_failed_phase_and_resumes(tmp_path, local_ray
     warm_mtime = warm.stat().st_mtime_ns
 
     blocker.unlink()
-    results = run_ray(cfg, max_retries=1)
+    results = run_ray(cfg, max_retries=1, train_cpus=1)  # each training on 1 CPU and 1 torch thread
     assert results.is_file() and "Table II" in results.read_text()
     # the phases done before were skipped: their records and the warm-up's weights are untouched
     assert all(p.stat().st_mtime_ns == t for p, t in recorded.items())
@@ -66,6 +66,7 @@ def test_ray_study_stops_naming_the_failed_phase_and_resumes(tmp_path, local_ray
     assert len(runs) == 14  # eval_plan: 10 methods RGB-only, 4 RGB-D
     record = json.loads(record_path(out, "train/di2/align").read_text())
     assert record["attempts"] == 1 and record["seconds"] > 0
+    assert record["cpus"] == 1 and record["torch_threads"] == 1
     timing = json.loads((out / "timing.json").read_text())
     assert timing["backend"] == "ray" and timing["runs"] == 1 and set(timing["phases"]) >= {"data", "train", "eval"}
 

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: start a local Ray instance")
     p.add_argument("--max-retries", type=int, default=2, metavar="N",
                    help="--backend ray: retries of a failed phase before the run stops naming it")
+    p.add_argument("--train-cpus", type=int, default=None, metavar="N",
+                   help="--backend ray: CPUs and torch threads of each training phase (default: workers=), for "
+                        "machines where one training does not scale to workers threads")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. trials=30")
 
@@ -63,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
         # a published study is replaced by the next publication (the documented use); anything else is refused
         check_output_file(args.publish, kind="published study", is_own=starts_with(PUBLISHED_TITLE.encode()),
                           overwrite=True, flag="--publish")
+    if args.train_cpus is not None and args.backend != "ray":
+        raise ValueError("--train-cpus is for --backend ray (the local run trains one run at a time)")
+    if args.train_cpus is not None and args.train_cpus < 1:
+        raise ValueError(f"--train-cpus must be >= 1, got {args.train_cpus}")
     if args.backend == "ray":
         import sys
 
@@ -70,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
         try:
             path = run_ray(cfg, address=args.address, probe_budget=args.probe_budget, max_retries=args.max_retries,
-                           log=print)
+                           train_cpus=args.train_cpus, log=print)
         except (PhaseFailedError, ModuleNotFoundError) as err:
             print(f"di2 reproduce: {err}", file=sys.stderr)
             return 1

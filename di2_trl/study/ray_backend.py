@@ -2,7 +2,10 @@
 Ray tasks over one shared output directory.
 
 - A phase is submitted once the phases it needs are recorded as done; Ray places it where its CPUs are free
-  (``workers`` CPUs for collection, training and evaluation, 1 for combining and the report).
+  (``workers`` CPUs for collection, training and evaluation, 1 for combining and the report; ``train_cpus``
+  for a training when given, its torch threads capped to them: for machines where one training does not use
+  ``workers`` threads well; on the 2-core VM two 1-thread trainings make 0.95-0.98x the steps of one at 2
+  threads, docs/TRAINING.md "Threads").
 - A finished phase writes ``<out_dir>/phases/<name>.json`` atomically (its seconds and attempts); a rerun of
   the same command skips every recorded phase, and each phase itself resumes what an interrupted attempt left
   (collection, training and evaluation continue from their files).
@@ -23,7 +26,7 @@ from typing import Any
 
 from di2_trl.io import atomic_write_json, read_json
 from di2_trl.study.config import ReproduceConfig, check_study_dir, seed_config
-from di2_trl.study.phases import COMBINE, REPORT, Phase, run_phase, study_phases
+from di2_trl.study.phases import COMBINE, REPORT, TRAIN, Phase, run_phase, study_phases
 
 RECORDS = "phases"
 RECORD_FORMAT = "di2-phase/1"
@@ -51,8 +54,15 @@ def _attempts(out_dir: str | Path, name: str) -> dict[str, Any]:
     return read_json(path, "phase attempts") if path.is_file() else {"attempts": 0, "errors": []}
 
 
-def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str) -> float:
-    """One attempt at phase ``name`` (a Ray task); records it done and returns its seconds."""
+def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str, cpus: int = 0) -> float:
+    """One attempt at phase ``name`` (a Ray task of ``cpus`` CPUs); records it done, with the torch threads it
+    ran with (a thread count changes a training's float reduction order, hence its weights), and returns its
+    seconds."""
+    import torch
+
+    if cpus:  # Ray reuses a worker process across tasks of other sizes: each sets its own cap
+        os.environ["OMP_NUM_THREADS"] = str(cpus)
+        torch.set_num_threads(cpus)
     cfg = ReproduceConfig.from_dict(cfg_dict, source=f"ray phase {name}")
     if not Path(cfg.out_dir).is_absolute():
         if not Path(cwd).is_dir():
@@ -73,8 +83,9 @@ def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str) ->
         raise
     seconds = time.perf_counter() - t0
     atomic_write_json(record_path(cfg.out_dir, name), {
-        "format": RECORD_FORMAT, "phase": name, "kind": phase.kind, "seconds": seconds,
-        "attempts": tries["attempts"], "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "node": os.uname().nodename})
+        "format": RECORD_FORMAT, "phase": name, "kind": phase.kind, "seconds": seconds, "cpus": cpus,
+        "torch_threads": torch.get_num_threads(), "attempts": tries["attempts"],
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "node": os.uname().nodename})
     return seconds
 
 
@@ -116,14 +127,20 @@ def check_reachable(address: str, timeout: float = 10.0) -> None:
                               f"`ray start --head --port={port}`, or check the address)") from err
 
 
-def _cpus(cfg: ReproduceConfig, phase: Phase) -> int:
-    return 1 if phase.kind in (COMBINE, REPORT) else max(1, cfg.workers)
+def _cpus(cfg: ReproduceConfig, phase: Phase, train_cpus: int | None = None) -> int:
+    if phase.kind in (COMBINE, REPORT):
+        return 1
+    if train_cpus and phase.kind == TRAIN and "factor" not in phase.args:  # a budget probe also evaluates
+        return train_cpus
+    return max(1, cfg.workers)
 
 
 def write_timing(cfg: ReproduceConfig, phases: list[Phase], wall_s: float, report: Phase | None = None) -> None:
     """``timing.json`` of a Ray study before its ``report`` phase: the seconds of the phases' tasks summed per
     group (they overlap on a cluster) and the driver's wall time summed over runs. A seed's report
-    (``seed<k>/report``) gets its seed's ``timing.json``, from that seed's phases."""
+    (``seed<k>/report``) gets its seed's ``timing.json``, from that seed's phases. A study begun by the local
+    run keeps that run's figures as ``local`` and counts them in (the phases it finished are quick no-ops as
+    Ray tasks): :func:`di2_trl.study.seeds_report.study_wall_s` is the whole study's time."""
     seed = (report.args.get("seed") if report is not None else None)
     if seed is None:
         mine, path, wall = [p for p in phases if "seed" not in p.args], Path(cfg.out_dir) / "timing.json", wall_s
@@ -139,19 +156,27 @@ def write_timing(cfg: ReproduceConfig, phases: list[Phase], wall_s: float, repor
             seconds = float(read_json(record_path(cfg.out_dir, p.name), "phase record")["seconds"])
             groups[group] = groups.get(group, 0.0) + seconds
     ray_old = old if old.get("backend") == "ray" else {}
-    total = float(ray_old.get("total_s", 0.0)) + wall if seed is None else sum(groups.values())
+    local = ray_old.get("local") if ray_old else (old or None)
+    for group, seconds in (local or {}).get("phases", {}).items():
+        groups[group] = groups.get(group, 0.0) + float(seconds)
+    before = float(ray_old["total_s"]) if ray_old else float((local or {}).get("total_s", 0.0))
+    total = before + wall if seed is None else sum(groups.values())
     atomic_write_json(path, {"backend": "ray", "phases": groups, "runs": int(ray_old.get("runs", 0)) + 1,
-                             "total_s": total,
+                             "total_s": total, **({"local": local} if local else {}),
                              "note": "phases: task seconds summed per group (parallel on a cluster); total_s: "
-                                     + ("wall" if seed is None else "the seed's task seconds")})
+                                     + ("wall" if seed is None else "the seed's task seconds")
+                                     + ("; local: the local run's figures before Ray continued it" if local else "")})
 
 
 def run_ray(cfg: ReproduceConfig, *, address: str | None = None, probe_budget: int = 0, max_retries: int = 2,
-            log: Callable[[str], None] = lambda s: None, **init_kw: Any) -> Path:
+            train_cpus: int | None = None, log: Callable[[str], None] = lambda s: None, **init_kw: Any) -> Path:
     """Run (or continue) the study with every phase a Ray task; returns the path of ``RESULTS.md``.
+    ``train_cpus``: the CPUs (and torch threads) of each training phase (None: ``cfg.workers``).
     ``init_kw`` go to ``ray.init`` when this call starts Ray (e.g. ``num_cpus``)."""
     if max_retries < 0:
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+    if train_cpus is not None and train_cpus < 1:
+        raise ValueError(f"train_cpus must be >= 1 (the CPUs of each training phase), got {train_cpus}")
     ray = import_ray()
     t0 = time.perf_counter()
     out = check_study_dir(cfg)
@@ -160,7 +185,7 @@ def run_ray(cfg: ReproduceConfig, *, address: str | None = None, probe_budget: i
     log(f"ray: {len(phases)} phases, {len(done)} already done (records in {out / RECORDS})")
     started = connect(ray, address, **init_kw)
     try:
-        _schedule(ray, cfg, phases, done, probe_budget, max_retries, t0, log)
+        _schedule(ray, cfg, phases, done, probe_budget, max_retries, t0, log, train_cpus)
     finally:
         if started:
             ray.shutdown()
@@ -168,7 +193,7 @@ def run_ray(cfg: ReproduceConfig, *, address: str | None = None, probe_budget: i
 
 
 def _schedule(ray: Any, cfg: ReproduceConfig, phases: list[Phase], done: set[str], probe_budget: int,
-              max_retries: int, t0: float, log: Callable[[str], None]) -> None:
+              max_retries: int, t0: float, log: Callable[[str], None], train_cpus: int | None = None) -> None:
     remote = ray.remote(execute)
     cwd, cfg_dict = os.getcwd(), cfg.to_dict()
     waiting = [p for p in phases if p.name not in done]
@@ -178,8 +203,9 @@ def _schedule(ray: Any, cfg: ReproduceConfig, phases: list[Phase], done: set[str
             if p.kind == REPORT:
                 write_timing(cfg, phases, time.perf_counter() - t0, p)
             attempts_path(cfg.out_dir, p.name).unlink(missing_ok=True)  # count this run's attempts only
-            ref = remote.options(num_cpus=_cpus(cfg, p), max_retries=max_retries, retry_exceptions=True,
-                                 name=p.name).remote(cfg_dict, p.name, probe_budget, cwd)
+            cpus = _cpus(cfg, p, train_cpus)
+            ref = remote.options(num_cpus=cpus, max_retries=max_retries, retry_exceptions=True,
+                                 name=p.name).remote(cfg_dict, p.name, probe_budget, cwd, cpus)
             running[ref] = p
             waiting.remove(p)
         if not running:

@@ -160,11 +160,20 @@ def _goal_value(g: dict[str, Any]) -> str:
     return f"{100 * g['value']:.0f} % lower" if "action error" in g["measured"] else f"{100 * g['value']:+.1f} pts"
 
 
+def study_wall_s(top: dict[str, Any], seeds: list[dict[str, Any]]) -> float:
+    """The whole study's time from its ``timing.json`` files (the top one and each seed's): the local run's
+    phases in sequence (top + seeds); a Ray study's driver wall time (the top), plus the seeds' time from a local
+    run that it continued."""
+    if top.get("backend") != "ray":
+        return float(top.get("total_s", 0.0)) + sum(float(t.get("total_s", 0.0)) for t in seeds)
+    return float(top.get("total_s", 0.0)) + sum(float(t.get("local", {}).get("total_s", 0.0)) for t in seeds)
+
+
 def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Sequence[EvalResults]],
                    cl: dict[str, Any], timings: Sequence[dict[str, Any]], top_timing: dict[str, Any],
                    machine: dict[str, Any]) -> str:
     tables = [_tables(r) for r in per_seed_results]
-    total = top_timing.get("total_s", 0.0) + sum(t.get("total_s", 0.0) for t in timings)
+    total = study_wall_s(top_timing, list(timings))
     L = [
         f"# Results: DI² on the di2-trl suites, {len(seeds)} fine-tuning seeds",
         "",
