@@ -60,7 +60,7 @@ def execute(cfg_dict: dict[str, Any], name: str, probe_budget: int, cwd: str, cp
     seconds."""
     import torch
 
-    if cpus:  # Ray reuses a worker process across tasks of other sizes: each sets its own cap
+    if cpus:  # a Ray worker process may run tasks of other sizes in turn: each task sets its own cap
         os.environ["OMP_NUM_THREADS"] = str(cpus)
         torch.set_num_threads(cpus)
     cfg = ReproduceConfig.from_dict(cfg_dict, source=f"ray phase {name}")

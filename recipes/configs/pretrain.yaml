@@ -3,10 +3,10 @@
 # 2-core CPU (6,000 steps ≈ 11 min at 2 threads on the cached features):
 #   di2 train pretrain 'datasets=[R/base50,R/base50_dart03]' model.vit.weights=R/mae/vit.safetensors out_dir=R/pre
 # The weights it ships are the EMA average (train.ema_decay) under a cosine over 12,000 steps, stopped at 6,000
-# (train.optim.cosine_steps: the rate ends at half its peak). The policy is there to be fine-tuned, and a policy
-# annealed to a rate of 0 fine-tuned worse: RGB-RF from this recipe's draws made 38.8 % on the study's tasks against
-# 27.4 % from the full cosine over 6,000 steps, at 39.6 % zero-shot on `base` against 31.9 % (MODEL_CARD.md,
-# "Why this policy").
+# (train.optim.cosine_steps: the rate ends at half its peak). The policy is there to be fine-tuned: RGB-RF from this
+# recipe's draws made 38.8 % on the study's tasks against 27.4 % from the full cosine over 6,000 steps, at 39.6 %
+# zero-shot on `base` against 31.9 % (MODEL_CARD.md, "Why this policy"; a cosine over 24,000 steps made the best
+# single draw both ways in session 22, one draw, not shipped).
 # The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint
 # (the codebook: 512 codes, the paper's and the release's N).
 stage: pretrain
