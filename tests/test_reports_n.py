@@ -132,3 +132,20 @@ def test_rgb_rf_is_an_alias_of_rgb():
     assert RunConfig(stage="baseline", variant="rgb_rf").variant == "rgb"
     with pytest.raises(KeyError, match="aliases: rgb_rf = rgb"):
         build_policy("rgb_rff", tiny_config())
+
+
+def test_runs_of_more_states_are_cut_to_the_states_all_ran(tmp_path):
+    from di2_trl.evaluation.report import first_states
+
+    meta = {"env": ENV, "max_steps": None}
+    head = _res("rgb", "rgb", 30, n=50, meta={**meta, "trials": 50})  # a headline method: every fixed state
+    other = _res("rgbd", "rgb", 4, n=20, meta={**meta, "trials": 20})
+    with pytest.raises(ValueError, match="different initial states: the first 50 per task"):
+        build_report([head, other], tmp_path / "r.md")
+    cut, n = first_states([head, other])
+    assert n == 20 and [len(r.episodes) for r in cut] == [40, 40] and cut[0].meta["trials"] == 20
+    assert all(e.init_index < 20 for e in cut[0].episodes) and cut[1] == other and len(head.episodes) == 100
+    text = build_report(cut, tmp_path / "r.md", note="Every run cut to the first 20 per task.").read_text()
+    assert "Every run cut to the first 20 per task." in text
+    assert "| RGB-RF | 100.0 (20/20) [" in text  # its first 20 states per suite: successes 0-29 cover them
+    assert first_states([other, other]) == ([other, other], None)

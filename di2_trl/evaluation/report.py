@@ -3,6 +3,7 @@ ablation (Table III), with Wilson intervals, paired exact McNemar tests and a ba
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -202,9 +203,23 @@ def chart_paths(out_md: str | Path) -> list[Path]:
     return [out_md.with_name(f"{out_md.stem}_{name}.png") for name in ("rgbd", "rgb")]
 
 
-def build_report(results: Sequence[EvalResults], out_md: str | Path, *, reference: str | None = None) -> Path:
+def first_states(results: Sequence[EvalResults]) -> tuple[list[EvalResults], int | None]:
+    """The runs cut to the initial states every one of them ran (the first N per task, N the smallest trial count
+    among them), and that N; None and the runs unchanged when they ran the same count. A study whose headline
+    methods ran more states than the others (``cross_group: shared``) compares them all on the shared ones."""
+    counts = {r.meta.get("trials") for r in results}
+    if len(counts) < 2 or None in counts:
+        return list(results), None
+    n = min(counts)
+    return [dataclasses.replace(r, episodes=[e for e in r.episodes if e.init_index < n], meta={**r.meta, "trials": n})
+            for r in results], n
+
+
+def build_report(results: Sequence[EvalResults], out_md: str | Path, *, reference: str | None = None,
+                 note: str = "") -> Path:
     """Write the report Markdown and one bar chart PNG per input modality beside it. ``reference``: the
-    method (a variant or a label) the "Δ vs" columns compare with; default: DI² (Ours* with RGB-D input)."""
+    method (a variant or a label) the "Δ vs" columns compare with; default: DI² (Ours* with RGB-D input).
+    ``note``: a paragraph under the title (e.g. what the runs were cut to)."""
     out_md = Path(out_md)
     if not results:
         raise ValueError("no evaluation results given to the report")
@@ -222,7 +237,7 @@ def build_report(results: Sequence[EvalResults], out_md: str | Path, *, referenc
     check_comparable(results)
     out_md.parent.mkdir(parents=True, exist_ok=True)
     clean = [r for r in results if r.depth_noise == 0.0]
-    sections = [TITLE, ""]
+    sections = [TITLE, "", *([note, ""] if note else [])]
     # an interrupted `di2 eval` leaves results marked incomplete: say so rather than compare silently
     partial = [r.checkpoint for r in results if r.meta.get("complete") is False]
     if partial:

@@ -323,7 +323,7 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
                  probes: dict[int, Any] | None = None) -> Path:
     """``report.md``, ``claims.json``, ``machine.json`` and ``RESULTS.md`` from the evaluations, the analyses
     and the budget probes (those given and those found in ``out_dir``); returns the path of ``RESULTS.md``."""
-    from di2_trl.evaluation.report import build_report
+    from di2_trl.evaluation.report import build_report, first_states
     from di2_trl.study.report import results_markdown, study_claims
 
     out = Path(cfg.out_dir)
@@ -332,7 +332,11 @@ def write_report(cfg: ReproduceConfig, results: list[Any], ana: dict[str, Any],
         r = read_json(p, "budget probe")
         probes.setdefault(int(r["factor"]), r)
     ana["budget_probes"] = [probes[k] for k in sorted(probes)]
-    build_report(results, out / "report.md")
+    # the per-run tables and charts compare every method on the states all ran; the claims pair as cross_group says
+    shown, n = first_states(results) if cfg.cross_group == "shared" else (results, None)
+    build_report(shown, out / "report.md",
+                 note="" if n is None else f"Every run cut to the initial states all ran: the first {n} per task "
+                                           "(the headline methods ran more; RESULTS.md and claims.json use them).")
     cl = study_claims(results, ana, cfg.equivalence_margin, confirmatory_states(cfg),
                       cfg.cross_group == "shared")
     atomic_write_json(out / "claims.json", cl)
