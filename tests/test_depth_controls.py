@@ -316,3 +316,26 @@ def test_a_cross_group_claim_uses_the_shared_trials_only_when_asked() -> None:
     got = pooled_compare(tables, "rgb:di2", "rgb:mm_prompt", shared=True)
     assert got["shared_trials"] == 20 and got["shared_seeds"] == 2 and got["n"] == 40
     assert got["difference"] == pytest.approx(0.75)  # the first 20 states: 15 of 20 against 0
+
+
+def test_a_powered_seed_report_shows_every_run_on_the_states_all_ran(tmp_path) -> None:
+    """The powered design's seed report: the headline methods ran 50 states per task, the others 20. report.md
+    (its tables and charts compare runs side by side) cuts every run to the first 20; RESULTS.md keeps all 50."""
+    from dataclasses import replace
+
+    from di2_trl.io import atomic_write_json
+    from di2_trl.study.config import ReproduceConfig
+    from di2_trl.study.runs import write_report
+
+    cfg = ReproduceConfig(tasks=[TASK], headline_trials=50, cross_group="shared", methods=["rgb", "di2", "mm_prompt"],
+                          out_dir=str(tmp_path))
+    env = {"env": {"placement": "layout", "layout_jitter": 0.03, "layout_yaw_jitter": 0.25, "max_steps": 0},
+           "max_steps": None}
+    runs = [_result("rgb", [1] * 10 + [0] * 40), _result("di2", [1] * 30 + [0] * 20), _result("mm_prompt", [0] * 20)]
+    runs = [replace(r, meta={**r.meta, **env}) for r in runs]
+    atomic_write_json(tmp_path / "timing.json", {"phases": {}, "runs": 1, "total_s": 0.0})
+    results = write_report(cfg, runs, {"actions": {}, "closed_loop": {}, "features": None, "noise": None})
+    report = (tmp_path / "report.md").read_text()
+    assert "cut to the initial states all ran: the first 20 per task" in report
+    assert "50.0 (10/20)" in report and "100.0 (20/20)" in report  # RGB-RF's and DI²'s first 20 states
+    assert "(10/50)" in results.read_text() and "(30/50)" in results.read_text()  # RESULTS.md: all 50
