@@ -339,3 +339,31 @@ def test_a_powered_seed_report_shows_every_run_on_the_states_all_ran(tmp_path) -
     assert "cut to the initial states all ran: the first 20 per task" in report
     assert "50.0 (10/20)" in report and "100.0 (20/20)" in report  # RGB-RF's and DI²'s first 20 states
     assert "(10/50)" in results.read_text() and "(30/50)" in results.read_text()  # RESULTS.md: all 50
+
+
+def test_the_pooled_report_of_the_powered_design_is_written(tmp_path) -> None:
+    """Five seeds: every method at the first three (headline methods at 50 states, the rest at 20), the headline
+    methods alone at the last two; the pooled claims and the top RESULTS.md build from them."""
+    from di2_trl.study.config import ReproduceConfig
+    from di2_trl.study.seeds_report import pooled_claims, seeds_markdown
+
+    cfg = ReproduceConfig(tasks=[TASK], seeds=3, headline_trials=50, headline_seeds=5, cross_group="shared",
+                          methods=["rgb", "di2", "mm_prompt", *DEPTH_CONTROLS], out_dir=str(tmp_path))
+    per_seed = []
+    for s in range(5):
+        runs = [_result("rgb", [1] * (10 + s) + [0] * (40 - s), seed=s), _result("di2", [1] * 30 + [0] * 20, seed=s),
+                _result("di2", [1] * 28 + [0] * 22, "rgbd", seed=s),
+                *(_result(c, [1] * 20 + [0] * 30, seed=s) for c in DEPTH_CONTROLS),
+                *(_result(c, [1] * 20 + [0] * 30, "rgbd", seed=s) for c in DEPTH_CONTROLS[:2])]
+        if s < 3:
+            runs.append(_result("mm_prompt", [1] * 5 + [0] * 15, seed=s))
+        per_seed.append(runs)
+    ana = [{"actions": {}, "closed_loop": {}, "features": None, "noise": None} for _ in range(5)]
+    cl = pooled_claims(per_seed, ana, 0.05, list(range(20, 50)), shared=True)
+    head = cl["di2_beats_rgb_rf"]
+    assert head["n"] == 250 and len(head["per_seed"]) == 5
+    timing = {"phases": {}, "total_s": 60.0}
+    text = seeds_markdown(cfg, list(range(5)), per_seed, cl, [timing] * 5, timing,
+                          {"cpus": 2, "platform": "linux", "python": "3.11", "date": "2026-12-24"})
+    assert "| MM Prompt | 25.0 (5/20)" in text and "Wall time 6.0 min" in text
+    assert "DI² (shuffled depth)" in text
