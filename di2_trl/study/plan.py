@@ -5,8 +5,10 @@ the measured rates in ``docs/rates.json`` (the figures of docs/BENCHMARKS.md, wi
 Each phase of :mod:`di2_trl.study.phases` is priced on its own: collection = demonstrations × the mean
 expert episode length / the collection rate; the feature cache = the same frames / the cache-build rate;
 training = steps × batch / the stage's windows per second; evaluation = episodes × their task's step limit
-(an upper bound: a successful episode ends earlier) / the evaluation rate of the study's ``eval_backend``
-(``rates.eval`` for ``parallel_env``, ``rates.eval_process`` for ``process``) + its start-up. The analyses'
+(a successful episode ends earlier) / the evaluation rate of the study's ``eval_backend`` (``rates.eval`` for
+``parallel_env``, ``rates.eval_process`` for ``process``) + its start-up. Both rates are the RGB policy's: DI²'s
+chains and the RGB-D evaluations step slower, so a study of many of them can take longer than its price (the
+powered study's seed 0 evaluated in 1.18x its price, docs/BENCHMARKS.md). The analyses'
 offline replays have no measured rate and are listed unpriced. core-hours = seconds × the cores the rate was
 measured on / 3600; ``critical_path_h`` is the longest chain of dependent phases: the wall time with as many
 machines as phases, each like the measuring one.
@@ -181,7 +183,8 @@ def plan_markdown(plan: dict[str, Any]) -> str:
         "",
         f"{len(c['tasks'])} tasks × {c['demos']} demonstrations, {c['trials']} evaluation trials per task, batch "
         f"{c['batch_size']}. Priced with `{plan['rates_file']}` (docs/BENCHMARKS.md's measured rates; "
-        "evaluation episodes counted to their step limit, an upper bound).",
+        "evaluation episodes counted to their step limit at the RGB policy's rate; DI²'s and the RGB-D "
+        "evaluations step slower).",
         "",
         "| total | value |",
         "|---|---|",
