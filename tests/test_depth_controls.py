@@ -358,12 +358,20 @@ def test_the_pooled_report_of_the_powered_design_is_written(tmp_path) -> None:
         if s < 3:
             runs.append(_result("mm_prompt", [1] * 5 + [0] * 15, seed=s))
         per_seed.append(runs)
-    ana = [{"actions": {}, "closed_loop": {}, "features": None, "noise": None} for _ in range(5)]
+    from di2_trl.evaluation.analysis_actions import error_label
+
+    # the action errors: the first three seeds only (the headline-only seeds train no ablation, so run none)
+    errors = {error_label("di2", "pred"): [[0.1, 0.2]] * 4, error_label("di2_no_dac", "pred"): [[0.3, 0.4]] * 4}
+    ana = [{"actions": {"per_step": errors} if s < 3 else {}, "closed_loop": {}, "features": None, "noise": None}
+           for s in range(5)]
     cl = pooled_claims(per_seed, ana, 0.05, list(range(20, 50)), shared=True)
     head = cl["di2_beats_rgb_rf"]
     assert head["n"] == 250 and len(head["per_seed"]) == 5
+    codebook = cl["codebook_lowers_action_error"]
+    assert codebook["episodes_lower"] == 12 and codebook["reduction"] == pytest.approx(1 - 0.15 / 0.35)
     timing = {"phases": {}, "total_s": 60.0}
     text = seeds_markdown(cfg, list(range(5)), per_seed, cl, [timing] * 5, timing,
                           {"cpus": 2, "platform": "linux", "python": "3.11", "date": "2026-12-24"})
     assert "| MM Prompt | 25.0 (5/20)" in text and "Wall time 6.0 min" in text
+    assert "`di2 reproduce --scale small --seeds 3 headline_trials=50 headline_seeds=5` (5 seeds;" in text
     assert "DI² (shuffled depth)" in text

@@ -82,16 +82,13 @@ def pooled_compare(tables: Sequence[dict[str, dict[str, EvalResults]]], a: str, 
 
 
 def merge_actions(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """One action-error analysis from the seeds': each method's episodes of every seed, in seed order ({} when a
-    seed has none)."""
+    """One action-error analysis from the seeds': each method's episodes of every seed that ran it, in seed order
+    ({} when none did). The seeds past ``seeds`` (``headline_seeds``) train no ablation, so they have none."""
     merged: dict[str, list[Any]] = {}
     for ana in per_seed:
-        per = (ana or {}).get("per_step")
-        if not per:
-            return {}
-        for name, episodes in per.items():
+        for name, episodes in ((ana or {}).get("per_step") or {}).items():
             merged.setdefault(name, []).extend(episodes)
-    return {"per_step": merged}
+    return {"per_step": merged} if merged else {}
 
 
 def _goal(cl: dict[str, Any], key: str) -> tuple[float | None, bool | None]:
@@ -177,7 +174,9 @@ def seeds_markdown(cfg: Any, seeds: Sequence[int], per_seed_results: Sequence[Se
     L = [
         f"# Results: DI² on the di2-trl suites, {len(seeds)} fine-tuning seeds",
         "",
-        f"Produced by `di2 reproduce --scale {cfg.scale} --seeds {len(seeds)}` (config: `reproduce.yaml`; each "
+        f"Produced by `di2 reproduce --scale {cfg.scale} --seeds {cfg.seeds}"
+        + "".join(f" {k}={getattr(cfg, k)}" for k in ("headline_trials", "headline_seeds") if getattr(cfg, k))
+        + f"` ({len(seeds)} seeds; config: `reproduce.yaml`; each "
         f"seed's own study, report and `RESULTS.md` under `seed<k>/`). Wall time {total / 60:.1f} min; machine: "
         f"{machine['cpus']} CPU cores, {machine['platform']}, Python {machine['python']}, {machine['date']}.",
         "",
