@@ -163,6 +163,50 @@ def test_noise_sweep_runs_real_evaluations(setup, tmp_path):
         parse_checkpoint_spec("a@depth")
 
 
+def test_noise_sweep_copies_the_runs_without_noise_from_the_tables_evaluations(setup, tmp_path):
+    """Severity 0 (and the RGB run) are the main evaluation's first states: copied, not run again. The copied
+    record is edited first, so a sweep that re-ran the episode would not report it."""
+    from di2_trl.evaluation.runner import evaluate
+
+    _, cks, _ = setup
+    cfg = EvalConfig(trials=2, max_steps=2, progress=False)
+    task = "spatial/bowl_behind_plate"
+    main = {"rgbd": tmp_path / "eval_rgbd", "rgb": tmp_path / "eval_rgb"}
+    evaluate(cks["di2_gt"], [task], main["rgbd"], cfg.replace(modality="rgbd"))
+    evaluate(cks["di2"], [task], main["rgb"], cfg)
+    for d in main.values():
+        rec = d / "episodes" / "spatial__bowl_behind_plate__00.json"
+        ep = json.loads(rec.read_text())
+        rec.write_text(json.dumps({**ep, "success": True, "steps": 1, "ret": 1.0, "failure": ""}))
+    reuse = {str(cks["di2_gt"]): main["rgbd"], str(cks["di2"]): main["rgb"]}
+    out = tmp_path / "noise"
+    table = noise_sweep([cks["di2_gt"], cks["di2"]], [task], [0.0, 1.0], out, cfg.replace(trials=1), reuse)
+    s0, s1 = table["Ours* (real depth) (rgbd)"]
+    assert (s0["successes"], s0["trials"]) == (1, 1)  # the edited record: copied
+    assert table["DI² (rgb)"][0]["successes"] == 1
+    copied = json.loads((out / "di2_gt_di2_gt" / "rgbd_s0" / "episodes" / "spatial__bowl_behind_plate__00.json")
+                        .read_text())
+    assert copied["steps"] == 1
+    assert not (out / "di2_gt_di2_gt" / "rgbd_s0" / "episodes" / "spatial__bowl_behind_plate__01.json").exists()
+    assert json.loads((out / "di2_gt_di2_gt" / "rgbd_s1" / "episodes" /
+                       "spatial__bowl_behind_plate__00.json").read_text())["steps"] == 2  # with noise: run
+
+
+def test_reuse_from_refuses_another_evaluation(setup, tmp_path):
+    from di2_trl.evaluation.runner import evaluate
+
+    _, cks, _ = setup
+    cfg = EvalConfig(trials=1, max_steps=2, progress=False)
+    task = "spatial/bowl_behind_plate"
+    evaluate(cks["di2"], [task], tmp_path / "a", cfg)
+    with pytest.raises(ValueError, match=r"reuse_from: .*a holds another evaluation \(differs in weights_sha256"):
+        evaluate(cks["di2_no_dac"], [task], tmp_path / "b", cfg.replace(reuse_from=[str(tmp_path / "a")]))
+    with pytest.raises(ValueError, match="differs in max_steps: 2 != 1"):
+        evaluate(cks["di2"], [task], tmp_path / "c", cfg.replace(max_steps=1, reuse_from=[str(tmp_path / "a")]))
+    with pytest.raises(FileNotFoundError, match=r"reuse_from: .*nowhere holds no run.json"):
+        evaluate(cks["di2"], [task], tmp_path / "d", cfg.replace(reuse_from=[str(tmp_path / "nowhere")]))
+
+
 def test_video_frames_show_rgb_depth_and_token_pca():
     n, k, d = 4, 9, 8
     traj = synthetic_rollout(n, size=16, seed=0)

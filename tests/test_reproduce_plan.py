@@ -22,6 +22,7 @@ def _core_hours_by_hand(cfg, r: dict) -> dict[str, float]:
     one_eval = cfg.trials * limit / r["eval"]["value"] + r["eval_startup"]["value"]
     noise_limit = sum(envs.get_task(t).max_steps for t in cfg.tasks[: cfg.noise_tasks])
     noise_runs = 4 * len(cfg.noise_severities) + 1  # rgbd, data_aug, mm_prompt, DI² on RGB-D; DI² on RGB once
+    noise_runs -= 4 + 1  # severity 0 and the RGB run: the tables' evaluations' first states, copied
     noise = noise_runs * (cfg.noise_trials * noise_limit / r["eval"]["value"] + r["eval_startup"]["value"])
     tr = r["train"]["values"]
     b = cfg.batch_size
@@ -51,7 +52,7 @@ def test_paper_plan_arithmetic_follows_the_rates():
     plan = make_plan(cfg, rates)
     t = plan["total"]
     assert t["demonstrations"] == 40 * 50
-    assert t["eval_episodes"] == 14 * 40 * 50 + (4 * 5 + 1) * 40 * 20 + 4 * 40 * 2
+    assert t["eval_episodes"] == 14 * 40 * 50 + (4 * 4) * 40 * 20 + 4 * 40 * 2
     assert t["train_steps"] == 65_000 + 60_000 + 20_000 + 25_000 + len(BASELINES) * 40_000
     assert plan["train_steps"]["di2"] == {"warmup": 20_000, "align": 20_000, "codebook": 5_000, "finetune": 20_000}
     assert plan["train_steps"]["di2_mlp_no_dac"] == {"warmup": 20_000, "align": 20_000, "finetune": 20_000}
@@ -74,7 +75,8 @@ def test_a_changed_rate_changes_the_plan(tmp_path):
     cfg = load_config("small", ["trials=10"])
     data = json.loads(RATES.read_text())
     before = make_plan(cfg, load_rates())
-    assert cfg.eval_backend == "process"  # the small scale's: priced with rates.eval_process
+    # the small scale's evaluation: priced with rates.eval_process
+    assert cfg.eval_backend == "process" and cfg.envs_per_worker == 8
     data["rates"]["eval_process"]["value"] *= 2
     data["rates"]["eval"]["value"] *= 3  # the other backend's rate: no effect on this plan
     data["rates"]["train"]["values"]["align"] /= 4
@@ -174,5 +176,8 @@ def test_the_phases_come_after_what_they_need():
     assert not {"train/di2_no_dac/warmup", "train/di2_no_dac/align", "train/di2_mlp/warmup",
                 "train/di2_mlp/align"} & set(after)
     assert after["eval/rgbd/di2"] == after["eval/rgb/di2"] == {"train/di2/finetune"}
+    # the noise sweep copies its runs without noise from the tables' evaluations: it comes after them
+    assert after["analysis/noise"] >= {"eval/rgbd/rgbd", "eval/rgbd/data_aug", "eval/rgbd/mm_prompt", "eval/rgbd/di2",
+                                       "eval/rgb/di2"}
     assert after["data/combine"] == {f"data/{t}" for t in load_config("small", []).tasks}
     assert after["report"] >= {"probe_budget2x", "analysis/noise", "eval/rgb/rgb"}

@@ -88,6 +88,38 @@ def _gather_run(out: Path, deterministic: bool = True) -> torch.Tensor:
     return model.w.detach().clone()
 
 
+def test_deterministic_mode_skips_the_nan_fill_and_keeps_the_weights(tmp_path, monkeypatch):
+    """Deterministic mode fills every new tensor with NaN by default; the loop turns that off (time only) and
+    restores the caller's setting. The same run with the fill gives the same weights."""
+    import contextlib
+
+    from torch.utils import deterministic
+
+    from di2_trl.recipes import train_stage
+    from di2_trl.train.loop import deterministic_algorithms
+
+    before = deterministic.fill_uninitialized_memory
+    with deterministic_algorithms(True):
+        assert deterministic.fill_uninitialized_memory is False
+    assert deterministic.fill_uninitialized_memory is before
+    threads = torch.get_num_threads()
+    try:
+        plain = _gather_run(tmp_path / "a")
+        inner = train_stage.deterministic_algorithms
+
+        @contextlib.contextmanager
+        def with_fill(on: bool):
+            with inner(on):
+                deterministic.fill_uninitialized_memory = True
+                yield
+
+        monkeypatch.setattr(train_stage, "deterministic_algorithms", with_fill)
+        filled = _gather_run(tmp_path / "b")
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(plain, filled)
+
+
 def test_training_is_reproducible_with_two_threads(tmp_path):
     threads = torch.get_num_threads()
     try:

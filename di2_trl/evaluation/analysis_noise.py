@@ -106,10 +106,12 @@ def parse_checkpoint_spec(spec: str | Path) -> tuple[Path, str | None]:
 
 
 def noise_sweep(checkpoints: Sequence[str | Path], tasks: Sequence[str], severities: Sequence[float],
-                out_dir: str | Path, cfg: Any) -> dict[str, Any]:
+                out_dir: str | Path, cfg: Any, reuse: Mapping[str, str | Path] | None = None) -> dict[str, Any]:
     """Evaluate each checkpoint — on RGB-D at every severity (default for rgbd, data_aug, mm_prompt,
     di2_gt) or once on RGB alone (every other variant, e.g. di2) — into ``out_dir/<variant>_<name>/...``
-    (each run resumable), then write the robustness plot."""
+    (each run resumable), then write the robustness plot. ``reuse``: for a spec of ``checkpoints``, the directory
+    of its evaluation without depth noise (same tasks' states, seed and env), whose episodes stand for its
+    severity-0 (or RGB) run (``EvalConfig.reuse_from``)."""
     from di2_trl.evaluation.loading import check_checkpoint
     from di2_trl.evaluation.runner import evaluate
 
@@ -122,13 +124,14 @@ def noise_sweep(checkpoints: Sequence[str | Path], tasks: Sequence[str], severit
     if any(s < 0 for s in severities):
         raise ValueError(f"severities must be >= 0, got {list(severities)}")
     results = []
-    for ck, variant, modality in plans:
+    for spec, (ck, variant, modality) in zip(checkpoints, plans, strict=True):
         name = f"{variant}_{ck.name}"
+        earlier = [str(reuse[str(spec)])] if reuse and str(spec) in reuse else []
         if modality == "rgbd":
             for s in severities:
-                c = cfg.replace(modality="rgbd", depth_noise=float(s), video=0)
+                c = cfg.replace(modality="rgbd", depth_noise=float(s), video=0, reuse_from=[] if s else earlier)
                 results.append(evaluate(ck, tasks, out / name / f"rgbd_s{s:g}", c))
         else:
-            c = cfg.replace(modality="rgb", depth_noise=0.0, video=0)
+            c = cfg.replace(modality="rgb", depth_noise=0.0, video=0, reuse_from=earlier)
             results.append(evaluate(ck, tasks, out / name / "rgb", c))
     return robustness(results, out)

@@ -82,6 +82,10 @@ class EvalConfig(Config):
     # refused unless allow_front_view_change (di2_trl.views.eval_front_view)
     front_view: str | None = None
     allow_front_view_change: bool = False
+    # directories of earlier evaluations of the same thing (run.json equal but for the checkpoint's path): their
+    # episodes of the wanted initial states are copied in instead of run again (the study's noise sweep at
+    # severity 0 is its main evaluation's first states); one that holds another evaluation is refused
+    reuse_from: list[str] = dataclasses.field(default_factory=list)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -145,6 +149,12 @@ def _fingerprint(loaded_header: dict[str, Any], ckpt: Path, cfg: EvalConfig, env
     }
 
 
+def _differs(old: dict[str, Any], fp: dict[str, Any]) -> str:
+    """Where a recorded run.json and this evaluation's ``fp`` differ ("" where they are the same evaluation). The
+    checkpoint may have been moved: its weights' hash decides."""
+    return "; ".join(f"{k}: {old.get(k)!r} != {fp[k]!r}" for k in fp if k != "checkpoint" and old.get(k) != fp[k])
+
+
 def _prepare_run_dir(out: Path, fp: dict[str, Any]) -> None:
     """Create the run directory, or accept it when it holds this same evaluation (resume)."""
     if out.exists() and not out.is_dir():
@@ -153,11 +163,8 @@ def _prepare_run_dir(out: Path, fp: dict[str, Any]) -> None:
     if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
         if not run_file.is_file():
             raise FileExistsError(f"{out}: directory is not empty and holds no {RUN_FILE}; refusing to write there")
-        old = read_json(run_file, "eval run description")
-        # the checkpoint may have been moved: its weights' hash decides
-        diff = [k for k in fp if k != "checkpoint" and old.get(k) != fp[k]]
-        if diff:
-            details = "; ".join(f"{k}: {old.get(k)!r} != {fp[k]!r}" for k in diff)
+        details = _differs(read_json(run_file, "eval run description"), fp)
+        if details:
             raise FileExistsError(f"{out}: holds another evaluation (differs in {details}); choose another --out")
         return
     (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
@@ -201,6 +208,21 @@ def _load_episodes(out: Path, wanted: dict[str, tuple[str, int]]) -> dict[str, E
                 raise EvalRecordError(f"{err} — this is not a record that `di2 eval` wrote; delete {p} and rerun "
                                       "to evaluate that episode again") from None
     return done
+
+
+def _reuse_episodes(src: Path, out: Path, fp: dict[str, Any], wanted: dict[str, tuple[str, int]]) -> dict[str, Episode]:
+    """Copy ``src``'s finished episodes of ``wanted`` into ``out`` (``reuse_from``), once ``src``'s run.json is this
+    evaluation's ``fp``: the same weights, variant, modality, depth noise, seed, step limit and env."""
+    run_file = src / RUN_FILE
+    if not run_file.is_file():
+        raise FileNotFoundError(f"reuse_from: {src} holds no {RUN_FILE} (not a `di2 eval` directory)")
+    details = _differs(read_json(run_file, "eval run description"), fp)
+    if details:
+        raise ValueError(f"reuse_from: {src} holds another evaluation (differs in {details})")
+    found = _load_episodes(src, wanted)
+    for name, ep in found.items():
+        atomic_write_json(out / EPISODES_DIR / f"{name}.json", dataclasses.asdict(ep))
+    return found
 
 
 def _video_set(tasks: list[str], trials: int, k: int) -> set[tuple[str, int]]:
@@ -250,6 +272,8 @@ def evaluate(checkpoint: str | Path, tasks: Sequence[str], out_dir: str | Path,
 
         wanted = {episode_name(t, i): (t, i) for t in tasks for i in range(cfg.trials)}
         done = _load_episodes(out, wanted)
+        for src in cfg.reuse_from:
+            done.update(_reuse_episodes(Path(src), out, fp, {n: w for n, w in wanted.items() if n not in done}))
         videos = _video_set(tasks, cfg.trials, cfg.video)
         token_keys = video_token_keys(loaded.chain, loaded.chains.cfg.cameras) if videos else []
         policy = DeployedPolicy(loaded.chain, keep=token_keys, device=device)

@@ -142,8 +142,13 @@ def _seed_phases(cfg: ReproduceConfig, data: Path, init: Path, probe_budget: int
         depth = [v for v in DEPTH_INPUT if v in ckpts]
         noise_tasks = cfg.tasks[: cfg.noise_tasks]
         noise_runs = len(cfg.noise_severities) * (len(depth) + 1) + 1  # + DI² on RGB, once
-        phases.append(Phase(f"{prefix}analysis/noise", EVAL, tuple(made_by[v] for v in (*depth, "di2")),
-                            (_eval_work(cfg, noise_tasks, cfg.noise_trials, noise_runs),)))
+        # without noise (and on RGB) the sweep's runs are the tables' evaluations' first states: copied, not run
+        tables = [f"rgbd/{v}" for v in (*depth, "di2")] + ["rgb/di2"]
+        fits = [cfg.noise_trials <= trials_of(cfg, name.split("/")[1]) for name in tables]
+        reused = (sum(fits[:-1]) if 0.0 in cfg.noise_severities else 0) + fits[-1]
+        phases.append(Phase(f"{prefix}analysis/noise", EVAL,
+                            (*(made_by[v] for v in (*depth, "di2")), *(f"{prefix}eval/{name}" for name in tables)),
+                            (_eval_work(cfg, noise_tasks, cfg.noise_trials, noise_runs - reused),)))
     if probe_budget:
         probe = jobs.trainings(jobs.probe_config(cfg, probe_budget), data, init, jobs.PROBE_METHODS[:1],
                                jobs.PROBE_METHODS[1:])

@@ -245,9 +245,11 @@ def analysis_features(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, 
         ckpts["di2"], data, root, max_episodes=cfg.analysis_episodes, progress=progress)
 
 
-def noise_specs(ckpts: dict[str, Path]) -> list[str]:
-    """The checkpoints of the depth-noise sweep: the depth-input methods and DI² on RGB-D and on RGB."""
-    return [str(ckpts[v]) for v in DEPTH_INPUT if v in ckpts] + [f"{ckpts['di2']}@rgbd", f"{ckpts['di2']}@rgb"]
+def noise_specs(ckpts: dict[str, Path]) -> dict[str, str]:
+    """The checkpoints of the depth-noise sweep (the depth-input methods and DI² on RGB-D and on RGB), each with
+    the table's evaluation of it (:func:`eval_plan`), whose first states are its run without noise."""
+    specs = {str(ckpts[v]): f"rgbd/{v}" for v in DEPTH_INPUT if v in ckpts}
+    return {**specs, f"{ckpts['di2']}@rgbd": "rgbd/di2", f"{ckpts['di2']}@rgb": "rgb/di2"}
 
 
 def analysis_noise(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool) -> Any:
@@ -257,8 +259,12 @@ def analysis_noise(cfg: ReproduceConfig, ckpts: dict[str, Path], progress: bool)
     if not cfg.noise_tasks:
         return None
     ecfg = eval_config(cfg, progress).replace(trials=cfg.noise_trials)
-    return noise_sweep(noise_specs(ckpts), cfg.tasks[: cfg.noise_tasks], cfg.noise_severities,
-                       Path(cfg.out_dir) / ANALYSIS_ROOT / "noise", ecfg)
+    specs = noise_specs(ckpts)
+    # the table's evaluations ran first in every order the study runs in; one not there yet is simply not reused
+    reuse = {spec: Path(cfg.out_dir) / "eval" / name for spec, name in specs.items()
+             if (Path(cfg.out_dir) / "eval" / name / "run.json").is_file()}
+    return noise_sweep(list(specs), cfg.tasks[: cfg.noise_tasks], cfg.noise_severities,
+                       Path(cfg.out_dir) / ANALYSIS_ROOT / "noise", ecfg, reuse)
 
 
 def analyses(cfg: ReproduceConfig, ckpts: dict[str, Path], data: Path, progress: bool) -> dict[str, Any]:

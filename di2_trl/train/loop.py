@@ -116,15 +116,24 @@ def deterministic_algorithms(on: bool) -> Iterator[None]:
     With more than one intra-op thread, CPU ``index_put_(accumulate=True)`` (the backward of
     advanced indexing) adds floats atomically in thread order, so two runs of the same training
     differed after the first step; the deterministic kernel is serial. ``warn_only``: an op with
-    no deterministic kernel (or cuBLAS without ``CUBLAS_WORKSPACE_CONFIG``) warns, never fails."""
+    no deterministic kernel (or cuBLAS without ``CUBLAS_WORKSPACE_CONFIG``) warns, never fails.
+
+    Without torch's fill of every new uninitialised tensor with NaN, which deterministic mode turns on so that a
+    kernel reading memory it never wrote gives NaN rather than garbage: the same weights (a kernel that did would
+    have ended the run with a non-finite loss), and 3-10 % less time a training step (docs/BENCHMARKS.md)."""
+    from torch.utils import deterministic
+
     prev = torch.are_deterministic_algorithms_enabled()
     prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    prev_fill = deterministic.fill_uninitialized_memory
     if on:
         torch.use_deterministic_algorithms(True, warn_only=True)
+        deterministic.fill_uninitialized_memory = False  # type: ignore[attr-defined]
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
+        deterministic.fill_uninitialized_memory = prev_fill  # type: ignore[attr-defined]
 
 
 def total_loss(out: TensorDictBase) -> torch.Tensor:
