@@ -5,8 +5,8 @@
 # The weights it ships are the EMA average (train.ema_decay) under a cosine over 12,000 steps, stopped at 6,000
 # (train.optim.cosine_steps: the rate ends at half its peak). The policy is there to be fine-tuned: RGB-RF from this
 # recipe's draws made 38.8 % on the study's tasks against 27.4 % from the full cosine over 6,000 steps, at 39.6 %
-# zero-shot on `base` against 31.9 % (MODEL_CARD.md, "Why this policy"; a cosine over 24,000 steps made the best
-# single draw both ways in session 22, one draw, not shipped).
+# zero-shot on `base` against 31.9 % (MODEL_CARD.md, "Why this policy"; a cosine over 24,000 steps made 49.2 %
+# zero-shot and 46.6 % RGB-RF over two draws, sessions 22-23: the next recipe to ship, after the #31 study).
 # The DCM / codebook sizes below are not used here; the later stages inherit them from the checkpoint
 # (the codebook: 512 codes, the paper's and the release's N).
 stage: pretrain
