@@ -75,8 +75,7 @@ def test_a_changed_rate_changes_the_plan(tmp_path):
     cfg = load_config("small", ["trials=10"])
     data = json.loads(RATES.read_text())
     before = make_plan(cfg, load_rates())
-    # the small scale's evaluation: priced with rates.eval_process
-    assert cfg.eval_backend == "process" and cfg.envs_per_worker == 8
+    assert cfg.eval_backend == "process"  # the small scale's: priced with rates.eval_process
     data["rates"]["eval_process"]["value"] *= 2
     data["rates"]["eval"]["value"] *= 3  # the other backend's rate: no effect on this plan
     data["rates"]["train"]["values"]["align"] /= 4

@@ -161,10 +161,10 @@ def preset(scale: str) -> dict[str, Any]:
     """The fields a scale sets (the rest: :class:`ReproduceConfig`'s defaults, then the stages' YAMLs); the
     command line can still override each of them."""
     if scale == "small":
-        # on CPU each worker's own policy beats one batched policy (1.2-1.3x, the same episodes; BENCHMARKS.md),
-        # and 8 envs a worker beat 4 (1.16-1.35x, the same episodes); "paper" keeps parallel_env: one batched
-        # policy on one GPU
-        return {"scale": "small", "eval_backend": "process", "envs_per_worker": 8}
+        # on CPU each worker's own policy beats one batched policy (1.2-1.3x, the same episodes; BENCHMARKS.md);
+        # envs_per_worker stays 4: 8 ran DI²'s evaluation 1.17x faster and RGB-RF's 0.90x (the same episodes);
+        # "paper" keeps parallel_env: one batched policy on one GPU
+        return {"scale": "small", "eval_backend": "process"}
     if scale == "paper":
         from di2_trl import envs
         tasks = [t for s in ("spatial", "object", "goal", "long") for t in envs.list_tasks(s)]
