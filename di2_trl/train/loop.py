@@ -120,7 +120,7 @@ def deterministic_algorithms(on: bool) -> Iterator[None]:
 
     Without torch's fill of every new uninitialised tensor with NaN, which deterministic mode turns on so that a
     kernel reading memory it never wrote gives NaN rather than garbage: the same weights (a kernel that did would
-    have ended the run with a non-finite loss), and 3-10 % less time a training step (docs/BENCHMARKS.md)."""
+    have ended the run with a non-finite loss), and about a tenth less time a training step (docs/BENCHMARKS.md)."""
     from torch.utils import deterministic
 
     prev = torch.are_deterministic_algorithms_enabled()
